@@ -1,0 +1,40 @@
+# make demo   -- the main job (sets itself up)
+# make test   -- the whole test suite (sets itself up)
+# make bench  -- benchmarks that print figures
+# make lint   -- ruff and mypy
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench lint clean setup
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m sim_bus openloop --valve supply --duration 0.1 --mark 3 --mark 6
+	$(PY) -m sim_bus openloop --valve exhaust --duration 0.25 --from-mm 10 --mark 6 --mark 3 --mark 1
+	$(PY) -m sim_bus busload --bitrate 500000
+
+# pytest exits 5 when it collected no test: that is a failure of this project, not a pass.
+test: $(STAMP)
+	@$(PY) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no test (exit 5): failing"; exit 1; fi; \
+	exit $$rc
+
+bench: $(STAMP)
+	$(PY) bench/run_all.py
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check ecu sim_bus dbc tests bench
+	$(VENV)/bin/mypy ecu sim_bus dbc
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""The clutch ECU: bus contract, parameters, physics, observer, controller, service loop."""

@@ -1,0 +1,439 @@
+"""The bus contract: the one module that owns ``dbc/clutch.dbc``.
+
+It loads the DBC with cantools, validates it once at start-up (every expected message and
+signal present, J1939 framing, cycle times, little-endian layout, ranges representable),
+and then encodes and decodes frames by message name. Nothing else in the project packs or
+unpacks bytes.
+
+End-to-end protection (as in AUTOSAR E2E profile 1/11): every frame that moves the clutch
+carries
+
+* ``CRC`` in byte 0: CRC-8 SAE J1850 (polynomial 0x1D, initial value 0xFF, final XOR 0xFF)
+  over the two bytes of the message's PGN (low byte first, the "data ID", so that a frame
+  of one message can never pass as another) followed by payload bytes 1 .. DLC-1;
+* ``AliveCounter`` in bits 8..11: +1 (mod 16) on every frame a sender sends.
+
+The hot path is cheap: the per-message layout is compiled once from the cantools signal
+definitions into integer shift / mask operations (about 1-2 µs a frame, against ~10 µs for
+``cantools`` ``encode(strict=True)``); a test checks it against cantools bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import cantools
+import cantools.database
+from cantools.database.can import Message
+
+from dbc import DBC_PATH
+
+CRC_SIGNAL = "CRC"
+COUNTER_SIGNAL = "AliveCounter"
+COUNTER_MODULO = 16
+
+#: Every message the product needs, with the signals it must carry.
+EXPECTED_MESSAGES: dict[str, tuple[str, ...]] = {
+    "ClutchPosition": (CRC_SIGNAL, COUNTER_SIGNAL, "SensorStatus", "PistonPosition"),
+    "ValveCommand": (CRC_SIGNAL, COUNTER_SIGNAL, "SupplyValve", "ExhaustValve"),
+    "PositionRequest": (CRC_SIGNAL, COUNTER_SIGNAL, "Enable", "TargetPosition"),
+    "ClutchECUStatus": (
+        CRC_SIGNAL,
+        COUNTER_SIGNAL,
+        "Mode",
+        "FaultFlags",
+        "EstimatedPosition",
+        "EstimatedVelocity",
+    ),
+    "ObserverEstimates": (
+        "EstPressureA",
+        "EstPressureB",
+        "EstTheta1",
+        "EstTheta2",
+        "EstDamping",
+    ),
+    "PlantTruth": ("TruePressureA", "TruePressureB", "TrueVelocity", "TruePosition"),
+    "PressureSensor": (CRC_SIGNAL, COUNTER_SIGNAL, "SensorStatus", "PressureA"),
+}
+
+#: Messages that move the clutch and therefore must be E2E protected.
+PROTECTED_MESSAGES = frozenset(
+    {"ClutchPosition", "ValveCommand", "PositionRequest", "ClutchECUStatus", "PressureSensor"}
+)
+
+#: Which messages a production truck carries; the others are optional or simulation-only.
+USE_PRODUCTION = "production"
+
+
+class ContractError(ValueError):
+    """The DBC file, or a value given to encode, breaks the bus contract."""
+
+
+class FrameError(ValueError):
+    """A received frame cannot be accepted: wrong length, bad CRC, unknown identifier."""
+
+
+class CrcError(FrameError):
+    """The CRC-8 of a protected frame does not match its payload."""
+
+
+def crc8_sae_j1850(data: bytes | bytearray, crc: int = 0xFF) -> int:
+    """CRC-8 SAE J1850: polynomial 0x1D, initial 0xFF, final XOR 0xFF (AUTOSAR ``Crc_CalculateCRC8``).
+
+    The check value over ``b"123456789"`` is 0x4B.
+    """
+    for byte in data:
+        crc = _CRC8_TABLE[crc ^ byte]
+    return crc ^ 0xFF
+
+
+def _make_crc8_table() -> tuple[int, ...]:
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = ((c << 1) ^ 0x1D) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        table.append(c)
+    return tuple(table)
+
+
+_CRC8_TABLE = _make_crc8_table()
+
+
+def frame_bits_worst_case(dlc: int, extended: bool = True) -> int:
+    """Bits on the wire for one classic CAN data frame, with worst-case bit stuffing.
+
+    Extended (29-bit) frame: 67 + 8·DLC bits, of which 54 + 8·DLC (SOF .. CRC) are subject to
+    stuffing, adding at most floor((54 + 8·DLC - 1) / 4) stuff bits. Standard (11-bit) frame:
+    47 + 8·DLC bits, floor((34 + 8·DLC - 1) / 4) stuff bits. Includes the 3-bit interframe space.
+    """
+    if not 0 <= dlc <= 8:
+        raise ValueError(f"classic CAN DLC must be 0..8, got {dlc}")
+    fixed, stuffable = (67, 54) if extended else (47, 34)
+    return fixed + 8 * dlc + (stuffable + 8 * dlc - 1) // 4
+
+
+def frame_time_s(dlc: int, bitrate: float, extended: bool = True) -> float:
+    """Time one frame occupies the wire at ``bitrate`` [bit/s], worst-case stuffing [s]."""
+    return frame_bits_worst_case(dlc, extended) / bitrate
+
+
+@dataclass(frozen=True)
+class SignalLayout:
+    """One little-endian signal, compiled from the DBC: raw = round((value - offset) / scale)."""
+
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+    unit: str
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.length) - 1
+
+
+@dataclass(frozen=True)
+class BusLoadRow:
+    """Load one periodic message puts on the bus."""
+
+    name: str
+    frame_id: int
+    dlc: int
+    cycle_time_ms: int
+    bits_per_frame: int
+    use: str
+    load: float  # fraction of the bus, 0..1
+
+
+class MessageCodec:
+    """Encoder / decoder of one message, compiled from its cantools definition."""
+
+    def __init__(self, message: Message, use: str) -> None:
+        self.message = message
+        self.name: str = message.name
+        self.frame_id: int = message.frame_id
+        self.dlc: int = message.length
+        self.is_extended: bool = message.is_extended_frame
+        self.cycle_time_ms: int | None = message.cycle_time
+        self.use = use
+        self.protected = self.name in PROTECTED_MESSAGES
+        pgn = (self.frame_id >> 8) & 0x3FFFF
+        self.data_id = bytes((pgn & 0xFF, (pgn >> 8) & 0xFF))
+        self.signals: tuple[SignalLayout, ...] = tuple(
+            SignalLayout(
+                name=s.name,
+                start=s.start,
+                length=s.length,
+                signed=s.is_signed,
+                scale=float(s.scale),
+                offset=float(s.offset),
+                minimum=-math.inf if s.minimum is None else float(s.minimum),
+                maximum=math.inf if s.maximum is None else float(s.maximum),
+                unit=s.unit or "",
+            )
+            for s in message.signals
+        )
+        self.signal_names = tuple(s.name for s in self.signals)
+        self._payload = tuple(
+            s for s in self.signals if s.name not in (CRC_SIGNAL,)
+        )
+
+    def encode(
+        self,
+        values: Mapping[str, float],
+        counter: int | None = None,
+        saturate: bool = False,
+    ) -> bytes:
+        """Encode physical ``values`` (every signal except CRC and AliveCounter) to bytes.
+
+        For a protected message ``counter`` (0..15) is required and the CRC is computed.
+        A value outside the signal's [minimum, maximum] is an error naming the message and
+        signal, unless ``saturate`` (for diagnostic frames whose estimates may leave the range).
+        """
+        raw_frame = 0
+        for sig in self._payload:
+            if sig.name == COUNTER_SIGNAL:
+                if counter is None:
+                    raise ContractError(f"{self.name}: an alive counter is required")
+                value: float = counter % COUNTER_MODULO
+            else:
+                try:
+                    value = values[sig.name]
+                except KeyError:
+                    raise ContractError(
+                        f"{self.name}: signal {sig.name!r} is missing from the values to encode"
+                    ) from None
+            if not sig.minimum <= value <= sig.maximum:
+                if saturate and not math.isnan(value):
+                    value = min(max(value, sig.minimum), sig.maximum)
+                else:
+                    raise ContractError(
+                        f"{self.name}.{sig.name} = {value!r} {sig.unit} is outside "
+                        f"[{sig.minimum}, {sig.maximum}]"
+                    )
+            raw = round((value - sig.offset) / sig.scale)
+            raw_frame |= (raw & sig.mask) << sig.start
+        data = bytearray(raw_frame.to_bytes(self.dlc, "little"))
+        if self.protected:
+            data[0] = crc8_sae_j1850(self.data_id + data[1:])
+        return bytes(data)
+
+    def decode(self, data: bytes | bytearray, check_crc: bool = True) -> dict[str, float]:
+        """Decode bytes to physical values (CRC and AliveCounter included, as integers).
+
+        Raises FrameError when the length is not the DLC, CrcError when a protected frame's
+        CRC does not match.
+        """
+        if len(data) != self.dlc:
+            raise FrameError(f"{self.name}: {len(data)} data bytes, the DBC says {self.dlc}")
+        if self.protected and check_crc:
+            expected = crc8_sae_j1850(self.data_id + bytes(data[1:]))
+            if data[0] != expected:
+                raise CrcError(
+                    f"{self.name}: CRC 0x{data[0]:02X} does not match the payload "
+                    f"(expected 0x{expected:02X})"
+                )
+        raw_frame = int.from_bytes(data, "little")
+        out: dict[str, float] = {}
+        for sig in self.signals:
+            raw = (raw_frame >> sig.start) & sig.mask
+            if sig.signed and raw >> (sig.length - 1):
+                raw -= 1 << sig.length
+            out[sig.name] = raw * sig.scale + sig.offset if sig.scale != 1 or sig.offset else raw
+        return out
+
+
+class AliveCounterMonitor:
+    """Receiver side of the alive counter: how many frames were lost, or a repeat.
+
+    ``update(counter)`` returns the number of frames missing since the last one (0 when the
+    counter advanced by exactly 1), or -1 when the counter did not advance (a stale or
+    repeated frame). The first frame after ``reset`` is always accepted.
+    """
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.lost = 0
+        self.repeated = 0
+
+    def reset(self) -> None:
+        self.last = None
+
+    def update(self, counter: int) -> int:
+        last, self.last = self.last, counter
+        if last is None:
+            return 0
+        step = (counter - last) % COUNTER_MODULO
+        if step == 0:
+            self.repeated += 1
+            return -1
+        self.lost += step - 1
+        return step - 1
+
+
+class AliveCounter:
+    """Sender side of the alive counter: 0, 1, ..., 15, 0, ..."""
+
+    def __init__(self) -> None:
+        self.value = -1
+
+    def next(self) -> int:
+        self.value = (self.value + 1) % COUNTER_MODULO
+        return self.value
+
+
+class BusContract:
+    """The validated DBC: codecs by name and by frame identifier, and the bus load."""
+
+    def __init__(self, path: Path | str = DBC_PATH) -> None:
+        self.path = Path(path)
+        try:
+            database = cantools.database.load_file(str(self.path), strict=True)
+        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+            raise ContractError(f"{self.path}: cannot load the DBC: {exc}") from exc
+        if not isinstance(database, cantools.database.can.Database):
+            raise ContractError(f"{self.path}: not a CAN database")
+        self.database: cantools.database.can.Database = database
+        self.default_bitrate = int(str(self._network_attribute("Baudrate", 500000)))
+        self.codecs: dict[str, MessageCodec] = {}
+        for message in self.database.messages:
+            self.codecs[message.name] = MessageCodec(message, self._use_of(message))
+        self._by_id = {c.frame_id: c for c in self.codecs.values()}
+        # J1939 receivers match on PGN + source address; the priority bits may differ.
+        self._by_id_no_priority = {c.frame_id & 0x03FFFFFF: c for c in self.codecs.values()}
+        self.validate()
+
+    def _network_attribute(self, name: str, default: object) -> object:
+        attrs = self.database.dbc.attributes if self.database.dbc else {}
+        return attrs[name].value if name in attrs else default
+
+    def _use_of(self, message: Message) -> str:
+        attrs = message.dbc.attributes if message.dbc else {}
+        if "ClutchUse" not in attrs:
+            return USE_PRODUCTION
+        value = attrs["ClutchUse"].value
+        if isinstance(value, int):
+            definition = self.database.dbc.attribute_definitions["ClutchUse"]  # type: ignore[union-attr]
+            return str(definition.choices[value])
+        return str(value)
+
+    def validate(self) -> None:
+        """Check the contract once; every problem is named with the message and signal."""
+        problems: list[str] = []
+        for name, signal_names in EXPECTED_MESSAGES.items():
+            codec = self.codecs.get(name)
+            if codec is None:
+                problems.append(f"message {name} is missing")
+                continue
+            missing = [s for s in signal_names if s not in codec.signal_names]
+            if missing:
+                problems.append(f"{name}: signals {missing} are missing")
+        for codec in self.codecs.values():
+            msg = codec.message
+            where = f"{codec.name} (0x{codec.frame_id:08X})"
+            if not msg.is_extended_frame or msg.protocol != "j1939":
+                problems.append(f"{where}: must be a J1939 (VFrameFormat J1939PG) 29-bit frame")
+            if not msg.cycle_time:
+                problems.append(f"{where}: GenMsgCycleTime is missing")
+            if not msg.comment:
+                problems.append(f"{where}: has no comment")
+            if not 0 < codec.dlc <= 8:
+                problems.append(f"{where}: DLC {codec.dlc} is not classic CAN")
+            for sig, cs in zip(codec.signals, msg.signals, strict=True):
+                swhere = f"{codec.name}.{sig.name}"
+                if cs.byte_order != "little_endian":
+                    problems.append(f"{swhere}: must be little-endian (Intel)")
+                if not cs.comment:
+                    problems.append(f"{swhere}: has no comment")
+                if cs.minimum is None or cs.maximum is None:
+                    problems.append(f"{swhere}: has no range")
+                    continue
+                if cs.is_float:
+                    problems.append(f"{swhere}: float signals are not supported")
+                raw_lo = -(1 << (sig.length - 1)) if sig.signed else 0
+                raw_hi = (1 << (sig.length - 1)) - 1 if sig.signed else (1 << sig.length) - 1
+                lo, hi = sorted((raw_lo * sig.scale + sig.offset, raw_hi * sig.scale + sig.offset))
+                eps = 1e-9 * max(1.0, abs(lo), abs(hi))
+                if not (lo - eps <= sig.minimum <= sig.maximum <= hi + eps):
+                    problems.append(
+                        f"{swhere}: range [{sig.minimum}, {sig.maximum}] is not representable "
+                        f"in {sig.length} bits (raw range gives [{lo}, {hi}])"
+                    )
+                if sig.start + sig.length > 8 * codec.dlc:
+                    problems.append(f"{swhere}: does not fit in {codec.dlc} bytes")
+            if codec.protected:
+                layout = {s.name: (s.start, s.length) for s in codec.signals}
+                if layout.get(CRC_SIGNAL) != (0, 8) or layout.get(COUNTER_SIGNAL) != (8, 4):
+                    problems.append(
+                        f"{where}: a protected frame needs CRC at bits 0..7 and "
+                        f"AliveCounter at bits 8..11"
+                    )
+        if problems:
+            raise ContractError(f"{self.path}: " + "; ".join(problems))
+
+    def __getitem__(self, name: str) -> MessageCodec:
+        try:
+            return self.codecs[name]
+        except KeyError:
+            raise ContractError(f"{self.path}: no message named {name!r}") from None
+
+    def by_frame_id(self, frame_id: int) -> MessageCodec | None:
+        """The codec of a received identifier (exact, else same PGN and source address)."""
+        codec = self._by_id.get(frame_id)
+        if codec is None:
+            codec = self._by_id_no_priority.get(frame_id & 0x03FFFFFF)
+        return codec
+
+    def encode(
+        self,
+        name: str,
+        values: Mapping[str, float],
+        counter: int | None = None,
+        saturate: bool = False,
+    ) -> bytes:
+        return self[name].encode(values, counter, saturate)
+
+    def decode(self, name: str, data: bytes | bytearray) -> dict[str, float]:
+        return self[name].decode(data)
+
+    def bus_load(
+        self, bitrate: float | None = None, uses: Iterable[str] | None = None
+    ) -> list[BusLoadRow]:
+        """Load of each periodic message on a bus of ``bitrate`` [bit/s], worst-case stuffing.
+
+        load = bits_per_frame · (1000 / cycle_time_ms) / bitrate.
+        """
+        rate = float(bitrate or self.default_bitrate)
+        wanted = set(uses) if uses is not None else None
+        rows = []
+        for codec in sorted(self.codecs.values(), key=lambda c: c.frame_id):
+            if not codec.cycle_time_ms or (wanted is not None and codec.use not in wanted):
+                continue
+            bits = frame_bits_worst_case(codec.dlc, codec.is_extended)
+            rows.append(
+                BusLoadRow(
+                    name=codec.name,
+                    frame_id=codec.frame_id,
+                    dlc=codec.dlc,
+                    cycle_time_ms=codec.cycle_time_ms,
+                    bits_per_frame=bits,
+                    use=codec.use,
+                    load=bits * 1000.0 / codec.cycle_time_ms / rate,
+                )
+            )
+        return rows
+
+
+@lru_cache(maxsize=4)
+def load_contract(path: str | None = None) -> BusContract:
+    """The validated contract (the packaged ``clutch.dbc`` by default), loaded once."""
+    return BusContract(path or DBC_PATH)

@@ -1,0 +1,325 @@
+"""Parameters as data: YAML loaded into frozen, validated dataclasses.
+
+Every field carries its unit in its name (``mass_kg``, ``supply_delay_s``) and a range in its
+metadata. Loading checks, and names the file and the dotted key of, every
+
+* unknown key (a typo is never silently ignored),
+* missing key,
+* wrong type (a number where a list belongs, ``true`` where a number belongs, ...),
+* value out of range, and cross-field inconsistencies (chamber B volume vanishing inside
+  the stroke, valve delays not a multiple of the integration step, ...).
+
+Single values can be overridden by dotted keys (``actuator.coulomb_friction_n=150``), from a
+command line or a scenario file, before validation, so an override is checked like the file.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import re
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+DEFAULT_PARAMETER_FILE = Path(str(files("ecu") / "data" / "actuator.yaml"))
+
+
+class ParameterError(ValueError):
+    """A parameter file or override is wrong; the message names the file and the key."""
+
+    def __init__(self, source: str, key: str, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.problem = problem
+        super().__init__(f"{source}: {key}: {problem}")
+
+
+def _num(lo: float | None = None, hi: float | None = None, unit: str = "", lo_open: bool = False,
+         doc: str = "") -> Any:
+    """A float field with a range [lo, hi] (``lo_open``: lo excluded)."""
+    return field(metadata={"lo": lo, "hi": hi, "unit": unit, "lo_open": lo_open, "doc": doc})
+
+
+@dataclass(frozen=True)
+class ActuatorParams:
+    """The physical actuator: eq. (1) of the paper, values from reference/parameters.md."""
+
+    mass_kg: float = _num(0.0, 1000.0, "kg", True, "M, piston + rod + reflected mass")
+    area_a_m2: float = _num(0.0, 1.0, "m^2", True, "A_A, chamber A piston area")
+    area_b_m2: float = _num(0.0, 1.0, "m^2", True, "A_B, chamber B (rod side) area")
+    volume_a0_m3: float = _num(0.0, 1.0, "m^3", True, "V_A0, chamber A volume at y = 0")
+    volume_b0_m3: float = _num(0.0, 1.0, "m^3", True, "V_B0, chamber B volume at y = 0")
+    stroke_m: float = _num(0.0, 0.5, "m", True, "L, end stop at y = L")
+    damping_n_s_per_m: float = _num(0.0, 1e6, "N s/m", False, "D, viscous damping")
+    coulomb_friction_n: float = _num(0.0, 1e5, "N", True, "F, Coulomb friction")
+    presliding_stiffness_n_per_m: float = _num(0.0, 1e10, "N/m", True, "K_z")
+    supply_pressure_pa: float = _num(0.0, 5e6, "Pa", True, "P_S, absolute")
+    ambient_pressure_pa: float = _num(0.0, 5e6, "Pa", True, "P_0, absolute")
+    temperature_k: float = _num(0.0, 1000.0, "K", True, "T_0, isothermal")
+    gas_constant_j_per_kg_k: float = _num(0.0, 1e4, "J/(kg K)", True, "R of air")
+    heat_capacity_ratio: float = _num(1.0, 2.0, "", True, "kappa, for the orifice flow")
+    supply_valve_cda_m2: float = _num(0.0, 1e-3, "m^2", False, "C_d A_v of the supply valve")
+    exhaust_valve_cda_m2: float = _num(0.0, 1e-3, "m^2", False, "C_d A_v of the exhaust valve")
+    vent_cda_m2: float = _num(0.0, 1e-3, "m^2", False, "C_d A_r of the chamber-B vent")
+    supply_delay_s: float = _num(0.0, 0.1, "s", False, "supply valve response delay")
+    exhaust_delay_s: float = _num(0.0, 0.1, "s", False, "exhaust valve response delay")
+
+    @property
+    def area_rod_m2(self) -> float:
+        """A_0 = A_A - A_B: with both chambers at P_0 the pressure forces cancel."""
+        return self.area_a_m2 - self.area_b_m2
+
+
+@dataclass(frozen=True)
+class LoadTerm:
+    """One basis function φ_i(y) of the clutch load φ(y)ᵀθ [N, y in m].
+
+    kinds: ``saturating_exp``: gain_n · (1 - exp(-rate_per_m · y));
+    ``linear``: gain_n_per_m · y; ``constant``: gain_n.
+    """
+
+    kind: str = field(metadata={"choices": ("saturating_exp", "linear", "constant")})
+    gain_n: float = field(default=0.0, metadata={"lo": -1e6, "hi": 1e6, "unit": "N"})
+    rate_per_m: float = field(default=0.0, metadata={"lo": 0.0, "hi": 1e6, "unit": "1/m"})
+    gain_n_per_m: float = field(default=0.0, metadata={"lo": -1e9, "hi": 1e9, "unit": "N/m"})
+
+
+@dataclass(frozen=True)
+class ClutchLoadParams:
+    """The clutch load characteristic: F_load(y) = φ(y)ᵀθ, pushing the piston towards y = 0."""
+
+    basis: tuple[LoadTerm, ...]
+    theta: tuple[float, ...] = field(metadata={"lo": -1e3, "hi": 1e3})
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """Sensor noise and sampling (paper section 2.1)."""
+
+    position_noise_variance_m2: float = _num(0.0, 1e-6, "m^2")
+    pressure_noise_variance_pa2: float = _num(0.0, 1e8, "Pa^2")
+    sample_period_s: float = _num(0.0, 1.0, "s", True)
+
+
+@dataclass(frozen=True)
+class SimulationParams:
+    """Numerical settings of the plant emulator."""
+
+    integration_step_s: float = _num(0.0, 0.01, "s", True, "explicit Euler step")
+
+
+@dataclass(frozen=True)
+class ParameterSet:
+    """Everything the plant (and, as its model, the ECU) needs."""
+
+    actuator: ActuatorParams
+    load: ClutchLoadParams
+    sensor: SensorParams
+    simulation: SimulationParams
+    source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
+
+
+def _is_multiple(value: float, step: float) -> bool:
+    n = value / step
+    return abs(n - round(n)) < 1e-6
+
+
+def _check_consistency(p: ParameterSet) -> None:
+    src = p.source
+    a = p.actuator
+    if a.area_b_m2 >= a.area_a_m2:
+        raise ParameterError(src, "actuator.area_b_m2",
+                             f"{a.area_b_m2} must be smaller than area_a_m2 {a.area_a_m2}")
+    if a.volume_b0_m3 - a.area_b_m2 * a.stroke_m <= 0:
+        raise ParameterError(
+            src, "actuator.volume_b0_m3",
+            f"{a.volume_b0_m3} m^3 leaves no chamber B volume at the full stroke "
+            f"(needs > area_b_m2 * stroke_m = {a.area_b_m2 * a.stroke_m:.3e} m^3)")
+    if a.supply_pressure_pa <= a.ambient_pressure_pa:
+        raise ParameterError(src, "actuator.supply_pressure_pa",
+                             "must be above ambient_pressure_pa")
+    h = p.simulation.integration_step_s
+    for key in ("supply_delay_s", "exhaust_delay_s"):
+        if not _is_multiple(getattr(a, key), h):
+            raise ParameterError(src, f"actuator.{key}",
+                                 f"must be a multiple of simulation.integration_step_s ({h})")
+    if not _is_multiple(p.sensor.sample_period_s, h):
+        raise ParameterError(src, "sensor.sample_period_s",
+                             f"must be a multiple of simulation.integration_step_s ({h})")
+    for i, term in enumerate(p.load.basis):
+        if term.kind == "saturating_exp" and term.rate_per_m <= 0:
+            raise ParameterError(src, f"load.basis[{i}].rate_per_m",
+                                 "a saturating_exp term needs rate_per_m > 0")
+    if len(p.load.basis) != len(p.load.theta) or not p.load.basis:
+        raise ParameterError(src, "load.theta",
+                             f"has {len(p.load.theta)} values for {len(p.load.basis)} basis terms")
+
+
+def _type_name(value: object) -> str:
+    return "a list" if isinstance(value, list) else (
+        "a mapping" if isinstance(value, dict) else f"{type(value).__name__} {value!r}")
+
+
+def _convert(tp: Any, value: Any, key: str, meta: Mapping[str, Any], source: str) -> Any:
+    origin = typing.get_origin(tp)
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        return build(tp, value, source, key)
+    if origin is tuple:
+        (item_tp, _ellipsis) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise ParameterError(source, key, f"expected a list, got {_type_name(value)}")
+        return tuple(_convert(item_tp, v, f"{key}[{i}]", meta, source) for i, v in enumerate(value))
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ParameterError(source, key, f"expected a number, got {_type_name(value)}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParameterError(source, key, f"expected a finite number, got {value}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        unit = meta.get("unit", "")
+        if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
+            bound = "above" if meta.get("lo_open") else "at least"
+            raise ParameterError(source, key, f"{value} {unit} is out of range: must be {bound} {lo}")
+        if hi is not None and value > hi:
+            raise ParameterError(source, key, f"{value} {unit} is out of range: must be at most {hi}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParameterError(source, key, f"expected an integer, got {_type_name(value)}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ParameterError(source, key, f"expected true or false, got {_type_name(value)}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ParameterError(source, key, f"expected a string, got {_type_name(value)}")
+        choices = meta.get("choices")
+        if choices and value not in choices:
+            raise ParameterError(source, key, f"{value!r} is not one of {list(choices)}")
+        return value
+    raise TypeError(f"unsupported parameter type {tp!r} for {key}")  # a bug in this module
+
+
+T = typing.TypeVar("T")
+
+
+def build(cls: type[T], data: Any, source: str, prefix: str = "") -> T:
+    """Build the frozen dataclass ``cls`` from ``data``, checking every key and value."""
+    where = prefix or "<top level>"
+    if not isinstance(data, Mapping):
+        raise ParameterError(source, where, f"expected a mapping, got {_type_name(data)}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+              if not f.metadata.get("internal")}
+    for key in data:
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ParameterError(source, f"{prefix}.{key}" if prefix else str(key),
+                                 f"unknown key (known keys here: {known})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name not in data:
+            if f.default is not dataclasses.MISSING:
+                continue
+            raise ParameterError(source, key, "missing key")
+        kwargs[name] = _convert(hints[name], data[name], key, f.metadata, source)
+    return cls(**kwargs)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"actuator.coulomb_friction_n=150"`` → (``"actuator.coulomb_friction_n"``, 150)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ParameterError("<command line>", text, "an override must look like section.key=value")
+    return key.strip(), yaml_load(raw)
+
+
+def merge_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """Return a copy of ``data`` with dotted-key (or nested-mapping) overrides applied."""
+    out = copy.deepcopy(data)
+    for dotted, value in _flatten(overrides):
+        parts = dotted.split(".")
+        node: Any = out
+        for i, part in enumerate(parts[:-1]):
+            if not isinstance(node, dict) or part not in node:
+                raise ParameterError(source, ".".join(parts[: i + 1]), "unknown section in override")
+            node = node[part]
+        if not isinstance(node, dict):
+            raise ParameterError(source, dotted, "override of a key that is not in a mapping")
+        node[parts[-1]] = value
+    return out
+
+
+def _flatten(mapping: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    items: list[tuple[str, Any]] = []
+    for key, value in mapping.items():
+        dotted = f"{prefix}.{key}" if prefix else str(key)
+        if isinstance(value, Mapping) and value:
+            items.extend(_flatten(value, dotted))
+        else:
+            items.append((dotted, value))
+    return items
+
+
+class _Yaml12FloatLoader(yaml.SafeLoader):
+    """SafeLoader that also reads ``5e6`` / ``1.0e-4`` as floats (YAML 1.2; PyYAML's 1.1
+    resolver would read them as strings)."""
+
+
+_Yaml12FloatLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
+
+def yaml_load(text: str) -> Any:
+    """Parse YAML text (safe, YAML 1.2 floats)."""
+    return yaml.load(text, Loader=_Yaml12FloatLoader)
+
+
+def read_yaml(path: Path | str) -> Any:
+    """Read a YAML file; a syntax error names the file and the line."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ParameterError(str(path), "<file>", f"cannot read: {exc.strerror}") from exc
+    try:
+        return yaml_load(text)
+    except yaml.YAMLError as exc:
+        raise ParameterError(str(path), "<file>", f"invalid YAML: {exc}") from exc
+
+
+def load_parameters(
+    path: Path | str | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    override_source: str = "<override>",
+) -> ParameterSet:
+    """Load and validate a parameter file (the packaged default when ``path`` is None)."""
+    path = Path(path) if path is not None else DEFAULT_PARAMETER_FILE
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise ParameterError(str(path), "<top level>", f"expected a mapping, got {_type_name(data)}")
+    if overrides:
+        data = merge_overrides(data, overrides, override_source)
+    params = build(ParameterSet, data, str(path))
+    params = dataclasses.replace(params, source=str(path))
+    _check_consistency(params)
+    return params

@@ -1,0 +1,1 @@
+"""Plant emulator, software bus, lock-step co-simulation, scenario runner and reports."""

@@ -1,0 +1,99 @@
+"""``python -m sim_bus``: the plant emulator's command-line tools."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from ecu.contract import ContractError, load_contract
+from ecu.params import ParameterError, load_parameters, parse_override
+
+
+def _add_param_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--params", metavar="FILE", help="actuator parameter file (YAML); "
+                   "default: the packaged ecu/data/actuator.yaml")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override one parameter, e.g. actuator.coulomb_friction_n=150 (repeatable)")
+
+
+def _load_params(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    overrides = dict(parse_override(s) for s in args.set)
+    return load_parameters(args.params, overrides, override_source="--set")
+
+
+def cmd_busload(args: argparse.Namespace) -> int:
+    contract = load_contract(args.dbc)
+    bitrate = args.bitrate or contract.default_bitrate
+    rows = contract.bus_load(bitrate)
+    print(f"bus load of {contract.path.name} at {bitrate} bit/s "
+          f"(worst-case bit stuffing, 29-bit frames)")
+    print(f"{'message':<20} {'id':>10} {'dlc':>3} {'cycle':>7} {'bits':>5} {'use':<11} {'load':>7}")
+    for r in rows:
+        print(f"{r.name:<20} 0x{r.frame_id:08X} {r.dlc:>3} {r.cycle_time_ms:>5}ms "
+              f"{r.bits_per_frame:>5} {r.use:<11} {100 * r.load:6.2f}%")
+    for label, uses in (("production", {"production"}),
+                        ("production + optional", {"production", "optional"}),
+                        ("all (incl. simulation)", None)):
+        total = sum(r.load for r in rows if uses is None or r.use in uses)
+        print(f"total, {label:<30} {100 * total:6.2f}%")
+    return 0
+
+
+def cmd_openloop(args: argparse.Namespace) -> int:
+    from sim_bus.openloop import run_open_loop
+
+    params = _load_params(args)
+    result = run_open_loop(params, args.valve, args.duration, args.from_mm, noise=args.noise,
+                           seed=args.seed, marks_mm=tuple(args.mark), approach=args.approach)
+    d = result.as_dict()
+    if args.json:
+        print(json.dumps(d))
+        return 0
+    print(f"open loop: {args.valve} held for {args.duration} s from rest at {args.from_mm} mm")
+    print(f"{'t_s':>8} {'y_mm':>8} {'v_m_s':>8} {'pA_bar':>7} {'pB_bar':>7}")
+    print(f"{d['t_s']:8.4f} {d['y_mm']:8.3f} {d['v_m_s']:8.4f} {d['pA_bar']:7.3f} {d['pB_bar']:7.3f}")
+    for mark, t in result.crossings_s.items():
+        print(f"  reached {mark} mm at " + (f"{t * 1e3:.1f} ms" if t is not None else "never"))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m sim_bus", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("busload", help="bus load of the DBC's periodic frames")
+    p.add_argument("--bitrate", type=int, help="bit/s (default: the DBC's Baudrate, 500000)")
+    p.add_argument("--dbc", help="DBC file (default: the packaged dbc/clutch.dbc)")
+    p.set_defaults(func=cmd_busload)
+
+    p = sub.add_parser("openloop", help="run the plant alone with one valve command held")
+    p.add_argument("--valve", choices=("supply", "exhaust", "hold"), required=True)
+    p.add_argument("--duration", type=float, required=True, metavar="S")
+    p.add_argument("--from-mm", type=float, default=0.0,
+                   help="start at rest, held in static equilibrium at this position")
+    p.add_argument("--approach", choices=("rising", "falling", "none"), default="rising",
+                   help="how the held position was reached (sets the friction state z = +1 / "
+                   "-1 / 0 and the holding pressure); default rising")
+    p.add_argument("--noise", action="store_true", help="sensor noise on (off by default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mark", type=float, action="append", default=[], metavar="MM",
+                   help="report when the position first crosses MM (repeatable)")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    _add_param_options(p)
+    p.set_defaults(func=cmd_openloop)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ParameterError, ContractError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""The command-line tools as a user runs them: real subprocesses, real output."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_openloop_json_supply_from_rest() -> None:
+    out = run("sim_bus", "openloop", "--valve", "supply", "--duration", "0.1", "--json")
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert {"t_s", "y_mm", "v_m_s", "pA_bar", "pB_bar"} <= set(d)
+    assert d["t_s"] == pytest.approx(0.1)
+    assert d["y_mm"] == pytest.approx(8.45, abs=0.05)
+    assert d["pA_bar"] == pytest.approx(4.70, abs=0.02)
+
+
+def test_openloop_hold_from_a_held_position_stays_there() -> None:
+    out = run("sim_bus", "openloop", "--valve", "hold", "--duration", "0.5", "--from-mm", "4",
+              "--json")
+    d = json.loads(out.stdout)
+    assert d["y_mm"] == pytest.approx(4.0, abs=1e-6) and d["v_m_s"] == pytest.approx(0, abs=1e-9)
+
+
+def test_openloop_exhaust_times_match_the_parameter_notes() -> None:
+    """parameters.md: full exhaust from a held 10 mm reaches 8/6/3/1 mm at ~48/76/135/224 ms."""
+    out = run("sim_bus", "openloop", "--valve", "exhaust", "--duration", "0.3", "--from-mm",
+              "10", "--mark", "8", "--mark", "6", "--mark", "3", "--mark", "1", "--json")
+    crossings = json.loads(out.stdout)["crossings_s"]
+    for mark, expected_ms in (("8.0", 48), ("6.0", 76), ("3.0", 135), ("1.0", 224)):
+        assert crossings[mark] * 1e3 == pytest.approx(expected_ms, abs=2), mark
+
+
+def test_bad_override_is_an_error_naming_the_key() -> None:
+    out = run("sim_bus", "openloop", "--valve", "supply", "--duration", "0.1",
+              "--set", "actuator.mass_kg=heavy")
+    assert out.returncode == 2
+    assert "actuator.mass_kg: expected a number, got str 'heavy'" in out.stderr
+
+
+def test_busload_prints_each_message_and_the_total() -> None:
+    out = run("sim_bus", "busload", "--bitrate", "250000")
+    assert out.returncode == 0
+    lines = out.stdout.splitlines()
+    assert any(line.startswith("ClutchPosition") and "48.00%" in line for line in lines)
+    assert any(line.startswith("total, production ") and "105.20%" in line for line in lines)

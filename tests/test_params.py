@@ -1,0 +1,97 @@
+"""Parameter files: defaults load; every kind of mistake is named with the key and the file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from ecu.params import DEFAULT_PARAMETER_FILE, ParameterError, load_parameters, parse_override
+
+
+def write_variant(tmp_path: Path, edit) -> Path:  # type: ignore[no-untyped-def]
+    data = yaml.safe_load(DEFAULT_PARAMETER_FILE.read_text().replace("e6", "e+6").replace(
+        "e-4", "e-04"))
+    edit(data)
+    path = tmp_path / "actuator.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_defaults_are_the_reference_set() -> None:
+    p = load_parameters()
+    assert p.actuator.mass_kg == 10.0
+    assert p.actuator.area_rod_m2 == pytest.approx(8.0e-4)
+    assert p.actuator.presliding_stiffness_n_per_m == 5e6  # "5.0e6" read as a number
+    assert p.load.theta == (4.0, 5.0)
+    assert p.simulation.integration_step_s == 1e-4
+
+
+def test_unknown_key_is_named(tmp_path: Path) -> None:
+    path = write_variant(tmp_path, lambda d: d["actuator"].update(mass_kgg=10.0))
+    with pytest.raises(ParameterError, match=rf"{path}: actuator.mass_kgg: unknown key"):
+        load_parameters(path)
+
+
+def test_missing_key_is_named(tmp_path: Path) -> None:
+    path = write_variant(tmp_path, lambda d: d["actuator"].pop("area_b_m2"))
+    with pytest.raises(ParameterError, match=rf"{path}: actuator.area_b_m2: missing key"):
+        load_parameters(path)
+
+
+def test_wrong_type_is_named(tmp_path: Path) -> None:
+    path = write_variant(tmp_path, lambda d: d["actuator"].update(mass_kg="ten"))
+    with pytest.raises(ParameterError, match=r"actuator.mass_kg: expected a number, got str"):
+        load_parameters(path)
+    path = write_variant(tmp_path, lambda d: d["actuator"].update(mass_kg=True))
+    with pytest.raises(ParameterError, match=r"actuator.mass_kg: expected a number, got bool"):
+        load_parameters(path)
+    path = write_variant(tmp_path, lambda d: d["load"].update(theta=4.0))
+    with pytest.raises(ParameterError, match=r"load.theta: expected a list"):
+        load_parameters(path)
+
+
+def test_out_of_range_is_named(tmp_path: Path) -> None:
+    path = write_variant(tmp_path, lambda d: d["actuator"].update(coulomb_friction_n=-5.0))
+    with pytest.raises(ParameterError, match=r"actuator.coulomb_friction_n: -5.0 N is out of range"):
+        load_parameters(path)
+    path = write_variant(tmp_path, lambda d: d["load"]["basis"][0].update(kind="cubic"))
+    with pytest.raises(ParameterError, match=r"load.basis\[0\].kind: 'cubic' is not one of"):
+        load_parameters(path)
+
+
+def test_inconsistent_values_are_named(tmp_path: Path) -> None:
+    path = write_variant(tmp_path, lambda d: d["actuator"].update(volume_b0_m3=1e-4))
+    with pytest.raises(ParameterError, match=r"actuator.volume_b0_m3: .* no chamber B volume"):
+        load_parameters(path)
+    path = write_variant(tmp_path, lambda d: d["actuator"].update(supply_delay_s=0.00215))
+    with pytest.raises(ParameterError, match=r"actuator.supply_delay_s: must be a multiple"):
+        load_parameters(path)
+    path = write_variant(tmp_path, lambda d: d["load"].update(theta=[4.0]))
+    with pytest.raises(ParameterError, match=r"load.theta: has 1 values for 2 basis terms"):
+        load_parameters(path)
+
+
+def test_yaml_syntax_error_and_missing_file_are_named(tmp_path: Path) -> None:
+    path = tmp_path / "broken.yaml"
+    path.write_text("actuator:\n  mass_kg: [10\n")
+    with pytest.raises(ParameterError, match=rf"{path}: <file>: invalid YAML"):
+        load_parameters(path)
+    with pytest.raises(ParameterError, match="cannot read"):
+        load_parameters(tmp_path / "nope.yaml")
+
+
+def test_overrides_apply_and_are_validated() -> None:
+    p = load_parameters(overrides=dict([parse_override("actuator.coulomb_friction_n=150")]))
+    assert p.actuator.coulomb_friction_n == 150.0
+    p = load_parameters(overrides={"load": {"theta": [5.0, 5.0]}})
+    assert p.load.theta == (5.0, 5.0)
+    with pytest.raises(ParameterError, match=r"actuator\.mass_kg: -1\.0 kg is out of range"):
+        load_parameters(overrides={"actuator.mass_kg": -1})
+    with pytest.raises(ParameterError, match=r"actuator\.massa: unknown key"):
+        load_parameters(overrides={"actuator.massa": 1})
+    with pytest.raises(ParameterError, match=r"nosection: unknown section"):
+        load_parameters(overrides={"nosection.x": 1})
+    with pytest.raises(ParameterError, match=r"section\.key=value"):
+        parse_override("actuator.mass_kg")

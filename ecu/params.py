@@ -116,6 +116,47 @@ class SimulationParams:
 
 
 @dataclass(frozen=True)
+class ObserverParams:
+    """The adaptive observer, eq. (8)-(10); gains from the paper, l_m sized in the notes."""
+
+    l_y_per_s: float = _num(0.0, 1e6, "1/s", False, "position injection gain l_y")
+    l_v_n_s_per_m: float = _num(0.0, 1e7, "N s/m", False, "velocity injection gain l_v")
+    l_m_kg_m2: float = _num(0.0, 1.0, "kg m^2", False, "air-mass injection gain l_m")
+    gamma_theta: float = _num(0.0, 1e6, "1/(N m/s) per s", False, "Γ = gamma_theta·I")
+    gamma_theta_area_factor: float = _num(1.0, 1e4, "", False, "Γ multiplier inside the area")
+    gamma_area_m: tuple[float, ...] = field(metadata={"lo": 0.0, "hi": 0.5, "unit": "m"})
+    gamma_d: float = _num(0.0, 1e12, "", False, "γ_D")
+    adaptation_min_speed_m_s: float = _num(0.0, 1.0, "m/s", False,
+                                           "adaptation frozen while |dy/dt| is below this")
+    theta0: tuple[float, ...] = field(metadata={"lo": -1e3, "hi": 1e3})
+    d0_n_s_per_m: float = _num(0.0, 1e6, "N s/m", False, "initial D estimate")
+    d_min_n_s_per_m: float = _num(0.0, 1e6, "N s/m", False, "projection bound of D estimate")
+    d_max_n_s_per_m: float = _num(0.0, 1e6, "N s/m", True, "projection bound of D estimate")
+    velocity_filter_alpha: float = _num(0.0, 1.0, "", True, "alpha-beta filter position gain")
+    velocity_filter_beta: float = _num(0.0, 2.0, "", True, "alpha-beta filter velocity gain")
+    transport_delay_s: float = _num(0.0, 0.01, "s", False,
+                                    "bus latency from a position sample to the valve frame "
+                                    "acting, added to the valve delays")
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """The dual-mode switched controller, eq. (11)-(14); the paper gives none of these."""
+
+    k_per_s: float = _num(0.0, 1e5, "1/s", True, "backstepping gain k")
+    lambda2: float = _num(0.0, 1e6, "", True, "sliding surface weight of x3 error")
+    alpha2_j_kg: float = _num(0.0, 1e9, "J kg", False, "sliding surface weight of ln(V/V*)")
+    omega1_position_m: float = _num(0.0, 0.1, "m", True, "Ω1: |ξ1| below this")
+    omega1_velocity_m_s: float = _num(0.0, 10.0, "m/s", True, "Ω1: |dy/dt| below this")
+    pulse_deadband_fraction: float = _num(0.0, 10.0, "", False,
+                                          "|ξ3| below this fraction of one 1 ms valve pulse's "
+                                          "air counts as ξ3 = 0")
+    hold_enter_m: float = _num(0.0, 0.01, "m", True, "valves closed inside this error, at rest")
+    hold_exit_m: float = _num(0.0, 0.01, "m", True, "control resumes outside this error")
+    rest_speed_m_s: float = _num(0.0, 1.0, "m/s", True, "at rest below this speed")
+
+
+@dataclass(frozen=True)
 class ParameterSet:
     """Everything the plant (and, as its model, the ECU) needs."""
 
@@ -123,6 +164,8 @@ class ParameterSet:
     load: ClutchLoadParams
     sensor: SensorParams
     simulation: SimulationParams
+    observer: ObserverParams
+    controller: ControllerParams
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
 
@@ -160,6 +203,18 @@ def _check_consistency(p: ParameterSet) -> None:
     if len(p.load.basis) != len(p.load.theta) or not p.load.basis:
         raise ParameterError(src, "load.theta",
                              f"has {len(p.load.theta)} values for {len(p.load.basis)} basis terms")
+    o = p.observer
+    if len(o.theta0) != len(p.load.basis):
+        raise ParameterError(src, "observer.theta0",
+                             f"has {len(o.theta0)} values for {len(p.load.basis)} basis terms")
+    if len(o.gamma_area_m) != 2 or o.gamma_area_m[0] >= o.gamma_area_m[1]:
+        raise ParameterError(src, "observer.gamma_area_m", "must be [low, high] with low < high")
+    if not o.d_min_n_s_per_m <= o.d0_n_s_per_m <= o.d_max_n_s_per_m:
+        raise ParameterError(src, "observer.d0_n_s_per_m",
+                             "must lie within [d_min_n_s_per_m, d_max_n_s_per_m]")
+    c = p.controller
+    if c.hold_enter_m > c.hold_exit_m:
+        raise ParameterError(src, "controller.hold_enter_m", "must not exceed hold_exit_m")
 
 
 def _type_name(value: object) -> str:

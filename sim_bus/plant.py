@@ -28,7 +28,6 @@ Co-simulation shape (as FMI): ``set_inputs``, ``do_step(t, h)``, ``outputs``,
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,6 +35,7 @@ import numpy as np
 
 from ecu.params import ParameterSet
 from ecu.physics import ActuatorPhysics
+from ecu.valves import ValveDelayLine
 
 
 class PlantDivergedError(RuntimeError):
@@ -72,10 +72,7 @@ class PlantSnapshot:
     z: float
     m_a_kg: float
     m_b_kg: float
-    supply_open: bool
-    exhaust_open: bool
-    supply_queue: tuple[tuple[int, bool], ...]
-    exhaust_queue: tuple[tuple[int, bool], ...]
+    valves: tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]
     y_measured_m: float
     p_a_measured_pa: float
     rng_state: dict[str, Any] = field(compare=False)
@@ -93,8 +90,8 @@ class ClutchPlant:
         self.physics = ActuatorPhysics(params.actuator, params.load)
         a = params.actuator
         self.dt = params.simulation.integration_step_s
-        self.supply_delay_ticks = round(a.supply_delay_s / self.dt)
-        self.exhaust_delay_ticks = round(a.exhaust_delay_s / self.dt)
+        self.valves = ValveDelayLine(round(a.supply_delay_s / self.dt),
+                                     round(a.exhaust_delay_s / self.dt))
         self.sample_ticks = round(params.sensor.sample_period_s / self.dt)
         self.noise = noise
         self.position_sigma_m = math.sqrt(params.sensor.position_noise_variance_m2)
@@ -102,10 +99,6 @@ class ClutchPlant:
         self.rng = np.random.default_rng(seed)
         self._inv_mass = 1.0 / a.mass_kg
         self._friction_rate = a.presliding_stiffness_n_per_m / a.coulomb_friction_n
-        self._supply_queue: deque[tuple[int, bool]] = deque()
-        self._exhaust_queue: deque[tuple[int, bool]] = deque()
-        self.supply_open = False
-        self.exhaust_open = False
         self.supplied_kg = 0.0
         self.exhausted_kg = 0.0
         self.vented_kg = 0.0
@@ -150,8 +143,7 @@ class ClutchPlant:
     def get_state(self) -> PlantSnapshot:
         return PlantSnapshot(
             tick=self.tick, y_m=self.y, v_m_s=self.v, z=self.z, m_a_kg=self.m_a,
-            m_b_kg=self.m_b, supply_open=self.supply_open, exhaust_open=self.exhaust_open,
-            supply_queue=tuple(self._supply_queue), exhaust_queue=tuple(self._exhaust_queue),
+            m_b_kg=self.m_b, valves=self.valves.snapshot(),
             y_measured_m=self.y_measured, p_a_measured_pa=self.p_a_measured,
             rng_state=dict(self.rng.bit_generator.state), supplied_kg=self.supplied_kg,
             exhausted_kg=self.exhausted_kg, vented_kg=self.vented_kg,
@@ -160,9 +152,7 @@ class ClutchPlant:
     def set_state(self, s: PlantSnapshot) -> None:
         self.tick, self.y, self.v, self.z = s.tick, s.y_m, s.v_m_s, s.z
         self.m_a, self.m_b = s.m_a_kg, s.m_b_kg
-        self.supply_open, self.exhaust_open = s.supply_open, s.exhaust_open
-        self._supply_queue = deque(s.supply_queue)
-        self._exhaust_queue = deque(s.exhaust_queue)
+        self.valves.restore(s.valves)
         self.y_measured, self.p_a_measured = s.y_measured_m, s.p_a_measured_pa
         self.rng.bit_generator.state = s.rng_state
         self.supplied_kg, self.exhausted_kg, self.vented_kg = (
@@ -171,8 +161,7 @@ class ClutchPlant:
     # ----------------------------------------------------------------- co-simulation
     def set_inputs(self, supply: bool, exhaust: bool) -> None:
         """Command the valves now; each acts after its response delay."""
-        self._supply_queue.append((self.tick + self.supply_delay_ticks, bool(supply)))
-        self._exhaust_queue.append((self.tick + self.exhaust_delay_ticks, bool(exhaust)))
+        self.valves.command(self.tick, supply, exhaust)
 
     def do_step(self, t: float, h: float) -> None:
         """Advance from ``t`` (must be the plant's time) to ``t + h`` (a multiple of the step)."""
@@ -192,17 +181,13 @@ class ClutchPlant:
         return PlantOutputs(
             t_s=self.t, y_measured_m=self.y_measured, p_a_measured_pa=self.p_a_measured,
             y_m=self.y, v_m_s=self.v, z=self.z, p_a_pa=self.p_a, p_b_pa=self.p_b,
-            supply_open=self.supply_open, exhaust_open=self.exhaust_open,
+            supply_open=self.valves.supply_open, exhaust_open=self.valves.exhaust_open,
         )
 
     # ----------------------------------------------------------------- internals
     def _euler_step(self) -> None:
         tick = self.tick
-        sq, eq = self._supply_queue, self._exhaust_queue
-        while sq and sq[0][0] <= tick:
-            self.supply_open = sq.popleft()[1]
-        while eq and eq[0][0] <= tick:
-            self.exhaust_open = eq.popleft()[1]
+        supply_open, exhaust_open = self.valves.advance(tick)
 
         ph = self.physics
         a = ph.p
@@ -212,8 +197,8 @@ class ClutchPlant:
         v_b = a.volume_b0_m3 - a.area_b_m2 * y
         p_a = self.m_a * ph.rt / v_a
         p_b = self.m_b * ph.rt / v_b
-        w_supply = ph.supply(a.supply_pressure_pa, p_a) if self.supply_open else 0.0
-        w_exhaust = ph.exhaust(p_a, a.ambient_pressure_pa) if self.exhaust_open else 0.0
+        w_supply = ph.supply(a.supply_pressure_pa, p_a) if supply_open else 0.0
+        w_exhaust = ph.exhaust(p_a, a.ambient_pressure_pa) if exhaust_open else 0.0
         w_vent = ph.vent(a.ambient_pressure_pa, p_b)
         force = (-ph.load.force(y) - a.damping_n_s_per_m * v - a.coulomb_friction_n * z
                  + a.area_a_m2 * p_a - a.area_b_m2 * p_b - a.area_rod_m2 * a.ambient_pressure_pa)

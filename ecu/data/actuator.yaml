@@ -40,3 +40,35 @@ sensor:
 
 simulation:
   integration_step_s: 1.0e-4           # [P] explicit Euler, 0.1 ms
+
+# The ECU's adaptive observer, eq. (8)-(10). Gains l_y, l_v, Gamma, gamma_D from the paper;
+# l_m sized from the error dynamics (reference/paper-reading-notes.md): a chamber-A mass
+# error is removed at lambda ~ l_m A_A R T0 / (V_A^2 l_v) ~ 50 1/s.
+observer:
+  l_y_per_s: 10.0
+  l_v_n_s_per_m: 2000.0
+  l_m_kg_m2: 4.0e-6
+  gamma_theta: 0.1
+  gamma_theta_area_factor: 30.0        # Gamma 30x in the 3-6 mm area
+  gamma_area_m: [0.003, 0.006]
+  gamma_d: 1.0e+6
+  adaptation_min_speed_m_s: 0.002      # ~10x the filtered-velocity noise
+  theta0: [3.0, 6.0]                   # nominal initial estimates [P]
+  d0_n_s_per_m: 2500.0
+  d_min_n_s_per_m: 100.0               # projection: D estimate kept physical
+  d_max_n_s_per_m: 8000.0
+  velocity_filter_alpha: 0.5           # alpha-beta filter (Benedict-Bordner beta = a^2/(2-a))
+  velocity_filter_beta: 0.1667
+  transport_delay_s: 0.0005            # position frame + valve frame on the bus, rounded up
+
+# The dual-mode switched controller, eq. (11)-(14). Choices and reasons in ecu/controller.py.
+controller:
+  k_per_s: 165.0                       # D k + M k^2 = 6.0e5 N/m: 0.2 mm asks for 120 N > F
+  lambda2: 1.0
+  alpha2_j_kg: 0.0                     # w2 surface = x3 -> x3*: the final air in one shot
+  omega1_position_m: 0.003             # Omega1: within 3 mm of the target ...
+  omega1_velocity_m_s: 0.1             # ... and slower than 0.1 m/s
+  pulse_deadband_fraction: 0.5         # |xi3| < half a 1 ms pulse of air counts as 0
+  hold_enter_m: 0.0001                 # valves closed within 0.1 mm, at rest
+  hold_exit_m: 0.00016                 # control resumes beyond 0.16 mm (the band is 0.2)
+  rest_speed_m_s: 0.002

@@ -1,0 +1,173 @@
+"""The dual-mode switched controller of the paper, eq. (11)-(14), on the design model (7).
+
+Pure: one small callable object; its mode (the only memory it has) is exposed.
+
+Design model (7), physical sign of the load, x3 = p_A·V_A(x1) = m_A·R·T0 [J]::
+
+    dx1/dt = x2,   M·dx2/dt = -φ(x1)ᵀθ - D·x2 + A_A·x3/V_A(x1) - A_A·P_0,   dx3/dt = R·T0·w_c
+
+Reference point x* = [x1*, 0, x3*] with x3* the air that holds x1* against the load:
+A_A·x3*/V_A(x1*) = φ(x1*)ᵀθ̂ + A_B·p̂_B + A_0·P_0.
+
+Departure from (7): chamber B is not taken at ambient pressure but at the observer's p̂_B
+(A_A·P_0 becomes A_B·p̂_B + A_0·P_0). After a stroke p_B lags P_0 by several kPa
+(the vent is small), ~45 N at 4 kPa, which would otherwise stop the piston ~0.1 mm short.
+
+Backstepping coordinates (14), with the physical sign::
+
+    ξ1 = x1 - x1*,   ξ2 = x2 + k·ξ1,
+    ξ3 = x3 - V_A(x1)/A_A·(φ(x1)ᵀθ̂ - D̂·k·ξ1 + A_B·p̂_B + A_0·P_0 - M·k·ξ2)
+
+On ξ3 = 0 the design model is ξ̇1 = ξ2 - k·ξ1, M·ξ̇2 = -D·ξ2 - M·k²·ξ1 (Lyapunov function
+½·M·k²·ξ1² + ½·M·ξ2² decreases as -M·k³·ξ1² - D·ξ2²): a position stiffness of D·k + M·k²
+[N/m]. k = 250 1/s gives 1.1e6 N/m, so a 0.2 mm error asks for 225 N, more than the 100 N
+Coulomb friction (a k sized for the design model alone, ~40 1/s, asks for 10 N and the piston
+sticks short of the target: reference/paper-reading-notes.md).
+
+Laws::
+
+    w1 = -U_max·sgn(ξ3)                                                 (12)
+    w2 = -U_max·sgn(s),  s = λ2·(x3 - x3*) - (α2/M)·ln(V_A(x1)/V_A(x1*))  (13)
+    w_c = w1 inside Ω1, w2 outside                                       (11)
+
+U_max is "supply fully open" / "exhaust fully open" (the valves are on/off); its size
+enters only through one 1 ms pulse's air, R·T0·q(p̂_A)·1 ms, at the present pressure.
+Choices the paper leaves open, and why:
+
+* Ω1 (the stability region of w1) = {|ξ1| < omega1_position_m, |x2| < omega1_velocity_m_s}:
+  near the target, where the backstepping law's linear position stiffness is valid.
+* w2's surface with α2/(λ2·M) ≈ x3* (750 J·kg / 10 kg for x3* ≈ 30-100 J) is, to first
+  order in ln(V_A/V_A*), "hold p_A at the target's equilibrium pressure p_A*": the piston is
+  then pushed towards x1* by A_A·p_A* - φ(x1)ᵀθ - A_A·P_0, which changes sign only at x1*.
+* sgn on the 1 ms grid: |ξ3| (and |s|) below ``pulse_deadband_fraction`` of one pulse's
+  air counts as 0 ("0 if ξ3 = 0" in (12)), otherwise the valves would chatter every cycle.
+* The commands in flight: a supply command acts 2 ms (+ bus latency) later, an exhaust
+  command 3.5 ms later. x3 and x1 are predicted to the moment the new command can act, with
+  the air the commands already sent will still move (a Smith-predictor correction).
+* Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
+  rest; control resumes when the error exceeds hold_exit_m or a new target arrives.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+from ecu.params import ParameterSet
+from ecu.physics import ActuatorPhysics
+
+
+class Mode(IntEnum):
+    """Controller mode, as in the ClutchECUStatus frame."""
+
+    OFF = 0
+    HOLD = 1
+    W1 = 2
+    W2 = 3
+    FAULT = 4
+
+
+@dataclass(frozen=True)
+class ControllerInput:
+    """What the controller is fed each 1 ms sample (SI units)."""
+
+    target_m: float
+    enabled: bool
+    x1_m: float          # measured position
+    x2_m_s: float        # estimated velocity
+    x3_j: float          # accumulated air p_A·V_A
+    p_a_pa: float        # chamber A pressure (for the pulse size)
+    p_b_pa: float        # chamber B pressure (estimated)
+    theta: tuple[float, ...]
+    d_n_s_per_m: float
+    committed_supply_j: float   # air the sent commands move before a new supply acts
+    committed_exhaust_j: float  # ... before a new exhaust acts
+    supply_horizon_s: float
+    exhaust_horizon_s: float
+
+
+@dataclass(frozen=True)
+class ControllerOutput:
+    supply: bool
+    exhaust: bool
+    mode: Mode
+    xi3_j: float     # ξ3 at the supply horizon (debugging)
+    x3_ref_j: float  # x3*
+
+
+class SwitchedController:
+    """Eq. (11)-(14) with the choices listed in the module docstring."""
+
+    def __init__(self, params: ParameterSet) -> None:
+        self.c = params.controller
+        self.physics = ActuatorPhysics(params.actuator, params.load)
+        self.pulse_s = params.sensor.sample_period_s
+        self.mode = Mode.OFF
+        self._target_m: float | None = None
+
+    def reset(self) -> None:
+        self.mode = Mode.OFF
+        self._target_m = None
+
+    def back_force_n(self, p_b_pa: float) -> float:
+        """Force of chamber B and the rod side: A_B·p_B + A_0·P_0 [N] (= A_A·P_0 at p_B = P_0)."""
+        a = self.physics.p
+        return a.area_b_m2 * p_b_pa + a.area_rod_m2 * a.ambient_pressure_pa
+
+    def x3_ref_j(self, target_m: float, theta: tuple[float, ...], p_b_pa: float) -> float:
+        """x3* = V_A(x1*)·(φ(x1*)ᵀθ̂ + A_B·p̂_B + A_0·P_0)/A_A [J]."""
+        ph = self.physics
+        force = ph.load.force(target_m, theta) + self.back_force_n(p_b_pa)
+        return ph.volume_a(target_m) * force / ph.p.area_a_m2
+
+    def xi3_j(self, x1: float, x2: float, x3: float, target_m: float,
+              theta: tuple[float, ...], d: float, p_b_pa: float) -> float:
+        """ξ3 of eq. (14c), physical sign, chamber B at p̂_B [J]."""
+        ph, k = self.physics, self.c.k_per_s
+        a = ph.p
+        xi1 = x1 - target_m
+        xi2 = x2 + k * xi1
+        force = (ph.load.force(x1, theta) - d * k * xi1 + self.back_force_n(p_b_pa)
+                 - a.mass_kg * k * xi2)
+        return x3 - ph.volume_a(x1) / a.area_a_m2 * force
+
+    def __call__(self, u: ControllerInput) -> ControllerOutput:
+        c, ph = self.c, self.physics
+        x3_ref = self.x3_ref_j(u.target_m, u.theta, u.p_b_pa)
+        if not u.enabled:
+            self.mode = Mode.OFF
+            self._target_m = None
+            return ControllerOutput(False, False, Mode.OFF, 0.0, x3_ref)
+        new_target = self._target_m is None or abs(u.target_m - self._target_m) > 1e-7
+        self._target_m = u.target_m
+        error = abs(u.x1_m - u.target_m)
+        if self.mode == Mode.HOLD and not new_target and error <= c.hold_exit_m:
+            return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
+        if error < c.hold_enter_m and abs(u.x2_m_s) < c.rest_speed_m_s:
+            self.mode = Mode.HOLD
+            return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
+
+        a = ph.p
+        pulse_in = ph.rt * ph.supply(a.supply_pressure_pa, u.p_a_pa) * self.pulse_s
+        pulse_out = ph.rt * ph.exhaust(u.p_a_pa, a.ambient_pressure_pa) * self.pulse_s
+        x3_s = u.x3_j + u.committed_supply_j
+        x3_e = u.x3_j + u.committed_exhaust_j
+        x1_s = u.x1_m + u.x2_m_s * u.supply_horizon_s
+        x1_e = u.x1_m + u.x2_m_s * u.exhaust_horizon_s
+        in_omega1 = (abs(u.x1_m - u.target_m) < c.omega1_position_m
+                     and abs(u.x2_m_s) < c.omega1_velocity_m_s)
+        if in_omega1:
+            self.mode = Mode.W1
+            xi3_s = self.xi3_j(x1_s, u.x2_m_s, x3_s, u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa)
+            xi3_e = self.xi3_j(x1_e, u.x2_m_s, x3_e, u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa)
+        else:
+            self.mode = Mode.W2
+            log_ratio_s = math.log(ph.volume_a(x1_s) / ph.volume_a(u.target_m))
+            log_ratio_e = math.log(ph.volume_a(x1_e) / ph.volume_a(u.target_m))
+            alpha_over_m = c.alpha2_j_kg / a.mass_kg
+            xi3_s = (c.lambda2 * (x3_s - x3_ref) - alpha_over_m * log_ratio_s) / c.lambda2
+            xi3_e = (c.lambda2 * (x3_e - x3_ref) - alpha_over_m * log_ratio_e) / c.lambda2
+        supply = xi3_s < -c.pulse_deadband_fraction * pulse_in
+        exhaust = not supply and xi3_e > c.pulse_deadband_fraction * pulse_out
+        return ControllerOutput(supply, exhaust, self.mode, xi3_s, x3_ref)

@@ -1,0 +1,208 @@
+"""The adaptive nonlinear observer of the paper, eq. (8)-(10), and the velocity filter it uses.
+
+Pure: state in the object, measurements and the valve commands passed in, no I/O, no clock.
+
+Equations, physical sign of the load (see ``ecu.physics``); y is the measured position
+(held over the 1 ms sample), ẏ its filtered velocity, ṽ = ẏ - v̂::
+
+    dŷ/dt   = v̂ + l_y·(y - ŷ)                                                   (8a)
+    M·dv̂/dt = -φ(ŷ)ᵀθ̂ - D̂·v̂ - F·ẑ + A_A·R·T0/V_A(y)·m̂_A
+              - A_B·R·T0/V_B(y)·m̂_B - A_0·P_0 + l_v·ṽ                          (8b)
+    (F/K_z)·dẑ/dt = v̂ - |ẏ|·ẑ                                                  (8c)
+    dm̂_A/dt = w_v(p̂_A, u(t - τ)) + l_m/V_A(y)·ṽ                               (8d)
+    dm̂_B/dt = w_r(p̂_B)                                                        (8e)
+    dD̂/dt   = -γ_D·v̂·ṽ                                                        (9)
+    dθ̂/dt   = -Γ(y)·φ(y)·ṽ,  Γ = γ·I, 30·γ·I while y is in the 3-6 mm area       (10)
+
+with p̂_A = m̂_A·R·T0/V_A(y), p̂_B = m̂_B·R·T0/V_B(y). The signs of (9)-(10) follow from
+the Lyapunov function ½·M·ṽ² + ½·θ̃ᵀΓ⁻¹θ̃ + D̃²/(2γ_D) with the minus sign of the load.
+
+Departures from the paper, each for a reason given in reference/paper-reading-notes.md:
+
+* ẏ comes from an alpha-beta filter of the 1 ms position samples (no lag on a ramp,
+  ~0.15 mm/s of noise at σ_y = 1.3 µm), held over the sample.
+* The adaptation (9)-(10) is frozen while |ẏ| < ``adaptation_min_speed_m_s``: without
+  excitation the estimates drift.
+* (8c) is advanced by its exact solution for v̂, |ẏ| held over the 0.1 ms step and ẑ is
+  kept in [-1, 1]: standing still, (8c) integrates v̂ with no decay and tiny velocity
+  errors would walk ẑ (and the friction force F·ẑ) without bound.
+* D̂ is kept in [d_min, d_max] (projection), so it stays physical.
+* u(t - τ): the command the ECU sent, delayed by the valve delay plus the bus latency
+  (``transport_delay_s``) through the same ``ValveDelayLine`` the plant uses.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ecu.params import ParameterSet
+from ecu.physics import ActuatorPhysics
+from ecu.valves import ValveDelayLine
+
+
+class AlphaBetaFilter:
+    """Position / velocity from position samples every T seconds (steady-state Kalman form).
+
+    x⁻ = x + T·v;  r = y - x⁻;  x = x⁻ + α·r;  v = v + (β/T)·r.
+    With Benedict-Bordner β = α²/(2 - α) and α = 0.5, a ramp is tracked without lag and the
+    velocity noise is ≈ 0.12·σ_y/T.
+    """
+
+    def __init__(self, alpha: float, beta: float, period_s: float, y0: float = 0.0) -> None:
+        self.alpha = alpha
+        self.beta_over_t = beta / period_s
+        self.period_s = period_s
+        self.position = y0
+        self.velocity = 0.0
+
+    def reset(self, y0: float) -> None:
+        self.position = y0
+        self.velocity = 0.0
+
+    def update(self, y: float) -> float:
+        """Take one sample [m]; return the velocity estimate [m/s]."""
+        predicted = self.position + self.period_s * self.velocity
+        residual = y - predicted
+        self.position = predicted + self.alpha * residual
+        self.velocity += self.beta_over_t * residual
+        return self.velocity
+
+
+@dataclass
+class ObserverState:
+    """The observer's estimates, SI units."""
+
+    y_m: float
+    v_m_s: float
+    z: float
+    m_a_kg: float
+    m_b_kg: float
+    theta: list[float]
+    d_n_s_per_m: float
+
+
+class AdaptiveObserver:
+    """Eq. (8)-(10): one call of ``update`` integrates one sample interval at 0.1 ms."""
+
+    def __init__(self, params: ParameterSet, y0_m: float = 0.0,
+                 theta0: tuple[float, ...] | None = None, d0: float | None = None) -> None:
+        self.params = params
+        o = params.observer
+        a = params.actuator
+        self.o = o
+        self.physics = ActuatorPhysics(a, params.load)
+        self.dt = params.simulation.integration_step_s
+        self.sample_ticks = round(params.sensor.sample_period_s / self.dt)
+        self.valves = ValveDelayLine(
+            round((a.supply_delay_s + o.transport_delay_s) / self.dt),
+            round((a.exhaust_delay_s + o.transport_delay_s) / self.dt),
+        )
+        self.velocity_filter = AlphaBetaFilter(o.velocity_filter_alpha, o.velocity_filter_beta,
+                                               params.sensor.sample_period_s, y0_m)
+        self._friction_rate = a.presliding_stiffness_n_per_m / a.coulomb_friction_n
+        self.ydot_m_s = 0.0
+        self.y_measured_m = y0_m
+        self.adapting = False
+        theta = list(o.theta0 if theta0 is None else theta0)
+        self.state = self.initial_state(y0_m, theta, o.d0_n_s_per_m if d0 is None else d0)
+
+    def initial_state(self, y_m: float, theta: list[float], d: float) -> ObserverState:
+        """At rest at the measured position, p̂_B = P_0, p̂_A holding the estimated load."""
+        ph = self.physics
+        p_a = max(ph.holding_pressure_a(y_m, tuple(theta)), ph.p.ambient_pressure_pa)
+        return ObserverState(
+            y_m=y_m, v_m_s=0.0, z=0.0, m_a_kg=p_a * ph.volume_a(y_m) / ph.rt,
+            m_b_kg=ph.p.ambient_pressure_pa * ph.volume_b(y_m) / ph.rt,
+            theta=theta, d_n_s_per_m=d,
+        )
+
+    # -------------------------------------------------------------- inputs
+    def command(self, tick: int, supply: bool, exhaust: bool) -> None:
+        """Record the valve command the ECU sent at integration tick ``tick``."""
+        self.valves.command(tick, supply, exhaust)
+
+    def update(self, y_measured_m: float, tick: int) -> None:
+        """Take the position sample of ``tick`` and integrate to the next sample (y held)."""
+        self.y_measured_m = y_measured_m
+        ydot = self.velocity_filter.update(y_measured_m)
+        self.ydot_m_s = ydot
+        self.adapting = abs(ydot) >= self.o.adaptation_min_speed_m_s
+        for j in range(self.sample_ticks):
+            supply, exhaust = self.valves.advance(tick + j)
+            self._euler_step(y_measured_m, ydot, supply, exhaust)
+
+    # -------------------------------------------------------------- outputs
+    @property
+    def p_a_pa(self) -> float:
+        return self.state.m_a_kg * self.physics.rt / self.physics.volume_a(self.y_measured_m)
+
+    @property
+    def p_b_pa(self) -> float:
+        return self.state.m_b_kg * self.physics.rt / self.physics.volume_b(self.y_measured_m)
+
+    @property
+    def x3_j(self) -> float:
+        """Accumulated air x3 = p̂_A·V_A = m̂_A·R·T0 [J] (eq. 7)."""
+        return self.state.m_a_kg * self.physics.rt
+
+    def load_force_n(self, y_m: float) -> float:
+        """Estimated clutch load φ(y)ᵀθ̂ [N]."""
+        return self.physics.load.force(y_m, self.state.theta)
+
+    def load_and_friction_force_n(self, y_m: float) -> float:
+        """Estimated load + damping + friction force φ(y)ᵀθ̂ + D̂·v̂ + F·ẑ [N]."""
+        s = self.state
+        return (self.load_force_n(y_m) + s.d_n_s_per_m * s.v_m_s
+                + self.params.actuator.coulomb_friction_n * s.z)
+
+    def committed_air_j(self, tick: int, horizon_ticks: int) -> float:
+        """Air [J of x3] the commands already sent will move into chamber A over
+        [tick, tick + horizon): R·T0·Σ w_v(p̂_A, u(t - τ))·h at the present p̂_A."""
+        ph = self.physics
+        p_a = self.state.m_a_kg * ph.rt / ph.volume_a(self.y_measured_m)
+        q_in = ph.supply(ph.p.supply_pressure_pa, p_a)
+        q_out = ph.exhaust(p_a, ph.p.ambient_pressure_pa)
+        total = 0.0
+        for t in range(tick, tick + horizon_ticks):
+            supply, exhaust = self.valves.state_at(t)
+            total += (q_in if supply else 0.0) - (q_out if exhaust else 0.0)
+        return total * self.dt * ph.rt
+
+    # -------------------------------------------------------------- internals
+    def _euler_step(self, y: float, ydot: float, supply: bool, exhaust: bool) -> None:
+        s, o, ph = self.state, self.o, self.physics
+        a = ph.p
+        h = self.dt
+        v_a = a.volume_a0_m3 + a.area_a_m2 * y
+        v_b = a.volume_b0_m3 - a.area_b_m2 * y
+        p_a = s.m_a_kg * ph.rt / v_a
+        p_b = s.m_b_kg * ph.rt / v_b
+        v_err = ydot - s.v_m_s
+        force = (-ph.load.force(s.y_m, s.theta) - s.d_n_s_per_m * s.v_m_s
+                 - a.coulomb_friction_n * s.z + a.area_a_m2 * p_a - a.area_b_m2 * p_b
+                 - a.area_rod_m2 * a.ambient_pressure_pa + o.l_v_n_s_per_m * v_err)
+        w_v = ph.valve_flow(p_a, supply, exhaust)
+        w_r = ph.vent_flow(p_b)
+
+        if self.adapting:
+            gamma = o.gamma_theta
+            if o.gamma_area_m[0] <= y <= o.gamma_area_m[1]:
+                gamma *= o.gamma_theta_area_factor
+            phi = ph.load.basis(y)
+            s.theta = [th - h * gamma * f * v_err for th, f in zip(s.theta, phi, strict=True)]
+            d = s.d_n_s_per_m - h * o.gamma_d * s.v_m_s * v_err
+            s.d_n_s_per_m = min(max(d, o.d_min_n_s_per_m), o.d_max_n_s_per_m)
+
+        speed = abs(ydot)
+        rate = self._friction_rate * speed * h
+        if speed > 0.0:
+            z_ss = s.v_m_s / speed
+            z = z_ss + (s.z - z_ss) * math.exp(-rate)
+        else:
+            z = s.z + self._friction_rate * s.v_m_s * h
+        s.z = min(max(z, -1.0), 1.0)
+        s.y_m += h * (s.v_m_s + o.l_y_per_s * (y - s.y_m))
+        s.v_m_s += h * force / a.mass_kg
+        s.m_a_kg = max(s.m_a_kg + h * (w_v + o.l_m_kg_m2 / v_a * v_err), 0.0)
+        s.m_b_kg += h * w_r

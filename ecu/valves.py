@@ -1,0 +1,61 @@
+"""The valve set's response delay, on the integration tick grid: one model, used by the plant
+emulator (the real delay) and by the observer (the delay it assumes)."""
+
+from __future__ import annotations
+
+from collections import deque
+
+
+class ValveDelayLine:
+    """Supply and exhaust solenoids that act ``supply_delay_ticks`` / ``exhaust_delay_ticks``
+    integration ticks after they are commanded.
+
+    ``command(tick, supply, exhaust)`` records a command given at ``tick``; ``advance(tick)``
+    makes every command due by ``tick`` effective and returns the valve state for the tick;
+    ``state_at(tick)`` looks ahead (for ticks no further ahead than the shortest delay the
+    answer is final: every command that can act by then has been given).
+    """
+
+    def __init__(self, supply_delay_ticks: int, exhaust_delay_ticks: int) -> None:
+        if supply_delay_ticks < 0 or exhaust_delay_ticks < 0:
+            raise ValueError("valve delays must not be negative")
+        self.supply_delay_ticks = supply_delay_ticks
+        self.exhaust_delay_ticks = exhaust_delay_ticks
+        self.supply_open = False
+        self.exhaust_open = False
+        self.supply_queue: deque[tuple[int, bool]] = deque()
+        self.exhaust_queue: deque[tuple[int, bool]] = deque()
+
+    def command(self, tick: int, supply: bool, exhaust: bool) -> None:
+        self.supply_queue.append((tick + self.supply_delay_ticks, bool(supply)))
+        self.exhaust_queue.append((tick + self.exhaust_delay_ticks, bool(exhaust)))
+
+    def advance(self, tick: int) -> tuple[bool, bool]:
+        sq, eq = self.supply_queue, self.exhaust_queue
+        while sq and sq[0][0] <= tick:
+            self.supply_open = sq.popleft()[1]
+        while eq and eq[0][0] <= tick:
+            self.exhaust_open = eq.popleft()[1]
+        return self.supply_open, self.exhaust_open
+
+    def state_at(self, tick: int) -> tuple[bool, bool]:
+        supply, exhaust = self.supply_open, self.exhaust_open
+        for due, value in self.supply_queue:
+            if due > tick:
+                break
+            supply = value
+        for due, value in self.exhaust_queue:
+            if due > tick:
+                break
+            exhaust = value
+        return supply, exhaust
+
+    def snapshot(self) -> tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]:
+        return (self.supply_open, self.exhaust_open, tuple(self.supply_queue),
+                tuple(self.exhaust_queue))
+
+    def restore(self, snap: tuple[bool, bool, tuple[tuple[int, bool], ...],
+                                  tuple[tuple[int, bool], ...]]) -> None:
+        self.supply_open, self.exhaust_open = snap[0], snap[1]
+        self.supply_queue = deque(snap[2])
+        self.exhaust_queue = deque(snap[3])

@@ -70,7 +70,11 @@ class EcuCore:
         self.enabled = enabled
 
     def step(self, y_measured_m: float, p_a_measured_pa: float | None = None) -> ControllerOutput:
-        """Take one position sample [m] (and, in the pressure-sensor variant, p_A [Pa])."""
+        """Take one position sample [m] (and, in the pressure-sensor variant, p_A [Pa]).
+
+        The pressure-sensor variant falls back to the observer's estimates for a sample
+        without a pressure reading (before the first one, or while the sensor is faulty).
+        """
         obs = self.observer
         if not self.started:
             obs.state = obs.initial_state(y_measured_m, list(self.theta0), self.d0)
@@ -79,9 +83,7 @@ class EcuCore:
         tick = self.sample_index * self.sample_ticks
         obs.update(y_measured_m, tick)
         now = tick + self.sample_ticks
-        if self.feedback is Feedback.PRESSURE_SENSOR:
-            if p_a_measured_pa is None:
-                raise ValueError("the pressure-sensor variant needs a chamber-A pressure sample")
+        if self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None:
             p_a = p_a_measured_pa
             x2 = obs.ydot_m_s
             x3 = p_a * obs.physics.volume_a(y_measured_m)

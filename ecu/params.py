@@ -19,6 +19,7 @@ import copy
 import dataclasses
 import math
 import re
+import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -224,6 +225,15 @@ def _type_name(value: object) -> str:
 
 def _convert(tp: Any, value: Any, key: str, meta: Mapping[str, Any], source: str) -> Any:
     origin = typing.get_origin(tp)
+    if origin in (types.UnionType, typing.Union):
+        args = [t for t in typing.get_args(tp) if t is not type(None)]
+        if value is None and len(args) < len(typing.get_args(tp)):
+            return None
+        return _convert(args[0], value, key, meta, source)
+    if tp is dict or origin is dict:
+        if not isinstance(value, Mapping):
+            raise ParameterError(source, key, f"expected a mapping, got {_type_name(value)}")
+        return dict(value)
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return build(tp, value, source, key)
     if origin is tuple:
@@ -283,7 +293,7 @@ def build(cls: type[T], data: Any, source: str, prefix: str = "") -> T:
     for name, f in fields.items():
         key = f"{prefix}.{name}" if prefix else name
         if name not in data:
-            if f.default is not dataclasses.MISSING:
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
                 continue
             raise ParameterError(source, key, "missing key")
         kwargs[name] = _convert(hints[name], data[name], key, f.metadata, source)
@@ -372,9 +382,21 @@ def load_parameters(
     data = read_yaml(path)
     if not isinstance(data, dict):
         raise ParameterError(str(path), "<top level>", f"expected a mapping, got {_type_name(data)}")
-    if overrides:
-        data = merge_overrides(data, overrides, override_source)
-    params = build(ParameterSet, data, str(path))
-    params = dataclasses.replace(params, source=str(path))
-    _check_consistency(params)
+    if not overrides:
+        params = build(ParameterSet, data, str(path))
+        params = dataclasses.replace(params, source=str(path))
+        _check_consistency(params)
+        return params
+    data = merge_overrides(data, overrides, override_source)
+    overridden = [key for key, _ in _flatten(overrides)]
+    try:
+        params = build(ParameterSet, data, str(path))
+        params = dataclasses.replace(params, source=str(path))
+        _check_consistency(params)
+    except ParameterError as exc:
+        # a value that came from an override is the override's fault: name that source
+        if any(exc.key == k or exc.key.startswith(k + ".") or exc.key.startswith(k + "[")
+               for k in overridden):
+            raise ParameterError(override_source, exc.key, exc.problem) from None
+        raise
     return params

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -59,6 +60,29 @@ def cmd_openloop(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from sim_bus.cosim import run_cosimulation
+    from sim_bus.report import build_report, format_table, write_plot, write_report
+    from sim_bus.scenario import load_scenario, scenario_parameters
+
+    scenario = load_scenario(args.scenario)
+    if args.seed is not None:
+        scenario = dataclasses.replace(scenario, seed=args.seed)
+    plant_params, ecu_params = scenario_parameters(scenario, args.params)
+    result = run_cosimulation(scenario, plant_params, ecu_params)
+    report = build_report(scenario, result.trace, result.wall_s,
+                          {"bus": {"bitrate": scenario.bitrate, "frames": result.bus_frames,
+                                   "load": round(result.bus_load, 4)}})
+    print(format_table(report))
+    if args.report:
+        write_report(report, args.report)
+        print(f"report: {args.report}")
+    if args.plot:
+        write_plot(scenario, result.trace, args.plot)
+        print(f"plot: {args.plot}")
+    return 0 if report["passed"] else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sim_bus", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -83,6 +107,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     _add_param_options(p)
     p.set_defaults(func=cmd_openloop)
+
+    p = sub.add_parser("run", help="run a clutch-sequence scenario and judge it")
+    p.add_argument("scenario", metavar="SCENARIO.yaml")
+    p.add_argument("--report", metavar="OUT.json", help="write the JSON report")
+    p.add_argument("--plot", metavar="OUT.png", help="write the plot")
+    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--params", metavar="FILE", help="parameter file for plant and ECU "
+                   "(default: the packaged ecu/data/actuator.yaml)")
+    p.set_defaults(func=cmd_run)
     return parser
 
 

@@ -44,7 +44,7 @@ def test_bad_override_is_an_error_naming_the_key() -> None:
     out = run("sim_bus", "openloop", "--valve", "supply", "--duration", "0.1",
               "--set", "actuator.mass_kg=heavy")
     assert out.returncode == 2
-    assert "actuator.mass_kg: expected a number, got str 'heavy'" in out.stderr
+    assert "--set: actuator.mass_kg: expected a number, got str 'heavy'" in out.stderr
 
 
 def test_busload_prints_each_message_and_the_total() -> None:

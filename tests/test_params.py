@@ -87,7 +87,7 @@ def test_overrides_apply_and_are_validated() -> None:
     assert p.actuator.coulomb_friction_n == 150.0
     p = load_parameters(overrides={"load": {"theta": [5.0, 5.0]}})
     assert p.load.theta == (5.0, 5.0)
-    with pytest.raises(ParameterError, match=r"actuator\.mass_kg: -1\.0 kg is out of range"):
+    with pytest.raises(ParameterError, match=r"<override>: actuator\.mass_kg: -1\.0 kg is out of range"):
         load_parameters(overrides={"actuator.mass_kg": -1})
     with pytest.raises(ParameterError, match=r"actuator\.massa: unknown key"):
         load_parameters(overrides={"actuator.massa": 1})

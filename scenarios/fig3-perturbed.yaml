@@ -1,0 +1,15 @@
+# The paper's Fig. 3 gear shift, reconstructed (reference/parameters.md): engaged, fast
+# disengage, hold during the shift, to the touch point, through the slip band, engaged.
+# Observer started from the perturbed estimates of the paper's Fig. 5-6.
+name: fig3-perturbed
+description: Fig. 3 gear-shift sequence, observer from perturbed theta0 = [5, 9], D0 = 4500 (paper Fig. 5-6)
+duration_s: 1.9
+seed: 1
+reference:
+  - {t_s: 0.0, position_mm: 0.0}
+  - {t_s: 0.1, position_mm: 12.0}
+  - {t_s: 0.6, position_mm: 6.0}
+  - {t_s: 0.9, position_mm: 4.5}
+  - {t_s: 1.2, position_mm: 3.0}
+  - {t_s: 1.5, position_mm: 0.0}
+observer_initial: {theta: [5.0, 9.0], D: 4500.0}

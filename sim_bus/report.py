@@ -1,0 +1,180 @@
+"""Judging a run against the paper's requirement, and the report (table, JSON, plot).
+
+Per step (one position request, held until the next):
+
+* ``in_area``: the previous target and this one both lie in ``area_mm``: the strict
+  requirement (``settle_s``, ``band_mm``) applies; otherwise the relaxed one.
+* ``settle_s``: time from the request until the true position enters the step's band and
+  stays in it until the next request; null if it never does.
+* ``ss_error_mm``: the largest |true position - target| over the last 20 ms before the next
+  request (or the end of the run).
+* ``passed``: settle_s not null, settle_s ≤ the limit and ss_error_mm ≤ the band.
+
+Observer figures: ``pA_rms_error_kPa``, the RMS of p̂_A - p_A from the second step's request
+on (after the first step has excited the observer); ``load_force_error_N``, the error of
+the estimated load + damping + friction force φ(y)ᵀθ̂ + D̂·v̂ + F·ẑ at the end.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim_bus.scenario import Scenario
+
+SS_WINDOW_S = 0.020
+
+
+@dataclass(frozen=True)
+class StepResult:
+    t_s: float
+    from_mm: float
+    target_mm: float
+    in_area: bool
+    limit_s: float
+    band_mm: float
+    settle_s: float | None
+    ss_error_mm: float
+    passed: bool
+
+
+def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[StepResult]:
+    """The per-step verdicts from the true position ``y_m`` sampled at times ``t``."""
+    req = scenario.requirement
+    lo, hi = req.area_mm
+    out = []
+    previous = scenario.initial_position_mm
+    points = scenario.reference
+    for i, point in enumerate(points):
+        t_end = points[i + 1].t_s if i + 1 < len(points) else scenario.duration_s
+        in_area = lo <= previous <= hi and lo <= point.position_mm <= hi
+        limit, band = ((req.settle_s, req.band_mm) if in_area
+                       else (req.relaxed_settle_s, req.relaxed_band_mm))
+        window = (t >= point.t_s - 1e-9) & (t < t_end - 1e-9)
+        tw, err = t[window], np.abs(y_m[window] * 1e3 - point.position_mm)
+        settle: float | None = None
+        if len(err):
+            outside = np.nonzero(err > band)[0]
+            if len(outside) == 0:
+                settle = 0.0
+            elif outside[-1] + 1 < len(err):
+                settle = float(tw[outside[-1] + 1] - point.t_s)
+        tail = err[tw >= t_end - SS_WINDOW_S - 1e-9]
+        ss_error = float(tail.max()) if len(tail) else float("nan")
+        passed = settle is not None and settle <= limit + 1e-9 and ss_error <= band
+        out.append(StepResult(
+            t_s=round(point.t_s, 9), from_mm=previous, target_mm=point.position_mm,
+            in_area=in_area, limit_s=limit, band_mm=band,
+            settle_s=None if settle is None else round(settle, 6),
+            ss_error_mm=round(ss_error, 4), passed=passed))
+        previous = point.position_mm
+    return out
+
+
+def observer_figures(scenario: Scenario, trace: dict[str, np.ndarray]) -> dict[str, float]:
+    t = trace["t_s"]
+    points = scenario.reference
+    t_from = points[2].t_s if len(points) > 2 else points[-1].t_s
+    after = t >= t_from
+    err = (trace["p_a_hat_pa"][after] - trace["p_a_pa"][after]) * 1e-3
+    return {
+        "pA_rms_error_kPa": round(float(np.sqrt(np.mean(err**2))), 3) if len(err) else float("nan"),
+        "pA_max_error_kPa": round(float(np.max(np.abs(err))), 3) if len(err) else float("nan"),
+        "load_force_error_N": round(float(trace["load_force_hat_n"][-1] - trace["load_force_n"][-1]), 2),
+        "theta_final": [round(float(trace["theta1_hat"][-1]), 4),
+                        round(float(trace["theta2_hat"][-1]), 4)],
+        "D_final": round(float(trace["d_hat"][-1]), 1),
+    }
+
+
+def build_report(scenario: Scenario, trace: dict[str, np.ndarray], wall_s: float,
+                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    steps = judge_steps(scenario, trace["t_s"], trace["y_m"])
+    simulated = float(scenario.duration_s)
+    return {
+        "scenario": scenario.name,
+        "source": scenario.source,
+        "seed": scenario.seed,
+        "feedback": scenario.feedback,
+        "passed": all(s.passed for s in steps),
+        "steps": [asdict(s) for s in steps],
+        "observer": observer_figures(scenario, trace),
+        "timing": {"simulated_s": simulated, "wall_s": round(wall_s, 4),
+                   "speed_x_real_time": round(simulated / wall_s, 1) if wall_s > 0 else None},
+        **(extra or {}),
+    }
+
+
+def format_table(report: dict[str, Any]) -> str:
+    lines = [f"scenario {report['scenario']} (feedback: {report['feedback']}, "
+             f"seed {report['seed']})",
+             f"{'t_s':>6} {'from':>6} {'to':>6} {'area':>5} {'limit':>7} {'band':>5} "
+             f"{'settle':>8} {'ss_err':>7}  verdict"]
+    for s in report["steps"]:
+        settle = "never" if s["settle_s"] is None else f"{s['settle_s'] * 1e3:.0f} ms"
+        lines.append(
+            f"{s['t_s']:6.2f} {s['from_mm']:6.2f} {s['target_mm']:6.2f} "
+            f"{'yes' if s['in_area'] else 'no':>5} {s['limit_s'] * 1e3:5.0f}ms {s['band_mm']:5.2f} "
+            f"{settle:>8} {s['ss_error_mm']:7.3f}  {'pass' if s['passed'] else 'FAIL'}")
+    o = report["observer"]
+    lines.append(f"observer: p_A RMS error {o['pA_rms_error_kPa']} kPa (max "
+                 f"{o['pA_max_error_kPa']} kPa) after the first step; load+friction force "
+                 f"error at the end {o['load_force_error_N']} N; theta {o['theta_final']}, "
+                 f"D {o['D_final']}")
+    tm = report["timing"]
+    lines.append(f"timing: {tm['simulated_s']} s simulated in {tm['wall_s']} s wall "
+                 f"({tm['speed_x_real_time']}x real time)")
+    lines.append("PASSED" if report["passed"] else "FAILED: the requirement is not met")
+    return "\n".join(lines)
+
+
+def write_report(report: dict[str, Any], path: Path | str) -> None:
+    Path(path).write_text(json.dumps(report, indent=2) + "\n")
+
+
+def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | str) -> None:
+    """Position and reference, p̂_A and p_A, valves and mode, θ̂ and D̂ (paper Fig. 5-6)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = trace["t_s"]
+    fig, ax = plt.subplots(5, 1, figsize=(10, 12), sharex=True)
+    ax[0].plot(t, trace["target_m"] * 1e3, "k-", lw=1, label="reference")
+    ax[0].plot(t, trace["y_m"] * 1e3, "C0--", lw=1, label="position (true)")
+    lo, hi = scenario.requirement.area_mm
+    ax[0].axhspan(lo, hi, color="C2", alpha=0.08, label="engage/disengage area")
+    ax[0].set_ylabel("position [mm]")
+    ax[0].legend(loc="upper right", fontsize=8)
+    ax[1].plot(t, trace["p_a_pa"] * 1e-5, "k-", lw=1, label="p_A (true)")
+    ax[1].plot(t, trace["p_a_hat_pa"] * 1e-5, "C1--", lw=1, label="p_A estimate")
+    ax[1].set_ylabel("pressure [bar abs]")
+    ax[1].legend(loc="upper right", fontsize=8)
+    ax[2].step(t, trace["supply"] - trace["exhaust"], "C3-", lw=0.8, where="post",
+               label="valves (+1 supply, -1 exhaust)")
+    ax[2].step(t, trace["mode"], "C4-", lw=0.8, where="post", alpha=0.6,
+               label="mode (0 off, 1 hold, 2 w1, 3 w2)")
+    ax[2].set_ylabel("command / mode")
+    ax[2].legend(loc="upper right", fontsize=8)
+    ax[3].plot(t, trace["theta1_hat"], label="theta1 estimate")
+    ax[3].plot(t, trace["theta2_hat"], label="theta2 estimate")
+    ax[3].set_ylabel("theta")
+    ax3b = ax[3].twinx()
+    ax3b.plot(t, trace["d_hat"], "C5:", label="D estimate")
+    ax3b.set_ylabel("D [N s/m]")
+    ax[3].legend(loc="upper left", fontsize=8)
+    ax3b.legend(loc="upper right", fontsize=8)
+    ax[4].plot(t, trace["load_force_n"], "k-", lw=1, label="load + friction (true)")
+    ax[4].plot(t, trace["load_force_hat_n"], "C1--", lw=1, label="load + friction (estimate)")
+    ax[4].set_ylabel("force [N]")
+    ax[4].set_xlabel("time [s]")
+    ax[4].legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"{scenario.name} ({scenario.feedback})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

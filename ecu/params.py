@@ -43,34 +43,34 @@ class ParameterError(ValueError):
 
 
 def _num(lo: float | None = None, hi: float | None = None, unit: str = "", lo_open: bool = False,
-         doc: str = "") -> Any:
-    """A float field with a range [lo, hi] (``lo_open``: lo excluded)."""
-    return field(metadata={"lo": lo, "hi": hi, "unit": unit, "lo_open": lo_open, "doc": doc})
+         doc: str = "") -> dict[str, Any]:
+    """Metadata of a float field with a range [lo, hi] (``lo_open``: lo excluded)."""
+    return {"lo": lo, "hi": hi, "unit": unit, "lo_open": lo_open, "doc": doc}
 
 
 @dataclass(frozen=True)
 class ActuatorParams:
     """The physical actuator: eq. (1) of the paper, values from reference/parameters.md."""
 
-    mass_kg: float = _num(0.0, 1000.0, "kg", True, "M, piston + rod + reflected mass")
-    area_a_m2: float = _num(0.0, 1.0, "m^2", True, "A_A, chamber A piston area")
-    area_b_m2: float = _num(0.0, 1.0, "m^2", True, "A_B, chamber B (rod side) area")
-    volume_a0_m3: float = _num(0.0, 1.0, "m^3", True, "V_A0, chamber A volume at y = 0")
-    volume_b0_m3: float = _num(0.0, 1.0, "m^3", True, "V_B0, chamber B volume at y = 0")
-    stroke_m: float = _num(0.0, 0.5, "m", True, "L, end stop at y = L")
-    damping_n_s_per_m: float = _num(0.0, 1e6, "N s/m", False, "D, viscous damping")
-    coulomb_friction_n: float = _num(0.0, 1e5, "N", True, "F, Coulomb friction")
-    presliding_stiffness_n_per_m: float = _num(0.0, 1e10, "N/m", True, "K_z")
-    supply_pressure_pa: float = _num(0.0, 5e6, "Pa", True, "P_S, absolute")
-    ambient_pressure_pa: float = _num(0.0, 5e6, "Pa", True, "P_0, absolute")
-    temperature_k: float = _num(0.0, 1000.0, "K", True, "T_0, isothermal")
-    gas_constant_j_per_kg_k: float = _num(0.0, 1e4, "J/(kg K)", True, "R of air")
-    heat_capacity_ratio: float = _num(1.0, 2.0, "", True, "kappa, for the orifice flow")
-    supply_valve_cda_m2: float = _num(0.0, 1e-3, "m^2", False, "C_d A_v of the supply valve")
-    exhaust_valve_cda_m2: float = _num(0.0, 1e-3, "m^2", False, "C_d A_v of the exhaust valve")
-    vent_cda_m2: float = _num(0.0, 1e-3, "m^2", False, "C_d A_r of the chamber-B vent")
-    supply_delay_s: float = _num(0.0, 0.1, "s", False, "supply valve response delay")
-    exhaust_delay_s: float = _num(0.0, 0.1, "s", False, "exhaust valve response delay")
+    mass_kg: float = field(metadata=_num(0.0, 1000.0, "kg", True, "M, piston + rod + reflected mass"))
+    area_a_m2: float = field(metadata=_num(0.0, 1.0, "m^2", True, "A_A, chamber A piston area"))
+    area_b_m2: float = field(metadata=_num(0.0, 1.0, "m^2", True, "A_B, chamber B (rod side) area"))
+    volume_a0_m3: float = field(metadata=_num(0.0, 1.0, "m^3", True, "V_A0, chamber A volume at y = 0"))
+    volume_b0_m3: float = field(metadata=_num(0.0, 1.0, "m^3", True, "V_B0, chamber B volume at y = 0"))
+    stroke_m: float = field(metadata=_num(0.0, 0.5, "m", True, "L, end stop at y = L"))
+    damping_n_s_per_m: float = field(metadata=_num(0.0, 1e6, "N s/m", False, "D, viscous damping"))
+    coulomb_friction_n: float = field(metadata=_num(0.0, 1e5, "N", True, "F, Coulomb friction"))
+    presliding_stiffness_n_per_m: float = field(metadata=_num(0.0, 1e10, "N/m", True, "K_z"))
+    supply_pressure_pa: float = field(metadata=_num(0.0, 5e6, "Pa", True, "P_S, absolute"))
+    ambient_pressure_pa: float = field(metadata=_num(0.0, 5e6, "Pa", True, "P_0, absolute"))
+    temperature_k: float = field(metadata=_num(0.0, 1000.0, "K", True, "T_0, isothermal"))
+    gas_constant_j_per_kg_k: float = field(metadata=_num(0.0, 1e4, "J/(kg K)", True, "R of air"))
+    heat_capacity_ratio: float = field(metadata=_num(1.0, 2.0, "", True, "kappa, for the orifice flow"))
+    supply_valve_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", False, "C_d A_v of the supply valve"))
+    exhaust_valve_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", False, "C_d A_v, exhaust valve"))
+    vent_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", False, "C_d A_r of the chamber-B vent"))
+    supply_delay_s: float = field(metadata=_num(0.0, 0.1, "s", False, "supply valve response delay"))
+    exhaust_delay_s: float = field(metadata=_num(0.0, 0.1, "s", False, "exhaust valve response delay"))
 
     @property
     def area_rod_m2(self) -> float:
@@ -104,57 +104,57 @@ class ClutchLoadParams:
 class SensorParams:
     """Sensor noise and sampling (paper section 2.1)."""
 
-    position_noise_variance_m2: float = _num(0.0, 1e-6, "m^2")
-    pressure_noise_variance_pa2: float = _num(0.0, 1e8, "Pa^2")
-    sample_period_s: float = _num(0.0, 1.0, "s", True)
+    position_noise_variance_m2: float = field(metadata=_num(0.0, 1e-6, "m^2"))
+    pressure_noise_variance_pa2: float = field(metadata=_num(0.0, 1e8, "Pa^2"))
+    sample_period_s: float = field(metadata=_num(0.0, 1.0, "s", True))
 
 
 @dataclass(frozen=True)
 class SimulationParams:
     """Numerical settings of the plant emulator."""
 
-    integration_step_s: float = _num(0.0, 0.01, "s", True, "explicit Euler step")
+    integration_step_s: float = field(metadata=_num(0.0, 0.01, "s", True, "explicit Euler step"))
 
 
 @dataclass(frozen=True)
 class ObserverParams:
     """The adaptive observer, eq. (8)-(10); gains from the paper, l_m sized in the notes."""
 
-    l_y_per_s: float = _num(0.0, 1e6, "1/s", False, "position injection gain l_y")
-    l_v_n_s_per_m: float = _num(0.0, 1e7, "N s/m", False, "velocity injection gain l_v")
-    l_m_kg_m2: float = _num(0.0, 1.0, "kg m^2", False, "air-mass injection gain l_m")
-    gamma_theta: float = _num(0.0, 1e6, "1/(N m/s) per s", False, "Γ = gamma_theta·I")
-    gamma_theta_area_factor: float = _num(1.0, 1e4, "", False, "Γ multiplier inside the area")
+    l_y_per_s: float = field(metadata=_num(0.0, 1e6, "1/s", False, "position injection gain l_y"))
+    l_v_n_s_per_m: float = field(metadata=_num(0.0, 1e7, "N s/m", False, "velocity injection gain l_v"))
+    l_m_kg_m2: float = field(metadata=_num(0.0, 1.0, "kg m^2", False, "air-mass injection gain l_m"))
+    gamma_theta: float = field(metadata=_num(0.0, 1e6, "1/(N m/s) per s", False, "Γ = gamma_theta·I"))
+    gamma_theta_area_factor: float = field(metadata=_num(1.0, 1e4, "", False, "Γ multiplier inside the area"))
     gamma_area_m: tuple[float, ...] = field(metadata={"lo": 0.0, "hi": 0.5, "unit": "m"})
-    gamma_d: float = _num(0.0, 1e12, "", False, "γ_D")
-    adaptation_min_speed_m_s: float = _num(0.0, 1.0, "m/s", False,
-                                           "adaptation frozen while |dy/dt| is below this")
+    gamma_d: float = field(metadata=_num(0.0, 1e12, "", False, "γ_D"))
+    adaptation_min_speed_m_s: float = field(metadata=_num(0.0, 1.0, "m/s", False,
+                                           "adaptation frozen while |dy/dt| is below this"))
     theta0: tuple[float, ...] = field(metadata={"lo": -1e3, "hi": 1e3})
-    d0_n_s_per_m: float = _num(0.0, 1e6, "N s/m", False, "initial D estimate")
-    d_min_n_s_per_m: float = _num(0.0, 1e6, "N s/m", False, "projection bound of D estimate")
-    d_max_n_s_per_m: float = _num(0.0, 1e6, "N s/m", True, "projection bound of D estimate")
-    velocity_filter_alpha: float = _num(0.0, 1.0, "", True, "alpha-beta filter position gain")
-    velocity_filter_beta: float = _num(0.0, 2.0, "", True, "alpha-beta filter velocity gain")
-    transport_delay_s: float = _num(0.0, 0.01, "s", False,
+    d0_n_s_per_m: float = field(metadata=_num(0.0, 1e6, "N s/m", False, "initial D estimate"))
+    d_min_n_s_per_m: float = field(metadata=_num(0.0, 1e6, "N s/m", False, "projection bound of D estimate"))
+    d_max_n_s_per_m: float = field(metadata=_num(0.0, 1e6, "N s/m", True, "projection bound of D estimate"))
+    velocity_filter_alpha: float = field(metadata=_num(0.0, 1.0, "", True, "alpha-beta filter position gain"))
+    velocity_filter_beta: float = field(metadata=_num(0.0, 2.0, "", True, "alpha-beta filter velocity gain"))
+    transport_delay_s: float = field(metadata=_num(0.0, 0.01, "s", False,
                                     "bus latency from a position sample to the valve frame "
-                                    "acting, added to the valve delays")
+                                    "acting, added to the valve delays"))
 
 
 @dataclass(frozen=True)
 class ControllerParams:
     """The dual-mode switched controller, eq. (11)-(14); the paper gives none of these."""
 
-    k_per_s: float = _num(0.0, 1e5, "1/s", True, "backstepping gain k")
-    lambda2: float = _num(0.0, 1e6, "", True, "sliding surface weight of x3 error")
-    alpha2_j_kg: float = _num(0.0, 1e9, "J kg", False, "sliding surface weight of ln(V/V*)")
-    omega1_position_m: float = _num(0.0, 0.1, "m", True, "Ω1: |ξ1| below this")
-    omega1_velocity_m_s: float = _num(0.0, 10.0, "m/s", True, "Ω1: |dy/dt| below this")
-    pulse_deadband_fraction: float = _num(0.0, 10.0, "", False,
+    k_per_s: float = field(metadata=_num(0.0, 1e5, "1/s", True, "backstepping gain k"))
+    lambda2: float = field(metadata=_num(0.0, 1e6, "", True, "sliding surface weight of x3 error"))
+    alpha2_j_kg: float = field(metadata=_num(0.0, 1e9, "J kg", False, "sliding surface weight of ln(V/V*)"))
+    omega1_position_m: float = field(metadata=_num(0.0, 0.1, "m", True, "Ω1: |ξ1| below this"))
+    omega1_velocity_m_s: float = field(metadata=_num(0.0, 10.0, "m/s", True, "Ω1: |dy/dt| below this"))
+    pulse_deadband_fraction: float = field(metadata=_num(0.0, 10.0, "", False,
                                           "|ξ3| below this fraction of one 1 ms valve pulse's "
-                                          "air counts as ξ3 = 0")
-    hold_enter_m: float = _num(0.0, 0.01, "m", True, "valves closed inside this error, at rest")
-    hold_exit_m: float = _num(0.0, 0.01, "m", True, "control resumes outside this error")
-    rest_speed_m_s: float = _num(0.0, 1.0, "m/s", True, "at rest below this speed")
+                                          "air counts as ξ3 = 0"))
+    hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True, "valves closed within this, at rest"))
+    hold_exit_m: float = field(metadata=_num(0.0, 0.01, "m", True, "control resumes outside this error"))
+    rest_speed_m_s: float = field(metadata=_num(0.0, 1.0, "m/s", True, "at rest below this speed"))
 
 
 @dataclass(frozen=True)

@@ -75,7 +75,7 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
     return out
 
 
-def observer_figures(scenario: Scenario, trace: dict[str, np.ndarray]) -> dict[str, float]:
+def observer_figures(scenario: Scenario, trace: dict[str, np.ndarray]) -> dict[str, Any]:
     t = trace["t_s"]
     points = scenario.reference
     t_from = points[2].t_s if len(points) > 2 else points[-1].t_s

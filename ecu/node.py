@@ -43,7 +43,8 @@ class NodeCounters:
 
     positions: int = 0
     requests: int = 0
-    unknown_frames: int = 0
+    unknown_frames: int = 0   # identifiers the DBC does not know
+    ignored_frames: int = 0   # frames of the contract that are not for the ECU
     bad_frames: dict[str, int] = field(default_factory=dict)
     lost_frames: dict[str, int] = field(default_factory=dict)
     stale_frames: dict[str, int] = field(default_factory=dict)
@@ -81,8 +82,11 @@ class EcuNode:
         """Handle one received frame; return the frames to send in answer."""
         codec = self.contract.by_frame_id(frame_id)
         handler = self._handlers.get(codec.frame_id) if codec is not None else None
-        if codec is None or handler is None:
+        if codec is None:
             self.counters.unknown_frames += 1
+            return []
+        if handler is None:
+            self.counters.ignored_frames += 1
             return []
         try:
             values = codec.decode(data)

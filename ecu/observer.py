@@ -20,7 +20,7 @@ the Lyapunov function ½·M·ṽ² + ½·θ̃ᵀΓ⁻¹θ̃ + D̃²/(2γ_D) with
 Departures from the paper, each for a reason given in reference/paper-reading-notes.md:
 
 * ẏ comes from an alpha-beta filter of the 1 ms position samples (no lag on a ramp,
-  ~0.15 mm/s of noise at σ_y = 1.3 µm), held over the sample.
+  ~0.75 mm/s of noise at σ_y = 1.3 µm), held over the sample.
 * The adaptation (9)-(10) is frozen while |ẏ| < ``adaptation_min_speed_m_s``: without
   excitation the estimates drift.
 * (8c) is advanced by its exact solution for v̂, |ẏ| held over the 0.1 ms step and ẑ is
@@ -45,8 +45,11 @@ class AlphaBetaFilter:
     """Position / velocity from position samples every T seconds (steady-state Kalman form).
 
     x⁻ = x + T·v;  r = y - x⁻;  x = x⁻ + α·r;  v = v + (β/T)·r.
-    With Benedict-Bordner β = α²/(2 - α) and α = 0.5, a ramp is tracked without lag and the
-    velocity noise is ≈ 0.12·σ_y/T.
+    A ramp is tracked without lag. The velocity noise is σ_v = σ_y/T·sqrt(2β²/(α(4 - 2α - β))):
+    with the defaults α = 0.8, β = 0.5, 0.57·σ_y/T ≈ 0.75 mm/s, settling within ~3 samples
+    after a valve pulse (α = 0.5, β = 0.167 is quieter, 0.12·σ_y/T, but lags a pulse's
+    acceleration by ~10 samples, and the closed loop then misses the 0.1 s requirement on
+    some steps).
     """
 
     def __init__(self, alpha: float, beta: float, period_s: float, y0: float = 0.0) -> None:

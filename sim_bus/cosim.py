@@ -129,8 +129,9 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
 
     wall0 = time.perf_counter()
     k = 0
-    while k < n_samples:
-        t_sample = k * sample_ns
+    end_ns = n_samples * sample_ns
+    while True:
+        t_sample = k * sample_ns if k < n_samples else end_ns
         flight = bus.in_flight
         if flight is not None and flight[0] <= t_sample:
             t_ns, sender, frame_id, data = bus.finish()
@@ -142,6 +143,8 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
                     bus.queue(ECU, out_id, out_data)
             bus.start_next(t_ns)
             continue
+        if k == n_samples:
+            break
         # the sample instant t_k
         advance_plant(t_sample)
         t_s = t_sample / NS

@@ -52,13 +52,13 @@ observer:
   gamma_theta_area_factor: 30.0        # Gamma 30x in the 3-6 mm area
   gamma_area_m: [0.003, 0.006]
   gamma_d: 1.0e+6
-  adaptation_min_speed_m_s: 0.002      # ~10x the filtered-velocity noise
+  adaptation_min_speed_m_s: 0.003      # 4x the filtered-velocity noise (0.75 mm/s)
   theta0: [3.0, 6.0]                   # nominal initial estimates [P]
   d0_n_s_per_m: 2500.0
   d_min_n_s_per_m: 100.0               # projection: D estimate kept physical
   d_max_n_s_per_m: 8000.0
-  velocity_filter_alpha: 0.5           # alpha-beta filter (Benedict-Bordner beta = a^2/(2-a))
-  velocity_filter_beta: 0.1667
+  velocity_filter_alpha: 0.8           # alpha-beta filter: settles in ~3 samples after a
+  velocity_filter_beta: 0.5            # valve pulse; velocity noise ~0.57 sigma_y / T
   transport_delay_s: 0.0005            # position frame + valve frame on the bus, rounded up
 
 # The dual-mode switched controller, eq. (11)-(14). Choices and reasons in ecu/controller.py.

@@ -1,0 +1,120 @@
+"""The dual-mode switched controller on hand-computed states."""
+
+from __future__ import annotations
+
+import math
+import pytest
+
+from ecu.controller import ControllerInput, Mode, SwitchedController
+from ecu.params import ParameterSet
+
+THETA = (4.0, 5.0)
+P0 = 101300.0
+A_A, V_A0, M, D = 0.0123, 1.48e-4, 10.0, 2000.0
+
+
+def load_n(y: float) -> float:
+    return THETA[0] * 1000.0 * (1 - math.exp(-500.0 * y)) - THETA[1] * 4000.0 * y
+
+
+def holding_air_j(y: float) -> float:
+    """x3 that holds y at rest: V_A(y)·(φᵀθ + A_A·P_0)/A_A, p_B = P_0."""
+    return (V_A0 + A_A * y) * (load_n(y) + A_A * P0) / A_A
+
+
+def state(x1_mm: float, target_mm: float, x3: float | None = None, x2: float = 0.0,
+          enabled: bool = True, committed_supply: float = 0.0) -> ControllerInput:
+    x1 = x1_mm * 1e-3
+    x3 = holding_air_j(x1) if x3 is None else x3
+    return ControllerInput(
+        target_m=target_mm * 1e-3, enabled=enabled, x1_m=x1, x2_m_s=x2, x3_j=x3,
+        p_a_pa=x3 / (V_A0 + A_A * x1), p_b_pa=P0, theta=THETA, d_n_s_per_m=D,
+        committed_supply_j=committed_supply, committed_exhaust_j=0.0,
+        supply_horizon_s=0.0025, exhaust_horizon_s=0.004)
+
+
+def test_xi3_matches_a_hand_computation(params: ParameterSet) -> None:
+    c = SwitchedController(params)
+    k = params.controller.k_per_s
+    x1, target = 4.5e-3, 4.0e-3
+    xi1 = x1 - target
+    xi2 = 0.0 + k * xi1
+    force = load_n(x1) - D * k * xi1 + A_A * P0 - M * k * xi2
+    by_hand = holding_air_j(x1) - (V_A0 + A_A * x1) / A_A * force
+    assert by_hand == pytest.approx((V_A0 + A_A * x1) / A_A * (D * k + M * k * k) * xi1)
+    assert c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0) == pytest.approx(
+        by_hand, rel=1e-12)
+    assert c.x3_ref_j(target, THETA, P0) == pytest.approx(holding_air_j(target), rel=1e-12)
+
+
+def test_near_and_above_the_target_w1_exhausts(params: ParameterSet) -> None:
+    out = SwitchedController(params)(state(4.5, 4.0))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W1, False, True)
+
+
+def test_near_and_below_the_target_w1_supplies(params: ParameterSet) -> None:
+    out = SwitchedController(params)(state(3.5, 4.0))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W1, True, False)
+
+
+def test_w1_inside_half_a_pulse_closes_both_valves(params: ParameterSet) -> None:
+    c = SwitchedController(params)
+    x1, target = 4.3e-3, 4.0e-3
+    x3_zero = holding_air_j(x1) - c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0)
+    out = c(state(4.3, 4.0, x3=x3_zero + 0.01))  # ξ3 = 0.01 J; a 1 ms pulse moves ~0.4 (exhaust) to ~1 J (supply)
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W1, False, False)
+
+
+def test_far_below_w2_supplies_and_far_above_w2_exhausts(params: ParameterSet) -> None:
+    out = SwitchedController(params)(state(1.0, 5.0))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W2, True, False)
+    out = SwitchedController(params)(state(10.0, 4.0))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W2, False, True)
+    # far from the target but with the target's air already in: w2 does nothing
+    c = SwitchedController(params)
+    out = c(state(1.0, 5.0, x3=c.x3_ref_j(5e-3, THETA, P0)))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W2, False, False)
+
+
+def test_air_in_flight_is_counted(params: ParameterSet) -> None:
+    c = SwitchedController(params)
+    target = 4.0e-3
+    x1 = 3.9e-3
+    x3_zero = holding_air_j(x1) - c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0)
+    short = 0.8  # J: more than half a supply pulse (~1.06 J at 3.8 bar) short -> supply
+    assert c(state(3.9, 4.0, x3=x3_zero - short)).supply
+    # the same shortfall already on its way through a sent command: no new supply
+    out = SwitchedController(params)(state(3.9, 4.0, x3=x3_zero - short, committed_supply=short))
+    assert not out.supply and not out.exhaust
+
+
+def test_hold_band_switches_off_and_on_again(params: ParameterSet) -> None:
+    c = SwitchedController(params)
+    enter_mm = params.controller.hold_enter_m * 1e3
+    exit_mm = params.controller.hold_exit_m * 1e3
+    out = c(state(4.0 + 0.5 * enter_mm, 4.0))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.HOLD, False, False)
+    out = c(state(4.0 + 0.5 * (enter_mm + exit_mm), 4.0))  # between enter and exit: stays off
+    assert out.mode == Mode.HOLD and not out.supply and not out.exhaust
+    out = c(state(4.0 + 1.2 * exit_mm, 4.0))  # beyond the exit band: control again
+    assert out.mode == Mode.W1
+    c(state(4.0 + 0.5 * enter_mm, 4.0))
+    assert c.mode == Mode.HOLD
+    out = c(state(4.0 + 0.5 * enter_mm, 4.0 + 0.5 * enter_mm + 0.12))  # a new request
+    assert out.mode == Mode.W1
+    # moving through the band is not "at rest": no hold
+    out = SwitchedController(params)(state(4.0, 4.0, x2=0.05))
+    assert out.mode != Mode.HOLD
+
+
+def test_disabled_means_off_and_valves_closed(params: ParameterSet) -> None:
+    out = SwitchedController(params)(state(1.0, 5.0, enabled=False))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.OFF, False, False)
+
+
+def test_chamber_b_pressure_enters_the_reference_air(params: ParameterSet) -> None:
+    """x3* = V_A(x1*)·(φᵀθ̂ + A_B·p̂_B + A_0·P_0)/A_A: 4 kPa less in chamber B, less air."""
+    c = SwitchedController(params)
+    a = params.actuator
+    d = c.x3_ref_j(4e-3, THETA, P0) - c.x3_ref_j(4e-3, THETA, P0 - 4000.0)
+    assert d == pytest.approx((V_A0 + A_A * 4e-3) * a.area_b_m2 * 4000.0 / A_A, rel=1e-9)

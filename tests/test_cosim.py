@@ -1,0 +1,105 @@
+"""Closed loop in virtual time over the simulated bus: the paper's requirement, and the bus."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecu.contract import BusContract, frame_time_s
+from sim_bus.cosim import NS, SimulatedBus, run_cosimulation
+from sim_bus.report import build_report
+from sim_bus.scenario import load_scenario, scenario_parameters
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+def run(name: str, **changes: object) -> tuple[dict, dict]:  # type: ignore[type-arg]
+    scenario = load_scenario(SCENARIOS / name)
+    if changes:
+        scenario = replace(scenario, **changes)  # type: ignore[arg-type]
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    return build_report(scenario, result.trace, result.wall_s), result.trace
+
+
+@pytest.mark.parametrize("name", ["fig3-nominal.yaml", "fig3-perturbed.yaml",
+                                  "fig3-pressure-sensor.yaml"])
+def test_fig3_sequence_meets_the_requirement(name: str) -> None:
+    report, _ = run(name)
+    table = [(s["target_mm"], s["settle_s"], s["ss_error_mm"], s["passed"]) for s in report["steps"]]
+    assert report["passed"], table
+    strict = [s for s in report["steps"] if s["in_area"]]
+    assert len(strict) >= 2 and all(s["settle_s"] <= 0.1 and s["ss_error_mm"] < 0.2 for s in strict)
+
+
+def test_from_the_perturbed_start_the_force_estimate_converges_and_estimates_settle() -> None:
+    report, trace = run("fig3-perturbed.yaml")
+    t = trace["t_s"]
+    lo, hi = 3e-3, 6e-3
+    # the estimated load + damping + friction force, at rest in the area at the end of holds
+    holds = [0.88, 1.18]
+    errors = [abs(trace["load_force_hat_n"][t.searchsorted(h)] - trace["load_force_n"][t.searchsorted(h)])
+              for h in holds]
+    assert all(lo <= trace["y_m"][t.searchsorted(h)] <= hi + 0.5e-3 for h in holds)
+    assert max(errors) < 120.0, errors  # the wrong θ0 = [5, 9] is ~800 N off in this area
+    # θ̂ and D̂ settle: over the last 0.3 s they change by less than 1 %
+    last = t >= t[-1] - 0.3
+    for key in ("theta1_hat", "theta2_hat", "d_hat"):
+        v = trace[key][last]
+        assert np.ptp(v) < 0.01 * abs(v.mean()), key
+    assert report["observer"]["pA_rms_error_kPa"] < 10.0
+
+
+def test_same_seed_same_report_other_seed_other_noise() -> None:
+    a, ta = run("fig3-perturbed.yaml")
+    b, tb = run("fig3-perturbed.yaml")
+    c, tc = run("fig3-perturbed.yaml", seed=99)
+    for r in (a, b, c):
+        r.pop("timing")
+    assert a == b
+    assert np.array_equal(ta["y_m"], tb["y_m"])
+    assert not np.array_equal(ta["y_m"], tc["y_m"])
+
+
+def test_a_worn_clutch_still_meets_the_requirement() -> None:
+    """The plant's load 25 % stronger than the ECU's model: the observer absorbs it."""
+    report, _ = run("fig3-perturbed.yaml", plant={"load": {"theta": [5.0, 5.0]}})
+    assert report["passed"], [(s["target_mm"], s["settle_s"], s["ss_error_mm"]) for s in report["steps"]]
+
+
+def test_simulated_bus_arbitrates_by_id_and_occupies_bit_time() -> None:
+    bus = SimulatedBus(500_000)
+    bus.queue("a", 0x1CFF1521, bytes(8))
+    bus.queue("b", 0x08FF1021, bytes(4))
+    bus.queue("c", 0x0CFF1203, bytes(4))
+    order, t = [], 0
+    bus.start_next(0)
+    while bus.in_flight is not None:
+        t, sender, frame_id, _ = bus.finish()
+        order.append((sender, t))
+        bus.start_next(t)
+    assert [s for s, _ in order] == ["b", "c", "a"]  # lowest identifier first
+    expected = np.cumsum([frame_time_s(4, 500_000), frame_time_s(4, 500_000),
+                          frame_time_s(8, 500_000)]) * NS
+    assert [t for _, t in order] == [round(x) for x in expected]
+
+
+def test_valve_frames_reach_the_plant_after_the_bus_latency_the_observer_assumes(
+        contract: BusContract) -> None:
+    """At 500 kbit/s: position (240 µs) + valves (200 µs) = 0.44 ms, applied at 0.5 ms."""
+    scenario = load_scenario(SCENARIOS / "fig3-nominal.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    latency = frame_time_s(4, scenario.bitrate) + frame_time_s(2, scenario.bitrate)
+    assert latency <= ecu.observer.transport_delay_s
+    result = run_cosimulation(replace(scenario, duration_s=0.2), plant, ecu, contract)
+    # every position sample was answered, every answer decoded by the plant
+    assert result.ecu_node.counters.positions == 200
+    assert result.plant_node.valve_frames == 200
+    assert result.ecu_node.counters.bad_frames == {}
+    assert result.ecu_node.counters.lost_frames == {}
+    assert result.ecu_node.counters.requests == 20
+    assert result.ecu_node.counters.unknown_frames == 0
+    assert result.ecu_node.counters.ignored_frames == 20  # PlantTruth, for test tools only

@@ -1,0 +1,102 @@
+"""Scenario files: the format, its errors, and the run command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ecu.params import ParameterError
+from sim_bus.scenario import load_scenario, scenario_parameters
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+
+GOOD = """\
+name: t
+duration_s: 0.5
+seed: 3
+reference:
+  - {t_s: 0.0, position_mm: 0.0}
+  - {t_s: 0.1, position_mm: 5.0}
+"""
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_fill_in(tmp_path: Path) -> None:
+    s = load_scenario(write(tmp_path, GOOD))
+    assert s.requirement.settle_s == 0.1 and s.requirement.area_mm == (3.0, 6.0)
+    assert s.feedback == "observer" and s.bitrate == 500_000 and s.observer_initial is None
+    assert s.target_at(0.05) == 0.0 and s.target_at(0.1) == 5.0 and s.target_at(0.4) == 5.0
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (GOOD + "colour: red\n", r"colour: unknown key"),
+    (GOOD.replace("seed: 3", "seed: three"), r"seed: expected an integer"),
+    (GOOD.replace("duration_s: 0.5", "duration_s: -1"), r"duration_s: -1.0 s is out of range"),
+    (GOOD.replace("name: t\n", ""), r"name: missing key"),
+    (GOOD + "feedback: telepathy\n", r"feedback: 'telepathy' is not one of"),
+    (GOOD.replace("t_s: 0.1", "t_s: 0.0"), r"reference\[1\].t_s: 0.0 s is not after"),
+    (GOOD.replace("t_s: 0.1", "t_s: 0.7"), r"reference\[1\].t_s: 0.7 s is not before duration_s"),
+    (GOOD.replace("position_mm: 5.0", "position_mm: five"), r"reference\[1\].position_mm: expected a number"),
+    (GOOD + "requirement: {band_mm: 0.2, area_mm: [6, 3]}\n", r"requirement.area_mm: must be \[low, high\]"),
+    (GOOD + "observer_initial: {theta: [1, 2]}\n", r"observer_initial.D: missing key"),
+])
+def test_bad_scenarios_name_the_file_and_key(tmp_path: Path, edit: str, message: str) -> None:
+    path = write(tmp_path, edit)
+    with pytest.raises(ParameterError, match=message) as info:
+        load_scenario(path)
+    assert str(path) in str(info.value)
+
+
+def test_bad_plant_override_names_the_scenario(tmp_path: Path) -> None:
+    path = write(tmp_path, GOOD + "plant: {actuator: {coulomb_friction: 150}}\n")
+    scenario = load_scenario(path)
+    with pytest.raises(ParameterError, match=rf"{path}: plant: actuator.coulomb_friction: unknown key"):
+        scenario_parameters(scenario)
+    path = write(tmp_path, GOOD + "plant: {actuator: {coulomb_friction_n: -3}}\n")
+    with pytest.raises(ParameterError, match=rf"{path}: plant: actuator.coulomb_friction_n: -3.0 N"):
+        scenario_parameters(load_scenario(path))
+    path = write(tmp_path, GOOD.replace("position_mm: 5.0", "position_mm: 40.0"))
+    with pytest.raises(ParameterError, match=r"reference\[1\].position_mm: 40.0 mm is beyond"):
+        scenario_parameters(load_scenario(path))
+
+
+def test_run_command_prints_the_table_writes_the_report_and_the_plot(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "sim_bus", "run", str(SCENARIOS / "fig3-perturbed.yaml"),
+         "--report", str(tmp_path / "r.json"), "--plot", str(tmp_path / "r.png")],
+        capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "PASSED" in out.stdout
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert {"scenario", "passed", "steps", "observer", "timing"} <= set(report)
+    assert {"t_s", "target_mm", "in_area", "settle_s", "ss_error_mm", "passed"} <= set(report["steps"][0])
+    assert {"pA_rms_error_kPa", "load_force_error_N"} <= set(report["observer"])
+    assert {"simulated_s", "wall_s"} <= set(report["timing"])
+    assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_run_command_fails_when_the_requirement_is_not_met(tmp_path: Path) -> None:
+    """A requirement no actuator can meet (10 ms settling) must fail the run."""
+    text = (SCENARIOS / "fig3-nominal.yaml").read_text() + "requirement: {settle_s: 0.01}\n"
+    path = write(tmp_path, text)
+    out = subprocess.run([sys.executable, "-m", "sim_bus", "run", str(path)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1
+    assert "FAIL" in out.stdout
+
+
+def test_run_command_reports_a_bad_scenario_without_a_traceback(tmp_path: Path) -> None:
+    path = write(tmp_path, GOOD + "colour: red\n")
+    out = subprocess.run([sys.executable, "-m", "sim_bus", "run", str(path)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "colour: unknown key" in out.stderr and "Traceback" not in out.stderr

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+
 import pytest
 
 from ecu.controller import ControllerInput, Mode, SwitchedController
@@ -61,7 +62,8 @@ def test_w1_inside_half_a_pulse_closes_both_valves(params: ParameterSet) -> None
     c = SwitchedController(params)
     x1, target = 4.3e-3, 4.0e-3
     x3_zero = holding_air_j(x1) - c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0)
-    out = c(state(4.3, 4.0, x3=x3_zero + 0.01))  # ξ3 = 0.01 J; a 1 ms pulse moves ~0.4 (exhaust) to ~1 J (supply)
+    # ξ3 = 0.01 J; a 1 ms pulse moves ~0.4 (exhaust) to ~1 J (supply)
+    out = c(state(4.3, 4.0, x3=x3_zero + 0.01))
     assert (out.mode, out.supply, out.exhaust) == (Mode.W1, False, False)
 
 

@@ -78,7 +78,7 @@ def test_simulated_bus_arbitrates_by_id_and_occupies_bit_time() -> None:
     order, t = [], 0
     bus.start_next(0)
     while bus.in_flight is not None:
-        t, sender, frame_id, _ = bus.finish()
+        t, sender, _, _ = bus.finish()
         order.append((sender, t))
         bus.start_next(t)
     assert [s for s, _ in order] == ["b", "c", "a"]  # lowest identifier first

@@ -135,10 +135,7 @@ class SignalLayout:
     minimum: float
     maximum: float
     unit: str
-
-    @property
-    def mask(self) -> int:
-        return (1 << self.length) - 1
+    mask: int  # (1 << length) - 1
 
 
 @dataclass(frozen=True)
@@ -179,6 +176,7 @@ class MessageCodec:
                 minimum=-math.inf if s.minimum is None else float(s.minimum),
                 maximum=math.inf if s.maximum is None else float(s.maximum),
                 unit=s.unit or "",
+                mask=(1 << s.length) - 1,
             )
             for s in message.signals
         )

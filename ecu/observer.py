@@ -33,9 +33,10 @@ Departures from the paper, each for a reason given in reference/paper-reading-no
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+import numpy as np
 
+from ecu import kernels as k
+from ecu.kernels import observer_steps
 from ecu.params import ParameterSet
 from ecu.physics import ActuatorPhysics
 from ecu.valves import ValveDelayLine
@@ -72,21 +73,27 @@ class AlphaBetaFilter:
         return self.velocity
 
 
-@dataclass
 class ObserverState:
-    """The observer's estimates, SI units."""
+    """The observer's estimates, SI units: named views of the kernel's arrays
+    x = [ŷ, v̂, ẑ, m̂_A, m̂_B, D̂] and θ̂."""
 
-    y_m: float
-    v_m_s: float
-    z: float
-    m_a_kg: float
-    m_b_kg: float
-    theta: list[float]
-    d_n_s_per_m: float
+    def __init__(self, y_m: float, v_m_s: float, z: float, m_a_kg: float, m_b_kg: float,
+                 theta: list[float] | tuple[float, ...], d_n_s_per_m: float) -> None:
+        self.x = np.array([y_m, v_m_s, z, m_a_kg, m_b_kg, d_n_s_per_m], dtype=float)
+        self.theta = np.array(theta, dtype=float)
+
+    y_m = property(lambda self: float(self.x[0]), lambda self, v: self.x.__setitem__(0, v))
+    v_m_s = property(lambda self: float(self.x[1]), lambda self, v: self.x.__setitem__(1, v))
+    z = property(lambda self: float(self.x[2]), lambda self, v: self.x.__setitem__(2, v))
+    m_a_kg = property(lambda self: float(self.x[3]), lambda self, v: self.x.__setitem__(3, v))
+    m_b_kg = property(lambda self: float(self.x[4]), lambda self, v: self.x.__setitem__(4, v))
+    d_n_s_per_m = property(lambda self: float(self.x[5]),
+                           lambda self, v: self.x.__setitem__(5, v))
 
 
 class AdaptiveObserver:
-    """Eq. (8)-(10): one call of ``update`` integrates one sample interval at 0.1 ms."""
+    """Eq. (8)-(10): one call of ``update`` integrates one sample interval at 0.1 ms
+    (the loop is ``ecu.kernels.observer_steps``)."""
 
     def __init__(self, params: ParameterSet, y0_m: float = 0.0,
                  theta0: tuple[float, ...] | None = None, d0: float | None = None) -> None:
@@ -103,7 +110,15 @@ class AdaptiveObserver:
         )
         self.velocity_filter = AlphaBetaFilter(o.velocity_filter_alpha, o.velocity_filter_beta,
                                                params.sensor.sample_period_s, y0_m)
-        self._friction_rate = a.presliding_stiffness_n_per_m / a.coulomb_friction_n
+        gains = np.zeros(7)
+        gains[k.L_Y], gains[k.L_V], gains[k.L_M] = o.l_y_per_s, o.l_v_n_s_per_m, o.l_m_kg_m2
+        gains[k.GAMMA_D], gains[k.D_MIN], gains[k.D_MAX] = (
+            o.gamma_d, o.d_min_n_s_per_m, o.d_max_n_s_per_m)
+        gains[k.GAMMA_THETA] = o.gamma_theta
+        self._gains = gains
+        self._gains_area = gains.copy()
+        self._gains_area[k.GAMMA_THETA] = o.gamma_theta * o.gamma_theta_area_factor
+        self._phi = np.zeros(self.physics.load.size)
         self.ydot_m_s = 0.0
         self.y_measured_m = y0_m
         self.adapting = False
@@ -131,9 +146,18 @@ class AdaptiveObserver:
         ydot = self.velocity_filter.update(y_measured_m)
         self.ydot_m_s = ydot
         self.adapting = abs(ydot) >= self.o.adaptation_min_speed_m_s
-        for j in range(self.sample_ticks):
-            supply, exhaust = self.valves.advance(tick + j)
-            self._euler_step(y_measured_m, ydot, supply, exhaust)
+        o, ph = self.o, self.physics
+        gains = (self._gains_area if o.gamma_area_m[0] <= y_measured_m <= o.gamma_area_m[1]
+                 else self._gains)
+        ph.load.basis(y_measured_m, self._phi)
+        t, end = tick, tick + self.sample_ticks
+        while t < end:
+            supply, exhaust = self.valves.advance(t)
+            stop = min(end, self.valves.next_change(t))
+            observer_steps(self.state.x, self.state.theta, stop - t, self.dt, y_measured_m, ydot,
+                           supply, exhaust, self.adapting, ph.constants, gains,
+                           *ph.load.kernel_basis, self._phi)
+            t = stop
 
     # -------------------------------------------------------------- outputs
     @property
@@ -164,48 +188,7 @@ class AdaptiveObserver:
         [tick, tick + horizon): R·T0·Σ w_v(p̂_A, u(t - τ))·h at the present p̂_A."""
         ph = self.physics
         p_a = self.state.m_a_kg * ph.rt / ph.volume_a(self.y_measured_m)
-        q_in = ph.supply(ph.p.supply_pressure_pa, p_a)
-        q_out = ph.exhaust(p_a, ph.p.ambient_pressure_pa)
-        total = 0.0
-        for t in range(tick, tick + horizon_ticks):
-            supply, exhaust = self.valves.state_at(t)
-            total += (q_in if supply else 0.0) - (q_out if exhaust else 0.0)
-        return total * self.dt * ph.rt
-
-    # -------------------------------------------------------------- internals
-    def _euler_step(self, y: float, ydot: float, supply: bool, exhaust: bool) -> None:
-        s, o, ph = self.state, self.o, self.physics
-        a = ph.p
-        h = self.dt
-        v_a = a.volume_a0_m3 + a.area_a_m2 * y
-        v_b = a.volume_b0_m3 - a.area_b_m2 * y
-        p_a = s.m_a_kg * ph.rt / v_a
-        p_b = s.m_b_kg * ph.rt / v_b
-        v_err = ydot - s.v_m_s
-        force = (-ph.load.force(s.y_m, s.theta) - s.d_n_s_per_m * s.v_m_s
-                 - a.coulomb_friction_n * s.z + a.area_a_m2 * p_a - a.area_b_m2 * p_b
-                 - a.area_rod_m2 * a.ambient_pressure_pa + o.l_v_n_s_per_m * v_err)
-        w_v = ph.valve_flow(p_a, supply, exhaust)
-        w_r = ph.vent_flow(p_b)
-
-        if self.adapting:
-            gamma = o.gamma_theta
-            if o.gamma_area_m[0] <= y <= o.gamma_area_m[1]:
-                gamma *= o.gamma_theta_area_factor
-            phi = ph.load.basis(y)
-            s.theta = [th - h * gamma * f * v_err for th, f in zip(s.theta, phi, strict=True)]
-            d = s.d_n_s_per_m - h * o.gamma_d * s.v_m_s * v_err
-            s.d_n_s_per_m = min(max(d, o.d_min_n_s_per_m), o.d_max_n_s_per_m)
-
-        speed = abs(ydot)
-        rate = self._friction_rate * speed * h
-        if speed > 0.0:
-            z_ss = s.v_m_s / speed
-            z = z_ss + (s.z - z_ss) * math.exp(-rate)
-        else:
-            z = s.z + self._friction_rate * s.v_m_s * h
-        s.z = min(max(z, -1.0), 1.0)
-        s.y_m += h * (s.v_m_s + o.l_y_per_s * (y - s.y_m))
-        s.v_m_s += h * force / a.mass_kg
-        s.m_a_kg = max(s.m_a_kg + h * (w_v + o.l_m_kg_m2 / v_a * v_err), 0.0)
-        s.m_b_kg += h * w_r
+        supply_ticks, exhaust_ticks = self.valves.open_ticks(tick, tick + horizon_ticks)
+        q_in = ph.supply(ph.p.supply_pressure_pa, p_a) if supply_ticks else 0.0
+        q_out = ph.exhaust(p_a, ph.p.ambient_pressure_pa) if exhaust_ticks else 0.0
+        return (supply_ticks * q_in - exhaust_ticks * q_out) * self.dt * ph.rt

@@ -29,9 +29,40 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from ecu import kernels as k
+from ecu.kernels import (
+    LINEARISATION_RATIO,
+    LOAD_CONSTANT,
+    LOAD_LINEAR,
+    LOAD_SATURATING_EXP,
+    LoadBasis,
+    load_basis_into,
+    load_force,
+    orifice_flow,
+)
 from ecu.params import ActuatorParams, ClutchLoadParams
 
-LINEARISATION_RATIO = 0.999
+_LOAD_KINDS = {"saturating_exp": LOAD_SATURATING_EXP, "linear": LOAD_LINEAR,
+               "constant": LOAD_CONSTANT}
+
+
+def orifice_coefficients(cda_m2: float, gas_constant: float, temperature_k: float,
+                         kappa: float) -> np.ndarray:
+    """The six coefficients (kernels.CHOKED ... E2) of the flow above for an area C_dA [m²]."""
+    rt = gas_constant * temperature_k
+    subsonic = cda_m2 * math.sqrt(2.0 * kappa / (rt * (kappa - 1.0)))
+    e1, e2 = 2.0 / kappa, (kappa + 1.0) / kappa
+    r = LINEARISATION_RATIO
+    out = np.zeros(6)
+    out[k.CHOKED] = cda_m2 * math.sqrt(
+        kappa / rt * (2.0 / (kappa + 1.0)) ** ((kappa + 1.0) / (kappa - 1.0)))
+    out[k.SUBSONIC] = subsonic
+    out[k.LINEAR] = subsonic * math.sqrt(r**e1 - r**e2) / (1.0 - r)
+    out[k.CRITICAL_RATIO] = (2.0 / (kappa + 1.0)) ** (kappa / (kappa - 1.0))
+    out[k.E1], out[k.E2] = e1, e2
+    return out
 
 
 class OrificeFlow:
@@ -40,29 +71,12 @@ class OrificeFlow:
     def __init__(self, cda_m2: float, gas_constant: float, temperature_k: float,
                  kappa: float) -> None:
         self.cda_m2 = cda_m2
-        rt = gas_constant * temperature_k
-        self.critical_ratio = (2.0 / (kappa + 1.0)) ** (kappa / (kappa - 1.0))
-        self._choked = cda_m2 * math.sqrt(
-            kappa / rt * (2.0 / (kappa + 1.0)) ** ((kappa + 1.0) / (kappa - 1.0))
-        )
-        self._subsonic = cda_m2 * math.sqrt(2.0 * kappa / (rt * (kappa - 1.0)))
-        self._e1 = 2.0 / kappa
-        self._e2 = (kappa + 1.0) / kappa
-        r = LINEARISATION_RATIO
-        self._linear_slope = self._subsonic * math.sqrt(r**self._e1 - r**self._e2) / (1.0 - r)
+        self.coefficients = orifice_coefficients(cda_m2, gas_constant, temperature_k, kappa)
+        self.critical_ratio = float(self.coefficients[k.CRITICAL_RATIO])
 
     def __call__(self, p_up: float, p_down: float) -> float:
         """Mass flow from ``p_up`` to ``p_down`` [Pa]; negative when p_down > p_up."""
-        if p_up < p_down:
-            return -self(p_down, p_up)
-        if p_up <= 0.0:
-            return 0.0
-        r = p_down / p_up
-        if r <= self.critical_ratio:
-            return self._choked * p_up
-        if r < LINEARISATION_RATIO:
-            return self._subsonic * p_up * math.sqrt(r**self._e1 - r**self._e2)
-        return self._linear_slope * p_up * (1.0 - r)
+        return float(orifice_flow(self.coefficients, 0, p_up, p_down))
 
 
 class ClutchLoad:
@@ -70,25 +84,28 @@ class ClutchLoad:
 
     def __init__(self, params: ClutchLoadParams) -> None:
         self.terms = params.basis
-        self.theta = params.theta
+        self.theta = np.array(params.theta, dtype=float)
         self.size = len(self.terms)
+        self.kernel_basis = LoadBasis(
+            kinds=np.array([_LOAD_KINDS[t.kind] for t in self.terms], dtype=np.int64),
+            gains=np.array([t.gain_n_per_m if t.kind == "linear" else t.gain_n
+                            for t in self.terms], dtype=float),
+            rates=np.array([t.rate_per_m for t in self.terms], dtype=float),
+        )
 
-    def basis(self, y: float) -> list[float]:
+    def basis(self, y: float, out: np.ndarray | None = None) -> np.ndarray:
         """φ(y) [N per unit θ], y in m."""
-        out = []
-        for t in self.terms:
-            if t.kind == "saturating_exp":
-                out.append(t.gain_n * (1.0 - math.exp(-t.rate_per_m * y)))
-            elif t.kind == "linear":
-                out.append(t.gain_n_per_m * y)
-            else:
-                out.append(t.gain_n)
+        out = np.empty(self.size) if out is None else out
+        b = self.kernel_basis
+        load_basis_into(b.kinds, b.gains, b.rates, y, out)
         return out
 
-    def force(self, y: float, theta: tuple[float, ...] | list[float] | None = None) -> float:
+    def force(self, y: float, theta: tuple[float, ...] | list[float] | np.ndarray | None = None
+              ) -> float:
         """φ(y)ᵀθ [N]; θ defaults to the parameter file's (true) value."""
-        th = self.theta if theta is None else theta
-        return sum(p * t for p, t in zip(self.basis(y), th, strict=True))
+        th = self.theta if theta is None else np.asarray(theta, dtype=float)
+        b = self.kernel_basis
+        return float(load_force(b.kinds, b.gains, b.rates, th, y))
 
 
 class ActuatorPhysics:
@@ -105,6 +122,18 @@ class ActuatorPhysics:
                                    a.temperature_k, kappa)
         self.vent = OrificeFlow(a.vent_cda_m2, a.gas_constant_j_per_kg_k, a.temperature_k, kappa)
         self.load = ClutchLoad(load)
+        c = np.zeros(k.N_CONSTANTS)
+        c[k.MASS], c[k.AREA_A], c[k.AREA_B], c[k.AREA_ROD] = (
+            a.mass_kg, a.area_a_m2, a.area_b_m2, a.area_rod_m2)
+        c[k.V_A0], c[k.V_B0], c[k.STROKE] = a.volume_a0_m3, a.volume_b0_m3, a.stroke_m
+        c[k.DAMPING], c[k.FRICTION] = a.damping_n_s_per_m, a.coulomb_friction_n
+        c[k.FRICTION_RATE] = a.presliding_stiffness_n_per_m / a.coulomb_friction_n
+        c[k.P_S], c[k.P_0], c[k.RT] = a.supply_pressure_pa, a.ambient_pressure_pa, self.rt
+        c[k.SUPPLY:k.SUPPLY + 6] = self.supply.coefficients
+        c[k.EXHAUST:k.EXHAUST + 6] = self.exhaust.coefficients
+        c[k.VENT:k.VENT + 6] = self.vent.coefficients
+        #: the kernels' constants vector (layout in ecu.kernels)
+        self.constants = c
 
     def volume_a(self, y: float) -> float:
         """V_A(y) = V_A0 + A_A·y [m³]."""

@@ -38,6 +38,37 @@ class ValveDelayLine:
             self.exhaust_open = eq.popleft()[1]
         return self.supply_open, self.exhaust_open
 
+    def next_change(self, tick: int) -> int:
+        """The first tick after ``tick`` at which a command given so far becomes due
+        (a large number when none is pending)."""
+        due = 1 << 62
+        for queue in (self.supply_queue, self.exhaust_queue):
+            for when, _ in queue:
+                if when > tick:
+                    due = min(due, when)
+                    break
+        return due
+
+    def open_ticks(self, start: int, stop: int) -> tuple[int, int]:
+        """How many ticks of [start, stop) each valve is open, by the commands given so far."""
+        counts = []
+        for queue, state in ((self.supply_queue, self.supply_open),
+                             (self.exhaust_queue, self.exhaust_open)):
+            open_ticks, t, is_open = 0, start, state
+            for when, value in queue:
+                if when > t:
+                    edge = min(when, stop)
+                    if is_open:
+                        open_ticks += edge - t
+                    t = edge
+                    if t >= stop:
+                        break
+                is_open = value
+            if t < stop and is_open:
+                open_ticks += stop - t
+            counts.append(open_ticks)
+        return counts[0], counts[1]
+
     def state_at(self, tick: int) -> tuple[bool, bool]:
         supply, exhaust = self.supply_open, self.exhaust_open
         for due, value in self.supply_queue:

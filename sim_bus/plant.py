@@ -11,8 +11,8 @@ Equations (paper eq. (1a)-(1e), physical sign of the load, see ``ecu.physics``):
 The pressure equations (1d)-(1e) are integrated in their mass form (eq. (2)-(3) and (6d)-(6e)
 of the paper, the same model): the air mass then changes by exactly the integrated valve
 flow, step by step. Integration is explicit Euler at ``simulation.integration_step_s``
-(0.1 ms by default), except the pre-sliding state z: for the step's velocity v it is
-advanced by the exact solution of the linear equation (1c),
+(0.1 ms by default; the loop is ``ecu.kernels.plant_steps``), except the pre-sliding
+state z: for the step's velocity v it is advanced by the exact solution of the linear equation (1c),
 ``z ← sgn(v) + (z - sgn(v))·exp(-(K_z/F)·|v|·h)``, because K_z/F·|v|·h exceeds 2 (explicit
 Euler unstable) at piston speeds above ~0.4 m/s.
 
@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ecu.kernels import plant_steps
 from ecu.params import ParameterSet
 from ecu.physics import ActuatorPhysics
 from ecu.valves import ValveDelayLine
@@ -97,11 +98,8 @@ class ClutchPlant:
         self.position_sigma_m = math.sqrt(params.sensor.position_noise_variance_m2)
         self.pressure_sigma_pa = math.sqrt(params.sensor.pressure_noise_variance_pa2)
         self.rng = np.random.default_rng(seed)
-        self._inv_mass = 1.0 / a.mass_kg
-        self._friction_rate = a.presliding_stiffness_n_per_m / a.coulomb_friction_n
-        self.supplied_kg = 0.0
-        self.exhausted_kg = 0.0
-        self.vented_kg = 0.0
+        self.x = np.zeros(5)  # [y, v, z, m_A, m_B]
+        self.totals = np.zeros(3)  # integrated supply, exhaust and vent flow [kg]
         self.tick = 0
         self.set_equilibrium(y0_m, z0)
 
@@ -126,6 +124,16 @@ class ClutchPlant:
         self.m_a = p_a * ph.volume_a(y_m) / ph.rt
         self.m_b = a.ambient_pressure_pa * ph.volume_b(y_m) / ph.rt
         self._sample()
+
+    # the state, as named attributes over the kernel's array
+    y = property(lambda self: float(self.x[0]), lambda self, v: self.x.__setitem__(0, v))
+    v = property(lambda self: float(self.x[1]), lambda self, v: self.x.__setitem__(1, v))
+    z = property(lambda self: float(self.x[2]), lambda self, v: self.x.__setitem__(2, v))
+    m_a = property(lambda self: float(self.x[3]), lambda self, v: self.x.__setitem__(3, v))
+    m_b = property(lambda self: float(self.x[4]), lambda self, v: self.x.__setitem__(4, v))
+    supplied_kg = property(lambda self: float(self.totals[0]))
+    exhausted_kg = property(lambda self: float(self.totals[1]))
+    vented_kg = property(lambda self: float(self.totals[2]))
 
     @property
     def t(self) -> float:
@@ -155,8 +163,7 @@ class ClutchPlant:
         self.valves.restore(s.valves)
         self.y_measured, self.p_a_measured = s.y_measured_m, s.p_a_measured_pa
         self.rng.bit_generator.state = s.rng_state
-        self.supplied_kg, self.exhausted_kg, self.vented_kg = (
-            s.supplied_kg, s.exhausted_kg, s.vented_kg)
+        self.totals[:] = (s.supplied_kg, s.exhausted_kg, s.vented_kg)
 
     # ----------------------------------------------------------------- co-simulation
     def set_inputs(self, supply: bool, exhaust: bool) -> None:
@@ -171,11 +178,18 @@ class ClutchPlant:
         if n < 1 or abs(n * self.dt - h) > 1e-6 * self.dt:
             raise CoSimulationError(
                 f"step h = {h} s is not a positive multiple of the integration step {self.dt} s")
-        for _ in range(n):
-            self._euler_step()
-            if self.tick % self.sample_ticks == 0:
+        end = self.tick + n
+        ph = self.physics
+        while self.tick < end:
+            supply_open, exhaust_open = self.valves.advance(self.tick)
+            next_sample = (self.tick // self.sample_ticks + 1) * self.sample_ticks
+            stop = min(end, next_sample, self.valves.next_change(self.tick))
+            plant_steps(self.x, stop - self.tick, self.dt, supply_open, exhaust_open,
+                        ph.constants, *ph.load.kernel_basis, ph.load.theta, self.totals)
+            self.tick = stop
+            if stop == next_sample:
+                self._check(self.t)
                 self._sample()
-        self._check(t + h)
 
     def outputs(self) -> PlantOutputs:
         return PlantOutputs(
@@ -185,43 +199,6 @@ class ClutchPlant:
         )
 
     # ----------------------------------------------------------------- internals
-    def _euler_step(self) -> None:
-        tick = self.tick
-        supply_open, exhaust_open = self.valves.advance(tick)
-
-        ph = self.physics
-        a = ph.p
-        h = self.dt
-        y, v, z = self.y, self.v, self.z
-        v_a = a.volume_a0_m3 + a.area_a_m2 * y
-        v_b = a.volume_b0_m3 - a.area_b_m2 * y
-        p_a = self.m_a * ph.rt / v_a
-        p_b = self.m_b * ph.rt / v_b
-        w_supply = ph.supply(a.supply_pressure_pa, p_a) if supply_open else 0.0
-        w_exhaust = ph.exhaust(p_a, a.ambient_pressure_pa) if exhaust_open else 0.0
-        w_vent = ph.vent(a.ambient_pressure_pa, p_b)
-        force = (-ph.load.force(y) - a.damping_n_s_per_m * v - a.coulomb_friction_n * z
-                 + a.area_a_m2 * p_a - a.area_b_m2 * p_b - a.area_rod_m2 * a.ambient_pressure_pa)
-
-        y_new = y + h * v
-        v_new = v + h * force * self._inv_mass
-        if v != 0.0:
-            s = 1.0 if v > 0.0 else -1.0
-            z = s + (z - s) * math.exp(-self._friction_rate * abs(v) * h)
-        if y_new <= 0.0:
-            y_new = 0.0
-            v_new = max(v_new, 0.0)
-        elif y_new >= a.stroke_m:
-            y_new = a.stroke_m
-            v_new = min(v_new, 0.0)
-        self.y, self.v, self.z = y_new, v_new, z
-        self.m_a += h * (w_supply - w_exhaust)
-        self.m_b += h * w_vent
-        self.supplied_kg += h * w_supply
-        self.exhausted_kg += h * w_exhaust
-        self.vented_kg += h * w_vent
-        self.tick = tick + 1
-
     def _sample(self) -> None:
         if self.noise:
             self.y_measured = self.y + self.position_sigma_m * float(self.rng.standard_normal())
@@ -232,6 +209,7 @@ class ClutchPlant:
             self.p_a_measured = self.p_a
 
     def _check(self, t: float) -> None:
+        """Raise PlantDivergedError if a state left its domain (checked every sample)."""
         checks = (("y", self.y), ("v", self.v), ("z", self.z),
                   ("m_A", self.m_a), ("m_B", self.m_b))
         for name, value in checks:

@@ -103,3 +103,32 @@ def test_valve_frames_reach_the_plant_after_the_bus_latency_the_observer_assumes
     assert result.ecu_node.counters.requests == 20
     assert result.ecu_node.counters.unknown_frames == 0
     assert result.ecu_node.counters.ignored_frames == 20  # PlantTruth, for test tools only
+
+
+def test_compiled_and_plain_python_kernels_agree(tmp_path: Path) -> None:
+    """The numba-compiled kernels and the same functions run as Python give the same run."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from ecu.jit import JIT_ENABLED
+
+    if not JIT_ENABLED:
+        pytest.skip("numba is not available: only the plain Python kernels run here")
+    scenario_file = SCENARIOS / "fig3-perturbed.yaml"
+    reports = []
+    for no_jit in ("0", "1"):
+        out = tmp_path / f"r{no_jit}.json"
+        env = {**os.environ, "CLUTCH_NO_JIT": no_jit}
+        subprocess.run([sys.executable, "-m", "sim_bus", "run", str(scenario_file),
+                        "--report", str(out)], env=env, check=True, capture_output=True,
+                       timeout=300)
+        report = json.loads(out.read_text())
+        report.pop("timing")
+        reports.append(report)
+    for a, b in zip(reports[0]["steps"], reports[1]["steps"], strict=True):
+        assert a["settle_s"] == b["settle_s"]
+        assert a["ss_error_mm"] == pytest.approx(b["ss_error_mm"], abs=1e-3)
+    assert reports[0]["observer"]["pA_rms_error_kPa"] == pytest.approx(
+        reports[1]["observer"]["pA_rms_error_kPa"], abs=1e-2)

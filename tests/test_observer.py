@@ -75,7 +75,7 @@ def test_standing_still_for_seconds_nothing_walks(params: ParameterSet) -> None:
         assert -1.0 <= obs.state.z <= 1.0
         if k == 500:
             p_start = obs.p_a_pa
-    assert obs.state.theta == theta0 and obs.state.d_n_s_per_m == d0  # adaptation frozen
+    assert list(obs.state.theta) == theta0 and obs.state.d_n_s_per_m == d0  # adaptation frozen
     assert p_start is not None and abs(obs.p_a_pa - p_start) < 2e3
     assert abs(obs.state.v_m_s) < 1e-3
 

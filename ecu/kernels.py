@@ -1,0 +1,170 @@
+"""Numerical kernels of the actuator model: the one implementation of the valve flow, the
+clutch load, and the 0.1 ms explicit-Euler loops of the plant (eq. 1) and of the observer
+(eq. 8-10). Plain Python over floats and numpy arrays, compiled by numba when available
+(``ecu.jit``). The equations are documented in ``ecu.physics``, ``sim_bus.plant`` and
+``ecu.observer``; these functions only evaluate them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from ecu.jit import njit
+
+LINEARISATION_RATIO = 0.999
+LOAD_SATURATING_EXP, LOAD_LINEAR, LOAD_CONSTANT = 0, 1, 2
+
+
+# The actuator's parameters travel to the kernels as one float64 vector (a numba call with
+# plain arrays costs ~0.3 µs; with named tuples ~5 µs). Its layout, SI units:
+MASS, AREA_A, AREA_B, AREA_ROD, V_A0, V_B0, STROKE, DAMPING, FRICTION = range(9)
+FRICTION_RATE, P_S, P_0, RT = 9, 10, 11, 12  # FRICTION_RATE = K_z / F [1/m]
+SUPPLY, EXHAUST, VENT = 13, 19, 25  # offsets of the three orifices' coefficients
+N_CONSTANTS = 31
+# an orifice's six coefficients, from its offset: q = CHOKED·p_up, or
+# SUBSONIC·p_up·sqrt(r^E1 - r^E2), or LINEAR·p_up·(1 - r) near r = 1 (see ecu.physics)
+CHOKED, SUBSONIC, LINEAR, CRITICAL_RATIO, E1, E2 = range(6)
+
+# Observer gains vector: Γ already chosen for the sample's position (30x inside the area)
+L_Y, L_V, L_M, GAMMA_THETA, GAMMA_D, D_MIN, D_MAX = range(7)
+
+
+class LoadBasis(NamedTuple):
+    """φ(y): kind (0 saturating exp, 1 linear, 2 constant), gain, rate of each term."""
+
+    kinds: np.ndarray
+    gains: np.ndarray
+    rates: np.ndarray
+
+
+@njit
+def orifice_flow(c: np.ndarray, o: int, p_up: float, p_down: float) -> float:
+    """Signed mass flow [kg/s] from p_up to p_down [Pa] through the orifice at offset o."""
+    sign = 1.0
+    if p_up < p_down:
+        p_up, p_down = p_down, p_up
+        sign = -1.0
+    if p_up <= 0.0:
+        return 0.0
+    r = p_down / p_up
+    if r <= c[o + CRITICAL_RATIO]:
+        q = c[o + CHOKED] * p_up
+    elif r < LINEARISATION_RATIO:
+        q = c[o + SUBSONIC] * p_up * math.sqrt(r ** c[o + E1] - r ** c[o + E2])
+    else:
+        q = c[o + LINEAR] * p_up * (1.0 - r)
+    return sign * q
+
+
+@njit
+def load_term(kind: int, gain: float, rate: float, y: float) -> float:
+    if kind == LOAD_SATURATING_EXP:
+        return gain * (1.0 - math.exp(-rate * y))
+    if kind == LOAD_LINEAR:
+        return gain * y
+    return gain
+
+
+@njit
+def load_force(kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray, theta: np.ndarray,
+               y: float) -> float:
+    """φ(y)ᵀθ [N]."""
+    total = 0.0
+    for i in range(theta.shape[0]):
+        total += theta[i] * load_term(kinds[i], gains[i], rates[i], y)
+    return total
+
+
+@njit
+def load_basis_into(kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray, y: float,
+                    out: np.ndarray) -> None:
+    """out = φ(y)."""
+    for i in range(out.shape[0]):
+        out[i] = load_term(kinds[i], gains[i], rates[i], y)
+
+
+@njit
+def plant_steps(x: np.ndarray, n: int, h: float, supply_open: bool, exhaust_open: bool,
+                c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
+                theta: np.ndarray, totals: np.ndarray) -> None:
+    """n explicit-Euler steps of eq. (1) (mass form) with the valves held.
+
+    x = [y, v, z, m_A, m_B] is updated in place; totals += [supplied, exhausted, vented] kg.
+    z is advanced by the exact solution of (1c) for the step's v; end stops are inelastic.
+    """
+    y, v, z, m_a, m_b = x[0], x[1], x[2], x[3], x[4]
+    for _ in range(n):
+        v_a = c[V_A0] + c[AREA_A] * y
+        v_b = c[V_B0] - c[AREA_B] * y
+        p_a = m_a * c[RT] / v_a
+        p_b = m_b * c[RT] / v_b
+        w_s = orifice_flow(c, SUPPLY, c[P_S], p_a) if supply_open else 0.0
+        w_e = orifice_flow(c, EXHAUST, p_a, c[P_0]) if exhaust_open else 0.0
+        w_r = orifice_flow(c, VENT, c[P_0], p_b)
+        force = (-load_force(kinds, gains, rates, theta, y) - c[DAMPING] * v - c[FRICTION] * z
+                 + c[AREA_A] * p_a - c[AREA_B] * p_b - c[AREA_ROD] * c[P_0])
+        y_new = y + h * v
+        v_new = v + h * force / c[MASS]
+        if v != 0.0:
+            s = 1.0 if v > 0.0 else -1.0
+            z = s + (z - s) * math.exp(-c[FRICTION_RATE] * abs(v) * h)
+        if y_new <= 0.0:
+            y_new = 0.0
+            v_new = max(v_new, 0.0)
+        elif y_new >= c[STROKE]:
+            y_new = c[STROKE]
+            v_new = min(v_new, 0.0)
+        y, v = y_new, v_new
+        m_a += h * (w_s - w_e)
+        m_b += h * w_r
+        totals[0] += h * w_s
+        totals[1] += h * w_e
+        totals[2] += h * w_r
+    x[0], x[1], x[2], x[3], x[4] = y, v, z, m_a, m_b
+
+
+@njit
+def observer_steps(x: np.ndarray, theta: np.ndarray, n: int, h: float, y: float, ydot: float,
+                   supply_open: bool, exhaust_open: bool, adapting: bool,
+                   c: np.ndarray, g: np.ndarray, kinds: np.ndarray, gains: np.ndarray,
+                   rates: np.ndarray, phi_y: np.ndarray) -> None:
+    """n explicit-Euler steps of eq. (8)-(10) with y, ẏ and the valves held.
+
+    x = [ŷ, v̂, ẑ, m̂_A, m̂_B, D̂] and θ̂ are updated in place; φ(y) is ``phi_y``;
+    g holds the gains (L_Y, L_V, L_M, GAMMA_THETA, GAMMA_D, D_MIN, D_MAX).
+    """
+    yh, vh, zh, m_a, m_b, d = x[0], x[1], x[2], x[3], x[4], x[5]
+    v_a = c[V_A0] + c[AREA_A] * y
+    v_b = c[V_B0] - c[AREA_B] * y
+    speed = abs(ydot)
+    decay = math.exp(-c[FRICTION_RATE] * speed * h)
+    for _ in range(n):
+        p_a = m_a * c[RT] / v_a
+        p_b = m_b * c[RT] / v_b
+        v_err = ydot - vh
+        force = (-load_force(kinds, gains, rates, theta, yh) - d * vh - c[FRICTION] * zh
+                 + c[AREA_A] * p_a - c[AREA_B] * p_b - c[AREA_ROD] * c[P_0] + g[L_V] * v_err)
+        w_v = 0.0
+        if supply_open:
+            w_v += orifice_flow(c, SUPPLY, c[P_S], p_a)
+        if exhaust_open:
+            w_v -= orifice_flow(c, EXHAUST, p_a, c[P_0])
+        w_r = orifice_flow(c, VENT, c[P_0], p_b)
+        if adapting:
+            for i in range(theta.shape[0]):
+                theta[i] -= h * g[GAMMA_THETA] * phi_y[i] * v_err
+            d = min(max(d - h * g[GAMMA_D] * vh * v_err, g[D_MIN]), g[D_MAX])
+        if speed > 0.0:
+            z_ss = vh / speed
+            zh = z_ss + (zh - z_ss) * decay
+        else:
+            zh = zh + c[FRICTION_RATE] * vh * h
+        zh = min(max(zh, -1.0), 1.0)
+        yh += h * (vh + g[L_Y] * (y - yh))
+        vh += h * force / c[MASS]
+        m_a = max(m_a + h * (w_v + g[L_M] / v_a * v_err), 0.0)
+        m_b += h * w_r
+    x[0], x[1], x[2], x[3], x[4], x[5] = yh, vh, zh, m_a, m_b, d

@@ -185,6 +185,13 @@ class MessageCodec:
             s for s in self.signals if s.name not in (CRC_SIGNAL,)
         )
 
+    @property
+    def cycle_s(self) -> float:
+        """The message's cycle time (GenMsgCycleTime) [s]."""
+        if not self.cycle_time_ms:
+            raise ContractError(f"{self.name}: has no GenMsgCycleTime")
+        return self.cycle_time_ms * 1e-3
+
     def encode(
         self,
         values: Mapping[str, float],

@@ -1,7 +1,8 @@
 """The ECU's protocol layer: CAN frames in, CAN frames out, over ``EcuCore``.
 
 Clock-free: the caller (the real-time service or the virtual-time co-simulation) hands in
-each received frame and sends what comes back. Every frame goes through the bus contract
+each received frame and sends what comes back (a ValveCommand for each ClutchPosition), and
+asks for ``status_frames`` on their 10 ms cycle. Every frame goes through the bus contract
 (CRC and alive counter checked, values scaled); nothing here packs bytes.
 
 Reaction to bad input, frame by frame (the ECU never stops on a bad frame):
@@ -54,10 +55,9 @@ class NodeCounters:
 class EcuNode:
     """One ECU on a bus: position samples in, valve commands (and status) out."""
 
-    def __init__(self, core: EcuCore, contract: BusContract, status_every: int = 10) -> None:
+    def __init__(self, core: EcuCore, contract: BusContract) -> None:
         self.core = core
         self.contract = contract
-        self.status_every = status_every
         self.valve_codec = contract["ValveCommand"]
         self.status_codec = contract["ClutchECUStatus"]
         self.estimates_codec = contract["ObserverEstimates"]
@@ -130,11 +130,8 @@ class EcuNode:
             out = self.core.step(y_m, self.p_a_measured_pa)
             supply, exhaust = out.supply, out.exhaust
             self.last_sample_rejected = False
-        frames = [self.valve_frame(supply, exhaust)]
         self.samples += 1
-        if self.samples % self.status_every == 0:
-            frames.extend(self.status_frames())
-        return frames
+        return [self.valve_frame(supply, exhaust)]
 
     # ----------------------------------------------------------------- frames out
     def valve_frame(self, supply: bool, exhaust: bool) -> Frame:
@@ -147,6 +144,7 @@ class EcuNode:
         return self.valve_frame(False, False)
 
     def status_frames(self) -> list[Frame]:
+        """ClutchECUStatus and ObserverEstimates, sent by the caller on their 10 ms cycle."""
         est = self.core.estimates()
         mode = Mode.FAULT if self.last_sample_rejected else est.mode
         status = self.status_codec.encode({

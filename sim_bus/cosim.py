@@ -115,7 +115,8 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
 
     sample_ns = round(plant_params.sensor.sample_period_s * NS)
     tick_ns = round(plant_params.simulation.integration_step_s * NS)
-    request_every = 10  # PositionRequest cycle 10 ms = 10 samples
+    request_every = round(request_codec.cycle_s * NS / sample_ns)
+    status_every = round(contract["ClutchECUStatus"].cycle_s * NS / sample_ns)
     n_samples = round(scenario.duration_s * NS / sample_ns)
     h = plant_params.simulation.integration_step_s
     friction = plant_params.actuator.coulomb_friction_n
@@ -166,6 +167,9 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
             bus.queue(DRIVER, request_codec.frame_id, request_codec.encode(
                 {"Enable": 1, "TargetPosition": target_mm}, request_counter))
             request_counter += 1
+        if k % status_every == status_every - 1:
+            for frame_id, data in ecu_node.status_frames():
+                bus.queue(ECU, frame_id, data)
         bus.start_next(t_sample)
         k += 1
     wall_s = time.perf_counter() - wall0

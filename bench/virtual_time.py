@@ -1,0 +1,97 @@
+"""Virtual-time speed of the lock-step co-simulation, and where the time goes.
+
+Prints, for the Fig. 3 scenario (ECU + plant + simulated bus, one core): simulated seconds
+per wall second (median and best of N runs), then the cost of each piece per 1 ms sample
+(median over many calls) so the bound is visible.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from ecu.contract import load_contract
+from ecu.controller import ControllerInput, SwitchedController
+from ecu.core import EcuCore
+from ecu.observer import AdaptiveObserver
+from sim_bus.cosim import run_cosimulation
+from sim_bus.plant import ClutchPlant
+from sim_bus.scenario import load_scenario, scenario_parameters
+
+SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml"
+
+
+def per_call_us(fn: Callable[[], object], n: int = 2000, repeats: int = 7) -> float:
+    """Median over ``repeats`` batches of the mean time of one call [µs]."""
+    fn()
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        samples.append((time.perf_counter() - t0) / n * 1e6)
+    return statistics.median(samples)
+
+
+def main(runs: int = 5) -> dict[str, float]:
+    scenario = load_scenario(SCENARIO)
+    plant_params, ecu_params = scenario_parameters(scenario)
+    run_cosimulation(scenario, plant_params, ecu_params)  # warm-up: JIT cache, imports
+    walls = [run_cosimulation(scenario, plant_params, ecu_params).wall_s for _ in range(runs)]
+    speed_median = scenario.duration_s / statistics.median(walls)
+    speed_best = scenario.duration_s / min(walls)
+    print(f"virtual time, {scenario.name} ({scenario.duration_s} s simulated, {runs} runs, one core):")
+    print(f"  speed: median {speed_median:.1f}x real time, best {speed_best:.1f}x "
+          f"(wall median {statistics.median(walls) * 1e3:.1f} ms); target >= 100x")
+    per_sample_us = statistics.median(walls) / (scenario.duration_s * 1000) * 1e6
+
+    contract = load_contract()
+    plant = ClutchPlant(plant_params, seed=1, y0_m=0.004)
+    k = [0]
+
+    def plant_step() -> None:
+        plant.do_step(k[0] * 1e-3, 1e-3)
+        k[0] += 1
+
+    obs = AdaptiveObserver(ecu_params, 0.004)
+    j = [0]
+
+    def observer_update() -> None:
+        obs.update(0.004, 10 * j[0])
+        j[0] += 1
+
+    ctrl = SwitchedController(ecu_params)
+    u = ControllerInput(target_m=0.0045, enabled=True, x1_m=0.004, x2_m_s=0.0, x3_j=74.0,
+                        p_a_pa=3.76e5, p_b_pa=1.013e5, theta=(4.0, 5.0), d_n_s_per_m=2000.0,
+                        committed_supply_j=0.0, committed_exhaust_j=0.0,
+                        supply_horizon_s=0.0025, exhaust_horizon_s=0.004)
+    core = EcuCore(ecu_params)
+    core.set_request(0.004, True)
+    codec = contract["ClutchPosition"]
+    valves = contract["ValveCommand"]
+    frame = codec.encode({"SensorStatus": 0, "PistonPosition": 4.0}, 1)
+    pieces = {
+        "plant do_step(1 ms)": per_call_us(plant_step),
+        "observer update (1 ms)": per_call_us(observer_update),
+        "controller call": per_call_us(lambda: ctrl(u)),
+        "ECU core step (observer + controller)": per_call_us(lambda: core.step(0.004)),
+        "encode ClutchPosition": per_call_us(
+            lambda: codec.encode({"SensorStatus": 0, "PistonPosition": 4.0}, 1)),
+        "decode ClutchPosition": per_call_us(lambda: codec.decode(frame)),
+        "encode ValveCommand": per_call_us(
+            lambda: valves.encode({"SupplyValve": 1, "ExhaustValve": 0}, 1)),
+    }
+    print(f"  per 1 ms sample in the co-simulation: {per_sample_us:.1f} us; of which (median "
+          f"per call):")
+    for name, us in pieces.items():
+        print(f"    {name:<40} {us:7.2f} us")
+    print("  bound: Python per-frame work (codec, node dispatch, event loop, trace) around "
+          "kernels that take ~1 us")
+    return {"speed_median_x": speed_median, "speed_best_x": speed_best,
+            "per_sample_us": per_sample_us, **pieces}
+
+
+if __name__ == "__main__":
+    main()

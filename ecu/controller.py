@@ -45,7 +45,9 @@ Choices the paper leaves open, and why:
   command 3.5 ms later. x3 and x1 are predicted to the moment the new command can act, with
   the air the commands already sent will still move (a Smith-predictor correction).
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
-  rest; control resumes when the error exceeds hold_exit_m or a new target arrives.
+  rest; control resumes when the error exceeds hold_exit_m or a new target arrives. For
+  targets outside ``precise_area_m`` (where the requirement is relaxed and one pulse moves
+  the piston about as far as the fine band) the wider relaxed bands apply.
 """
 
 from __future__ import annotations
@@ -142,9 +144,13 @@ class SwitchedController:
         new_target = self._target_m is None or abs(u.target_m - self._target_m) > 1e-7
         self._target_m = u.target_m
         error = abs(u.x1_m - u.target_m)
-        if self.mode == Mode.HOLD and not new_target and error <= c.hold_exit_m:
+        if c.precise_area_m[0] <= u.target_m <= c.precise_area_m[1]:
+            hold_enter, hold_exit = c.hold_enter_m, c.hold_exit_m
+        else:
+            hold_enter, hold_exit = c.relaxed_hold_enter_m, c.relaxed_hold_exit_m
+        if self.mode == Mode.HOLD and not new_target and error <= hold_exit:
             return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
-        if error < c.hold_enter_m and abs(u.x2_m_s) < c.rest_speed_m_s:
+        if error < hold_enter and abs(u.x2_m_s) < c.rest_speed_m_s:
             self.mode = Mode.HOLD
             return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
 

@@ -155,6 +155,11 @@ class ControllerParams:
     hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True, "valves closed within this, at rest"))
     hold_exit_m: float = field(metadata=_num(0.0, 0.01, "m", True, "control resumes outside this error"))
     rest_speed_m_s: float = field(metadata=_num(0.0, 1.0, "m/s", True, "at rest below this speed"))
+    precise_area_m: tuple[float, ...] = field(metadata={"lo": 0.0, "hi": 0.5, "unit": "m"})
+    relaxed_hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True,
+                                                      "hold_enter_m for targets outside the area"))
+    relaxed_hold_exit_m: float = field(metadata=_num(0.0, 0.01, "m", True,
+                                                     "hold_exit_m for targets outside the area"))
 
 
 @dataclass(frozen=True)
@@ -216,6 +221,11 @@ def _check_consistency(p: ParameterSet) -> None:
     c = p.controller
     if c.hold_enter_m > c.hold_exit_m:
         raise ParameterError(src, "controller.hold_enter_m", "must not exceed hold_exit_m")
+    if c.relaxed_hold_enter_m > c.relaxed_hold_exit_m:
+        raise ParameterError(src, "controller.relaxed_hold_enter_m",
+                             "must not exceed relaxed_hold_exit_m")
+    if len(c.precise_area_m) != 2 or c.precise_area_m[0] >= c.precise_area_m[1]:
+        raise ParameterError(src, "controller.precise_area_m", "must be [low, high] with low < high")
 
 
 def _type_name(value: object) -> str:

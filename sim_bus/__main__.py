@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import sys
 from collections.abc import Sequence
 
+from ecu.busconfig import add_bus_arguments
 from ecu.contract import ContractError, load_contract
 from ecu.params import ParameterError, load_parameters, parse_override
 
@@ -61,7 +63,6 @@ def cmd_openloop(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from sim_bus.cosim import run_cosimulation
     from sim_bus.report import build_report, format_table, write_plot, write_report
     from sim_bus.scenario import load_scenario, scenario_parameters
 
@@ -69,18 +70,79 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.seed is not None:
         scenario = dataclasses.replace(scenario, seed=args.seed)
     plant_params, ecu_params = scenario_parameters(scenario, args.params)
-    result = run_cosimulation(scenario, plant_params, ecu_params)
-    report = build_report(scenario, result.trace, result.wall_s,
-                          {"bus": {"bitrate": scenario.bitrate, "frames": result.bus_frames,
-                                   "load": round(result.bus_load, 4)}})
+    if args.realtime:
+        from ecu.busconfig import open_bus
+        from sim_bus.realtime_run import run_realtime
+
+        bus = open_bus(args)
+        try:
+            trace, wall_s = run_realtime(scenario, bus, load_contract(), args.wait)
+        finally:
+            bus.shutdown()
+        report = build_report(scenario, trace, wall_s, {"mode": "realtime",
+                                                        "bus": {"channel_info": bus.channel_info}})
+    else:
+        from sim_bus.cosim import run_cosimulation
+
+        result = run_cosimulation(scenario, plant_params, ecu_params)
+        report = build_report(scenario, result.trace, result.wall_s,
+                              {"mode": "virtual_time",
+                               "bus": {"bitrate": scenario.bitrate, "frames": result.bus_frames,
+                                       "load": round(result.bus_load, 4)}})
+        trace = result.trace
     print(format_table(report))
     if args.report:
         write_report(report, args.report)
         print(f"report: {args.report}")
     if args.plot:
-        write_plot(scenario, result.trace, args.plot)
+        write_plot(scenario, trace, args.plot)
         print(f"plot: {args.plot}")
     return 0 if report["passed"] else 1
+
+
+def cmd_plant(args: argparse.Namespace) -> int:
+    import signal
+
+    from ecu.busconfig import open_bus
+    from ecu.realtime import enter_realtime, freeze_garbage_collector
+    from sim_bus.plant import ClutchPlant
+    from sim_bus.plant_node import PlantNode
+    from sim_bus.plant_process import PlantProcess
+
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s plant %(levelname)s %(message)s")
+    params = _load_params(args)
+    bus = open_bus(args)
+    plant = ClutchPlant(params, seed=args.seed, noise=args.noise, y0_m=args.from_mm * 1e-3)
+    process = PlantProcess(bus, PlantNode(plant, load_contract(),
+                                          pressure_sensor=args.pressure_sensor))
+    plant.do_step(0.0, 1e-3)  # warm up (JIT-compiled kernels load now)
+    plant.set_state(ClutchPlant(params, seed=args.seed, noise=args.noise,
+                                y0_m=args.from_mm * 1e-3).get_state())
+    if args.realtime:
+        for warning in enter_realtime(args.rt_priority, True, args.cpu):
+            logging.getLogger("sim_bus.plant").warning("%s", warning)
+    freeze_garbage_collector()
+
+    def stop(signum: int, _frame: object) -> None:
+        process.stop_requested = True
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    logging.getLogger("sim_bus.plant").info("plant running on %s", bus.channel_info)
+    try:
+        summary = process.run(args.duration)
+    finally:
+        bus.shutdown()
+    print(summary.format(), flush=True)
+    return 0
+
+
+def cmd_hub(args: argparse.Namespace) -> int:
+    from sim_bus.hub import run_hub
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s hub %(levelname)s %(message)s")
+    return run_hub(args.host, args.port, args.bitrate, args.stats_interval, args.max_clients)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -115,7 +177,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--params", metavar="FILE", help="parameter file for plant and ECU "
                    "(default: the packaged ecu/data/actuator.yaml)")
+    p.add_argument("--realtime", action="store_true", help="play the scenario on a bus, on the "
+                   "wall clock, against a running plant and ECU (bus options below)")
+    p.add_argument("--wait", type=float, default=15.0, metavar="S",
+                   help="real time: wait this long for the plant and the ECU to appear")
+    add_bus_arguments(p)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("plant", help="the plant emulator on a bus, on the wall clock")
+    add_bus_arguments(p)
+    _add_param_options(p)
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--no-noise", dest="noise", action="store_false")
+    p.add_argument("--pressure-sensor", action="store_true",
+                   help="also send the optional PressureSensor frame")
+    p.add_argument("--from-mm", type=float, default=0.0, help="start at rest here")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--no-realtime", dest="realtime", action="store_false",
+                   help="do not ask for SCHED_FIFO / mlockall")
+    p.add_argument("--rt-priority", type=int, default=40)
+    p.add_argument("--cpu", type=int)
+    p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("hub", help="serve the software CAN bus (socketcand raw mode) on loopback")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=29536)
+    p.add_argument("--bitrate", type=float, help="pace each channel like a CAN bus of this "
+                   "bit rate (ID-priority arbitration); default: no pacing")
+    p.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
+                   help="log per-channel statistics every S seconds")
+    p.add_argument("--max-clients", type=int, default=64)
+    p.set_defaults(func=cmd_hub)
     return parser
 
 
@@ -123,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ParameterError, ContractError, ValueError) as exc:
+    except (ParameterError, ContractError, ValueError, ConnectionError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

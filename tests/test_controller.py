@@ -120,3 +120,11 @@ def test_chamber_b_pressure_enters_the_reference_air(params: ParameterSet) -> No
     a = params.actuator
     d = c.x3_ref_j(4e-3, THETA, P0) - c.x3_ref_j(4e-3, THETA, P0 - 4000.0)
     assert d == pytest.approx((V_A0 + A_A * 4e-3) * a.area_b_m2 * 4000.0 / A_A, rel=1e-9)
+
+
+def test_outside_the_area_the_hold_band_is_the_relaxed_one(params: ParameterSet) -> None:
+    """At 12 mm one pulse moves ~0.2 mm: 0.2 mm off is held there, but not at 4 mm."""
+    c = params.controller
+    off_mm = 0.5 * (c.hold_exit_m + c.relaxed_hold_enter_m) * 1e3
+    assert SwitchedController(params)(state(12.0 - off_mm, 12.0)).mode == Mode.HOLD
+    assert SwitchedController(params)(state(4.0 - off_mm, 4.0)).mode == Mode.W1

@@ -72,3 +72,9 @@ controller:
   hold_enter_m: 0.0001                 # valves closed within 0.1 mm, at rest
   hold_exit_m: 0.00016                 # control resumes beyond 0.16 mm (the band is 0.2)
   rest_speed_m_s: 0.002
+  # Outside the engage/disengage area the requirement is relaxed (0.5 mm) and the load curve
+  # is flat: one 1 ms pulse moves the piston ~0.2 mm at 12 mm, as much as the fine band, and
+  # the valves would chatter. There the hold band is wider.
+  precise_area_m: [0.003, 0.006]
+  relaxed_hold_enter_m: 0.00025
+  relaxed_hold_exit_m: 0.0004

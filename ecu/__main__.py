@@ -1,0 +1,100 @@
+"""``python -m ecu``: the clutch ECU service on any python-can bus.
+
+Examples::
+
+    python -m ecu --interface socketcand --channel clutch          # on the project's hub
+    python -m ecu --interface socketcan --channel vcan0            # on SocketCAN
+    CAN_INTERFACE=socketcan CAN_CHANNEL=can0 python -m ecu         # python-can's own config
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from ecu.busconfig import add_bus_arguments, open_bus
+from ecu.contract import ContractError, load_contract
+from ecu.core import EcuCore, Feedback
+from ecu.node import EcuNode
+from ecu.params import ParameterError, load_parameters, parse_override
+from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
+from ecu.service import EcuService
+
+log = logging.getLogger("ecu")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m ecu", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_bus_arguments(p)
+    g = p.add_argument_group("ECU")
+    g.add_argument("--params", metavar="FILE", help="parameter file (default: the packaged "
+                   "ecu/data/actuator.yaml)")
+    g.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override one parameter, e.g. observer.theta0=[5,9] (repeatable)")
+    g.add_argument("--feedback", choices=[f.value for f in Feedback], default="observer",
+                   help="feed the controller the observer (default) or a pressure sensor")
+    g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    g.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
+    g = p.add_argument_group("real time")
+    g.add_argument("--no-realtime", dest="realtime", action="store_false",
+                   help="do not ask for SCHED_FIFO / mlockall (default: ask, warn if refused)")
+    g.add_argument("--rt-priority", type=int, default=50)
+    g.add_argument("--cpu", type=int, help="pin the process to this CPU")
+    g.add_argument("--spin-us", type=float, default=0.0,
+                   help="spin this long before each deadline instead of sleeping (default 0: "
+                   "spinning helps on an idle machine and hurts a loaded one)")
+    g.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s ecu %(levelname)s %(message)s")
+    try:
+        params = load_parameters(args.params, dict(parse_override(s) for s in args.set),
+                                 override_source="--set")
+        contract = load_contract()
+        bus = open_bus(args)
+    except (ParameterError, ContractError, ConnectionError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # python-can's CanError and friends: name them, no traceback
+        print(f"error: cannot open the bus: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
+    node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract)
+    service = EcuService(bus, node, contract, WallClock(args.spin_us * 1e-6),
+                         realtime=False)
+    # warm up (JIT-compiled kernels load here, not in the first cycle), then real time
+    EcuCore(params).step(0.0)
+    if args.realtime:
+        warnings = enter_realtime(args.rt_priority, True, args.cpu)
+        for w in warnings:
+            log.warning("%s", w)
+        service.realtime = not any("SCHED_FIFO" in w for w in warnings)
+    freeze_garbage_collector()
+
+    def stop(signum: int, _frame: object) -> None:
+        service.stop_requested = True
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    log.info("ECU running on %s", bus.channel_info)
+    try:
+        summary = service.run(args.duration)
+    finally:
+        bus.shutdown()
+    print(summary.format(), flush=True)
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""Opening a python-can bus the way python-can users expect, for every service of the project.
+
+Options given on the command line win; whatever is not given comes from python-can's own
+configuration: the ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG``
+environment variables, then ``~/can.conf`` / ``~/.canrc`` (``--context`` picks a section).
+So ``socketcand`` on the project's hub, ``socketcan`` on ``vcan0`` or a truck's ``can0``, or
+any vendor interface work unchanged. For ``socketcand`` the project's defaults are filled
+in (host 127.0.0.1, port 29536, ``tcp_tune``), and the port is waited for, because the
+stock client otherwise busy-retries for 10 s with a warning per try.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import socket
+import time
+from typing import Any
+
+import can
+
+from ecu.params import ParameterError, yaml_load
+
+HUB_HOST = "127.0.0.1"
+HUB_PORT = 29536
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("CAN bus (python-can configuration)")
+    g.add_argument("--interface", "-i", help="python-can interface: socketcand (the hub), "
+                   "socketcan (vcan0, can0), virtual, pcan, kvaser, ... "
+                   "(default: CAN_INTERFACE or ~/.canrc)")
+    g.add_argument("--channel", "-c", help="channel: the hub's channel name, vcan0, can0, ... "
+                   "(default: CAN_CHANNEL or ~/.canrc)")
+    g.add_argument("--bitrate", "-b", type=int, help="bit rate, where the interface sets it")
+    g.add_argument("--bus-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra argument to can.Bus (repeatable), e.g. host=127.0.0.1, port=29536")
+    g.add_argument("--context", help="section of ~/.canrc to read")
+    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="wait this long for a socketcand server to accept (default 10 s)")
+
+
+def bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {}
+    for key in ("interface", "channel", "bitrate", "context"):
+        value = getattr(args, key, None)
+        if value is not None:
+            kwargs[key] = value
+    for item in args.bus_arg:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ParameterError("--bus-arg", item, "must look like key=value")
+        kwargs[key.strip()] = yaml_load(raw)
+    return kwargs
+
+
+def wait_for_port(host: str, port: int, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return
+        except OSError as exc:
+            if time.monotonic() > deadline:
+                raise ConnectionError(
+                    f"no socketcand server at {host}:{port} after {timeout_s} s ({exc})") from exc
+            time.sleep(0.05)
+
+
+def open_bus(args: argparse.Namespace, receive_own_messages: bool = False) -> can.BusABC:
+    """can.Bus from the command line and python-can's configuration (see the module doc)."""
+    kwargs = bus_kwargs(args)
+    config = can.util.load_config(config=dict(kwargs), context=kwargs.get("context"))
+    if config.get("interface") == "socketcand":
+        logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
+        kwargs.setdefault("host", config.get("host", HUB_HOST))
+        kwargs.setdefault("port", int(config.get("port", HUB_PORT)))
+        kwargs.setdefault("tcp_tune", True)
+        kwargs.setdefault("channel", config.get("channel") or "can0")
+        wait_for_port(kwargs["host"], int(kwargs["port"]), args.connect_timeout)
+    if receive_own_messages:
+        kwargs["receive_own_messages"] = True
+    return can.Bus(**kwargs)

@@ -1,0 +1,308 @@
+"""The embedded software bus: a socketcand raw-mode server on loopback.
+
+Every stock python-can client joins it with ``can.Bus(interface="socketcand",
+channel=NAME, host="127.0.0.1", port=29536, tcp_tune=True)``. The subset of the socketcand
+protocol (linux-can/socketcand, doc/protocol.md) served here:
+
+    server: < hi >
+    client: < open CHANNEL >             server: < ok >     (a channel exists once opened)
+    client: < rawmode >                  server: < ok >
+    client: < send ID DLC B0 B1 ... >    (ID hex, 3 digits standard / 8 extended; bytes hex)
+    server: < frame ID SECS.USECS DATAHEX >  to every *other* raw-mode client of the channel
+    client: < echo >                     server: < echo >
+
+Robustness: a line that is not a command, too long, or an invalid frame is answered with
+``< error REASON >`` (at most one log line per client), and the client stays; a client
+whose unsent data exceeds ``max_buffer_bytes`` (a reader too slow to keep up) is dropped so
+that memory stays bounded and nobody else waits; at most ``max_clients`` clients at once.
+Frames reach a newly raw-mode client only ``join_grace_s`` after its ``< ok >`` (the stock
+client reads the ``< ok >`` with one exact-match recv; a frame in the same read would fail
+its handshake).
+
+Pacing (``bitrate``): frames then leave the hub one at a time, each after the worst-case
+bit-stuffed time it would occupy a CAN wire at that bitrate, the lowest identifier first
+among those waiting: the hub behaves like a loaded bus.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import heapq
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+
+from ecu.contract import frame_time_s
+
+log = logging.getLogger("sim_bus.hub")
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 29536
+MAX_LINE = 128  # "< send 1FFFFFFF 8 ff ff ff ff ff ff ff ff >" is 43 characters
+
+
+@dataclass
+class ChannelStats:
+    frames: int = 0
+    bytes: int = 0
+    bits: float = 0.0
+    dropped_clients: int = 0
+    started: float = field(default_factory=time.monotonic)
+
+    def load(self, bitrate: float) -> float:
+        elapsed = max(time.monotonic() - self.started, 1e-9)
+        return self.bits / elapsed / bitrate
+
+
+class Channel:
+    def __init__(self, name: str, hub: Hub) -> None:
+        self.name = name
+        self.hub = hub
+        self.clients: set[Client] = set()
+        self.stats = ChannelStats()
+        self._pending: list[tuple[tuple[int, int, int], int, Client, int, bool, bytes]] = []
+        self._seq = 0
+        self._busy_until = 0.0
+        self._timer: asyncio.TimerHandle | None = None
+
+    def submit(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:
+        if self.hub.bitrate is None:
+            self._forward(sender, can_id, extended, data)
+            return
+        # arbitration: the 11 base bits first; a standard frame beats an extended frame with
+        # the same base identifier; then the 18 extension bits
+        key = (can_id >> 18, 1, can_id & 0x3FFFF) if extended else (can_id, 0, 0)
+        heapq.heappush(self._pending, (key, self._seq, sender, can_id, extended, data))
+        self._seq += 1
+        self._pump()
+
+    def _pump(self) -> None:
+        loop = asyncio.get_running_loop()
+        now = loop.time()
+        while self._pending and now >= self._busy_until:
+            _, _, sender, can_id, extended, data = heapq.heappop(self._pending)
+            assert self.hub.bitrate is not None
+            self._busy_until = max(now, self._busy_until) + frame_time_s(
+                len(data), self.hub.bitrate, extended)
+            self._forward(sender, can_id, extended, data)
+        if self._pending and self._timer is None:
+            self._timer = loop.call_at(self._busy_until, self._timer_fired)
+
+    def _timer_fired(self) -> None:
+        self._timer = None
+        self._pump()
+
+    def _forward(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:
+        now = time.time()
+        ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
+        line = f"< frame {ident} {int(now)}.{int(now * 1e6) % 1_000_000:06d} {data.hex().upper()} >"
+        encoded = line.encode("ascii")
+        self.stats.frames += 1
+        self.stats.bytes += len(data)
+        self.stats.bits += frame_time_s(len(data), 1.0, extended)
+        for client in tuple(self.clients):
+            if client is not sender:
+                client.deliver(encoded)
+
+
+class Client(asyncio.Protocol):
+    """One TCP connection, speaking the socketcand raw-mode subset."""
+
+    def __init__(self, hub: Hub) -> None:
+        self.hub = hub
+        self.transport: asyncio.Transport | None = None
+        self.peer = "?"
+        self.buffer = bytearray()
+        self.channel: Channel | None = None
+        self.raw_since: float | None = None
+        self.errors = 0
+        self.dropped = False
+
+    # -------------------------------------------------------------- asyncio callbacks
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.Transport)
+        self.transport = transport
+        self.peer = str(transport.get_extra_info("peername"))
+        if len(self.hub.clients) >= self.hub.max_clients:
+            log.warning("refusing %s: already %d clients", self.peer, self.hub.max_clients)
+            transport.write(b"< error too many clients >")
+            transport.close()
+            return
+        self.hub.clients.add(self)
+        with contextlib.suppress(OSError):
+            sock = transport.get_extra_info("socket")
+            if sock is not None:
+                import socket
+
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        transport.write(b"< hi >")
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.hub.clients.discard(self)
+        if self.channel is not None:
+            self.channel.clients.discard(self)
+
+    def data_received(self, data: bytes) -> None:
+        self.buffer += data
+        buf = self.buffer
+        while buf:
+            start = buf.find(b"<")
+            if start != 0:
+                # bytes before a command's '<' (or with none at all) are garbage
+                garbage = buf if start < 0 else buf[:start]
+                if garbage.strip():
+                    self._error("garbage outside < >")
+                del buf[:len(garbage)]
+                continue
+            end = buf.find(b">")
+            if end < 0:
+                if len(buf) > MAX_LINE:
+                    self._error("line too long")
+                    buf.clear()
+                break
+            if end > MAX_LINE:
+                self._error("line too long")
+            else:
+                self._command(bytes(buf[1:end]).decode("ascii", "replace").split())
+            del buf[:end + 1]
+
+    # -------------------------------------------------------------- protocol
+    def _command(self, words: list[str]) -> None:
+        if not words:
+            self._error("empty command")
+            return
+        verb = words[0]
+        if verb == "send" and self.raw_since is not None:
+            self._send(words)
+        elif verb == "open" and len(words) == 2 and self.channel is None:
+            self.channel = self.hub.channel(words[1])
+            self._write(b"< ok >")
+        elif verb == "rawmode" and self.channel is not None and self.raw_since is None:
+            self._write(b"< ok >")
+            self.raw_since = time.monotonic()
+            self.channel.clients.add(self)
+        elif verb == "echo":
+            self._write(b"< echo >")
+        else:
+            self._error(f"unexpected command {verb!r}")
+
+    def _send(self, words: list[str]) -> None:
+        assert self.channel is not None
+        try:
+            ident, dlc = words[1], int(words[2], 16)
+            can_id = int(ident, 16)
+            data = bytes(int(b, 16) for b in words[3:])
+        except (IndexError, ValueError):
+            self._error("malformed send")
+            return
+        extended = len(ident) > 3
+        if (not 0 <= dlc <= 8 or len(data) != dlc or any(b > 0xFF for b in data) or
+                can_id > (0x1FFFFFFF if extended else 0x7FF)):
+            self._error("invalid frame")
+            return
+        self.channel.submit(self, can_id, extended, data)
+
+    def deliver(self, line: bytes) -> None:
+        if self.raw_since is None or self.transport is None or self.dropped:
+            return
+        if time.monotonic() - self.raw_since < self.hub.join_grace_s:
+            return
+        if self.transport.get_write_buffer_size() > self.hub.max_buffer_bytes:
+            self.dropped = True
+            log.warning("dropping %s: %d bytes unsent (a reader too slow to keep up)",
+                        self.peer, self.transport.get_write_buffer_size())
+            if self.channel is not None:
+                self.channel.stats.dropped_clients += 1
+                self.channel.clients.discard(self)
+            self.transport.abort()
+            return
+        self.transport.write(line)
+
+    def _write(self, line: bytes) -> None:
+        if self.transport is not None:
+            self.transport.write(line)
+
+    def _error(self, reason: str) -> None:
+        self.errors += 1
+        if self.errors == 1:
+            log.warning("client %s: %s (further errors of this client not logged)",
+                        self.peer, reason)
+        self._write(f"< error {reason} >".encode("ascii", "replace"))
+
+
+class Hub:
+    """The server: channels by name, clients, limits."""
+
+    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+                 bitrate: float | None = None, max_clients: int = 64,
+                 max_buffer_bytes: int = 1 << 20, join_grace_s: float = 0.02) -> None:
+        self.host = host
+        self.port = port
+        self.bitrate = bitrate
+        self.max_clients = max_clients
+        self.max_buffer_bytes = max_buffer_bytes
+        self.join_grace_s = join_grace_s
+        self.channels: dict[str, Channel] = {}
+        self.clients: set[Client] = set()
+        self.server: asyncio.Server | None = None
+
+    def channel(self, name: str) -> Channel:
+        if name not in self.channels:
+            self.channels[name] = Channel(name, self)
+        return self.channels[name]
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.server = await loop.create_server(lambda: Client(self), self.host, self.port,
+                                               reuse_address=True)
+        if self.port == 0:
+            self.port = self.server.sockets[0].getsockname()[1]
+
+    def report(self) -> str:
+        lines = []
+        for name, ch in sorted(self.channels.items()):
+            load = f", load {100 * ch.stats.load(self.bitrate):.1f} %" if self.bitrate else ""
+            lines.append(f"channel {name}: {ch.stats.frames} frames, {ch.stats.bytes} data bytes"
+                         f"{load}, {len(ch.clients)} clients, "
+                         f"{ch.stats.dropped_clients} dropped")
+        return "\n".join(lines) or "no channel was opened"
+
+    async def serve(self, stop: asyncio.Event, stats_interval_s: float = 0.0) -> None:
+        await self.start()
+        log.info("hub listening on %s:%d%s", self.host, self.port,
+                 f", paced at {self.bitrate:.0f} bit/s" if self.bitrate else "")
+        try:
+            while not stop.is_set():
+                if stats_interval_s > 0:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(stop.wait(), stats_interval_s)
+                    log.info("%s", self.report())
+                else:
+                    await stop.wait()
+        finally:
+            assert self.server is not None
+            self.server.close()
+            for client in tuple(self.clients):
+                if client.transport is not None:
+                    client.transport.close()
+            await self.server.wait_closed()
+
+
+def run_hub(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, bitrate: float | None = None,
+            stats_interval_s: float = 0.0, max_clients: int = 64) -> int:
+    """Serve until SIGINT / SIGTERM; print the channel statistics at the end."""
+
+    async def main() -> Hub:
+        hub = Hub(host, port, bitrate, max_clients=max_clients)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await hub.serve(stop, stats_interval_s)
+        return hub
+
+    hub = asyncio.run(main())
+    print(hub.report(), flush=True)
+    return 0

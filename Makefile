@@ -19,9 +19,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sim_bus openloop --valve supply --duration 0.1 --mark 3 --mark 6
-	$(PY) -m sim_bus openloop --valve exhaust --duration 0.25 --from-mm 10 --mark 6 --mark 3 --mark 1
-	$(PY) -m sim_bus busload --bitrate 500000
+	$(PY) -m sim_bus demo scenarios/fig3-perturbed.yaml --out out
 
 # pytest exits 5 when it collected no test: that is a failure of this project, not a pass.
 test: $(STAMP)

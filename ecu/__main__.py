@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--feedback", choices=[f.value for f in Feedback], default="observer",
                    help="feed the controller the observer (default) or a pressure sensor")
     g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    g.add_argument("--watchdog-ms", type=float, default=3.0,
+                   help="close the valves when no position frame came for this long (default 3)")
     g.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     g = p.add_argument_group("real time")
     g.add_argument("--no-realtime", dest="realtime", action="store_false",
@@ -70,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract)
     service = EcuService(bus, node, contract, WallClock(args.spin_us * 1e-6),
-                         realtime=False)
+                         realtime=False, watchdog_s=args.watchdog_ms * 1e-3)
     # warm up (JIT-compiled kernels load here, not in the first cycle), then real time
     EcuCore(params).step(0.0)
     if args.realtime:

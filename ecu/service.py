@@ -4,9 +4,11 @@ Per received frame: ``EcuNode`` answers each ClutchPosition with a ValveCommand,
 once (rx -> tx latency is recorded). Around that, on absolute deadlines t0 + k·1 ms:
 
 * cycle lateness (wake-up time - deadline) is recorded;
-* the watchdog: when no position frame has arrived for ``watchdog_s`` (1.5 sample periods),
-  a valves-closed frame is sent (no air moves while the ECU is blind), the cycle counts as
-  late and the POSITION_TIMEOUT fault flag is set; control resumes with the next frame;
+* a cycle without a position frame (none for 1.5 sample periods) counts as late;
+* the watchdog (armed by the first position frame): when no position frame has arrived
+  for ``watchdog_s`` (3 ms by default), a
+  valves-closed frame is sent every cycle (no air moves while the ECU is blind) and the
+  POSITION_TIMEOUT fault flag is set; control resumes with the next frame;
 * no PositionRequest for ``request_timeout_s``: REQUEST_TIMEOUT is flagged, the last
   target is kept;
 * every 10 ms the ClutchECUStatus and ObserverEstimates frames.
@@ -65,7 +67,7 @@ class EcuService:
 
     def __init__(self, bus: can.BusABC, node: EcuNode, contract: BusContract,
                  clock: WallClock | None = None, realtime: bool = False,
-                 request_timeout_s: float = 0.1) -> None:
+                 watchdog_s: float = 0.003, request_timeout_s: float = 0.1) -> None:
         self.bus = bus
         self.node = node
         self.contract = contract
@@ -73,7 +75,8 @@ class EcuService:
         self.realtime = realtime
         self.period_s = contract["ClutchPosition"].cycle_s
         self.status_every = round(contract["ClutchECUStatus"].cycle_s / self.period_s)
-        self.watchdog_s = 1.5 * self.period_s
+        self.late_s = 1.5 * self.period_s
+        self.watchdog_s = watchdog_s
         self.request_timeout_s = request_timeout_s
         self.position_id = contract["ClutchPosition"].frame_id
         self.request_id = contract["PositionRequest"].frame_id
@@ -92,7 +95,7 @@ class EcuService:
         t0 = now()
         k = 1
         deadline = t0 + self.period_s
-        last_position = t0
+        last_position: float | None = None  # the watchdog is armed by the first position frame
         last_request = t0
         blind = False
         end = math.inf if duration_s is None else t0 + duration_s
@@ -101,14 +104,16 @@ class EcuService:
             if t >= deadline:
                 self.lateness.add(t - deadline)
                 self.cycles += 1
-                if t - last_position > self.watchdog_s:
+                silent = 0.0 if last_position is None else t - last_position
+                if silent > self.late_s:
                     self.late_cycles += 1
+                if silent > self.watchdog_s:
                     self.node.faults |= Fault.POSITION_TIMEOUT
                     if not blind:
                         self.watchdog_trips += 1
                         blind = True
                         log.warning("no position frame for %.1f ms: valves closed",
-                                    (t - last_position) * 1e3)
+                                    silent * 1e3)
                     self.send(*self.node.safe_state_frame())
                 if t - last_request > self.request_timeout_s:
                     self.node.faults |= Fault.REQUEST_TIMEOUT
@@ -130,11 +135,10 @@ class EcuService:
             answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data))
             for frame in answers:
                 self.send(*frame)
-            if msg.arbitration_id == self.position_id:
+            if msg.arbitration_id == self.position_id and answers:  # an accepted sample
+                self.latency.add(now() - t_rx)
                 last_position = t_rx
                 blind = False
-                if answers:
-                    self.latency.add(now() - t_rx)
             elif msg.arbitration_id == self.request_id:
                 last_request = t_rx
         self.send(*self.node.safe_state_frame())

@@ -199,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu", type=int)
     p.set_defaults(func=cmd_plant)
 
+    sub.add_parser("demo", help="hub, plant and ECU as processes, a scenario in real time "
+                   "(python -m sim_bus demo --help)", add_help=False)
+
     p = sub.add_parser("hub", help="serve the software CAN bus (socketcand raw mode) on loopback")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=29536)
@@ -212,6 +215,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["demo"]:
+        from sim_bus.demo import main as demo_main
+
+        return demo_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))

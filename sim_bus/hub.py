@@ -13,8 +13,9 @@ protocol (linux-can/socketcand, doc/protocol.md) served here:
 
 Robustness: a line that is not a command, too long, or an invalid frame is answered with
 ``< error REASON >`` (at most one log line per client), and the client stays; a client
-whose unsent data exceeds ``max_buffer_bytes`` (a reader too slow to keep up) is dropped so
-that memory stays bounded and nobody else waits; at most ``max_clients`` clients at once.
+whose unsent data exceeds ``max_buffer_bytes`` (a reader too slow to keep up; the kernel's
+send buffer per client is capped at ``socket_buffer_bytes`` too) is dropped so that memory
+stays bounded and nobody else waits; at most ``max_clients`` clients at once.
 Frames reach a newly raw-mode client only ``join_grace_s`` after its ``< ok >`` (the stock
 client reads the ``< ok >`` with one exact-match recv; a frame in the same read would fail
 its handshake).
@@ -31,6 +32,7 @@ import contextlib
 import heapq
 import logging
 import signal
+import socket
 import time
 from dataclasses import dataclass, field
 
@@ -134,9 +136,9 @@ class Client(asyncio.Protocol):
         with contextlib.suppress(OSError):
             sock = transport.get_extra_info("socket")
             if sock is not None:
-                import socket
-
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                # bound the kernel's share of a slow reader's backlog too
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.hub.socket_buffer_bytes)
         transport.write(b"< hi >")
 
     def connection_lost(self, exc: Exception | None) -> None:
@@ -237,13 +239,15 @@ class Hub:
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  bitrate: float | None = None, max_clients: int = 64,
-                 max_buffer_bytes: int = 1 << 20, join_grace_s: float = 0.02) -> None:
+                 max_buffer_bytes: int = 1 << 20, join_grace_s: float = 0.02,
+                 socket_buffer_bytes: int = 256 << 10) -> None:
         self.host = host
         self.port = port
         self.bitrate = bitrate
         self.max_clients = max_clients
         self.max_buffer_bytes = max_buffer_bytes
         self.join_grace_s = join_grace_s
+        self.socket_buffer_bytes = socket_buffer_bytes
         self.channels: dict[str, Channel] = {}
         self.clients: set[Client] = set()
         self.server: asyncio.Server | None = None
@@ -270,9 +274,14 @@ class Hub:
         return "\n".join(lines) or "no channel was opened"
 
     async def serve(self, stop: asyncio.Event, stats_interval_s: float = 0.0) -> None:
+        """Listen and serve until ``stop`` is set."""
         await self.start()
         log.info("hub listening on %s:%d%s", self.host, self.port,
                  f", paced at {self.bitrate:.0f} bit/s" if self.bitrate else "")
+        await self.serve_started(stop, stats_interval_s)
+
+    async def serve_started(self, stop: asyncio.Event, stats_interval_s: float = 0.0) -> None:
+        """Serve (``start`` already called) until ``stop`` is set, then close everything."""
         try:
             while not stop.is_set():
                 if stats_interval_s > 0:

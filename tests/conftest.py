@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 
 from ecu.contract import BusContract, load_contract
@@ -16,3 +18,8 @@ def params() -> ParameterSet:
 @pytest.fixture(scope="session")
 def contract() -> BusContract:
     return load_contract()
+
+
+# The stock socketcand client logs "Got incomplete message" at WARNING for every TCP read
+# that ends mid-frame (can-notes.md): normal under load, and it would drown the test log.
+logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)

@@ -1,0 +1,142 @@
+"""``make demo``: the hub, the plant emulator and the ECU as separate processes, a clutch
+sequence played on the wall clock, the per-step table, the ECU's latency summary, a plot.
+
+Every process is stopped when the demo ends, also when it is interrupted or fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from ecu.busconfig import open_bus, wait_for_port
+from ecu.contract import load_contract
+from ecu.params import _flatten
+from sim_bus.realtime_run import run_realtime
+from sim_bus.report import build_report, format_table, write_plot, write_report
+from sim_bus.scenario import Scenario, load_scenario
+
+CHANNEL = "clutch"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def set_args(overrides: dict[str, Any]) -> list[str]:
+    """A scenario's override mapping as ``--set key=value`` arguments."""
+    out = []
+    for key, value in _flatten(overrides):
+        out += ["--set", f"{key}={json.dumps(value)}"]
+    return out
+
+
+def ecu_args(scenario: Scenario) -> list[str]:
+    args = set_args(scenario.ecu)
+    if scenario.observer_initial is not None:
+        args += ["--set", f"observer.theta0={json.dumps(list(scenario.observer_initial.theta))}",
+                 "--set", f"observer.d0_n_s_per_m={scenario.observer_initial.D}"]
+    return [*args, "--feedback", scenario.feedback]
+
+
+class Processes:
+    """Child processes, stopped in reverse order on exit."""
+
+    def __init__(self) -> None:
+        self.children: list[tuple[str, subprocess.Popen[str]]] = []
+
+    def start(self, name: str, args: list[str], capture: bool = False) -> subprocess.Popen[str]:
+        proc = subprocess.Popen([sys.executable, *args], text=True,
+                                stdout=subprocess.PIPE if capture else None,
+                                stdin=subprocess.DEVNULL)
+        self.children.append((name, proc))
+        return proc
+
+    def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 10.0) -> str:
+        for n, proc in self.children:
+            if n == name:
+                if proc.poll() is None:
+                    proc.send_signal(sig)
+                try:
+                    out, _ = proc.communicate(timeout=timeout)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    out, _ = proc.communicate()
+                return out or ""
+        return ""
+
+    def stop_all(self) -> None:
+        for _, proc in reversed(self.children):
+            if proc.poll() is None:
+                proc.terminate()
+        for _, proc in reversed(self.children):
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True) -> int:
+    scenario = load_scenario(scenario_path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    port = free_port()
+    bus_args = ["-i", "socketcand", "-c", CHANNEL, "--bus-arg", f"port={port}"]
+    rt = [] if realtime_priority else ["--no-realtime"]
+    procs = Processes()
+    try:
+        print(f"demo: hub on 127.0.0.1:{port}, plant and ECU as separate processes, "
+              f"scenario {scenario.name}", flush=True)
+        procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port)], capture=True)
+        wait_for_port("127.0.0.1", port, 10.0)
+        procs.start("plant", ["-m", "sim_bus", "plant", *bus_args, "--seed", str(scenario.seed),
+                              "--from-mm", str(scenario.initial_position_mm), *rt,
+                              *(["--pressure-sensor"] if scenario.feedback == "pressure_sensor"
+                                else []), *set_args(scenario.plant)], capture=True)
+        procs.start("ecu", ["-m", "ecu", *bus_args, *rt, *ecu_args(scenario)], capture=True)
+        ns = argparse.Namespace(interface="socketcand", channel=CHANNEL, bitrate=None,
+                                context=None, bus_arg=[f"port={port}"], connect_timeout=10.0)
+        bus = open_bus(ns)
+        try:
+            trace, wall = run_realtime(scenario, bus, load_contract(), wait_s=20.0)
+        finally:
+            bus.shutdown()
+        report = build_report(scenario, trace, wall, {"mode": "realtime"})
+        print(format_table(report))
+        write_report(report, out_dir / "demo.json")
+        write_plot(scenario, trace, out_dir / "demo.png")
+        ecu_out = procs.stop("ecu")
+        plant_out = procs.stop("plant")
+        hub_out = procs.stop("hub", signal.SIGINT)
+        for text in (ecu_out, plant_out, hub_out):
+            if text.strip():
+                print(text.strip())
+        print(f"report: {out_dir / 'demo.json'}, plot: {out_dir / 'demo.png'}")
+        return 0 if report["passed"] else 1
+    except KeyboardInterrupt:
+        print("demo: interrupted, stopping the processes", file=sys.stderr)
+        return 130
+    finally:
+        procs.stop_all()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim_bus demo", description=__doc__)
+    p.add_argument("scenario", nargs="?", type=Path,
+                   default=Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml")
+    p.add_argument("--out", type=Path, default=Path("out"))
+    p.add_argument("--no-realtime", action="store_true",
+                   help="run the plant and the ECU without real-time priority")
+    args = p.parse_args(argv)
+    with contextlib.suppress(AttributeError):
+        os.nice(0)
+    return run_demo(args.scenario, args.out, not args.no_realtime)

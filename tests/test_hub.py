@@ -1,0 +1,236 @@
+"""The software bus hub with real sockets on loopback: stock clients, bad clients, limits."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from ecu.contract import frame_time_s
+from sim_bus.hub import Hub
+
+
+class HubThread:
+    """A hub on an ephemeral loopback port, served by its own event loop in a thread."""
+
+    def __init__(self, **kwargs: object) -> None:
+        self.hub = Hub(port=0, **kwargs)  # type: ignore[arg-type]
+        self.ready = threading.Event()
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self.stop_event: asyncio.Event | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+        assert self.ready.wait(5)
+
+    def _run(self) -> None:
+        async def main() -> None:
+            self.loop = asyncio.get_running_loop()
+            self.stop_event = asyncio.Event()
+            await self.hub.start()
+            self.ready.set()
+            await self.hub.serve_started(self.stop_event)
+
+        asyncio.run(main())
+
+    @property
+    def port(self) -> int:
+        return self.hub.port
+
+    def close(self) -> None:
+        assert self.loop is not None and self.stop_event is not None
+        self.loop.call_soon_threadsafe(self.stop_event.set)
+        self.thread.join(5)
+
+
+@pytest.fixture
+def hub() -> Iterator[HubThread]:
+    h = HubThread(join_grace_s=0.0)
+    yield h
+    h.close()
+
+
+def client(port: int, channel: str = "ch") -> can.BusABC:
+    return can.Bus(interface="socketcand", channel=channel, host="127.0.0.1", port=port,
+                   tcp_tune=True)
+
+
+def raw(port: int) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", port), timeout=2)
+    assert s.recv(64) == b"< hi >"
+    return s
+
+
+def expect(s: socket.socket, text: bytes) -> None:
+    got = b""
+    deadline = time.monotonic() + 2
+    while len(got) < len(text) and time.monotonic() < deadline:
+        got += s.recv(len(text) - len(got))
+    assert got == text
+
+
+def frames_received(bus: can.BusABC, n: int, timeout: float = 5.0) -> list[can.Message]:
+    out: list[can.Message] = []
+    deadline = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.1)
+        if msg is not None:
+            out.append(msg)
+    return out
+
+
+def test_handshake_and_echo_exactly_as_socketcand(hub: HubThread) -> None:
+    s = raw(hub.port)
+    s.sendall(b"< open vcan0 >")
+    expect(s, b"< ok >")
+    s.sendall(b"< rawmode >")
+    expect(s, b"< ok >")
+    s.sendall(b"< echo >")
+    expect(s, b"< echo >")
+    s.close()
+
+
+def test_every_other_client_gets_the_frame_and_the_sender_does_not(hub: HubThread) -> None:
+    buses = [client(hub.port) for _ in range(4)]
+    other_channel = client(hub.port, "elsewhere")
+    try:
+        time.sleep(0.05)
+        buses[0].send(can.Message(arbitration_id=0x08FF1021, data=b"\x01\x02\x03\x04",
+                                  is_extended_id=True))
+        buses[1].send(can.Message(arbitration_id=0x123, data=b"\xAA", is_extended_id=False))
+        for i, bus in enumerate(buses):
+            got = frames_received(bus, 2 if i > 1 else 1, timeout=2)
+            ids = sorted(m.arbitration_id for m in got)
+            expected = {0: [0x123], 1: [0x08FF1021]}.get(i, [0x123, 0x08FF1021])
+            assert ids == expected, i
+        assert other_channel.recv(timeout=0.2) is None  # channels are separate buses
+    finally:
+        for b in (*buses, other_channel):
+            b.shutdown()
+
+
+def test_garbage_overlong_and_invalid_lines_get_errors_and_nobody_else_notices(
+        hub: HubThread) -> None:
+    listener = client(hub.port)
+    bad = raw(hub.port)
+    try:
+        bad.sendall(b"< open ch >")
+        expect(bad, b"< ok >")
+        bad.sendall(b"< rawmode >")
+        expect(bad, b"< ok >")
+        for line, reason in [(b"hello there", b"garbage"),
+                             (b"< " + b"x" * 500 + b" >", b"too long"),
+                             (b"< send 123 9 1 2 3 4 5 6 7 8 9 >", b"invalid frame"),
+                             (b"< send 123 2 1 >", b"invalid frame"),
+                             (b"< send 800 1 1 >", b"invalid frame"),
+                             (b"< send zz 1 1 >", b"malformed"),
+                             (b"< fly >", b"unexpected command")]:
+            bad.sendall(line)
+            reply = bad.recv(200)
+            assert reply.startswith(b"< error ") and reason in reply, (line, reply)
+        bad.sendall(b"< send 123 2 de ad >")  # after all that, a good frame still works
+        got = frames_received(listener, 1)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x123, b"\xde\xad")]
+    finally:
+        bad.close()
+        listener.shutdown()
+
+
+def test_abrupt_disconnect_mid_line_leaves_the_others_running(hub: HubThread) -> None:
+    a, b = client(hub.port), client(hub.port)
+    s = raw(hub.port)
+    s.sendall(b"< open ch >< rawmode >< send 12")
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+    s.close()  # RST, mid-command
+    try:
+        time.sleep(0.05)
+        a.send(can.Message(arbitration_id=0x100, data=b"\x01", is_extended_id=False))
+        assert [m.arbitration_id for m in frames_received(b, 1)] == [0x100]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_slow_reader_is_dropped_and_the_others_get_everything() -> None:
+    h = HubThread(join_grace_s=0.0, max_buffer_bytes=64 * 1024, socket_buffer_bytes=16 * 1024)
+    sender, fast = client(h.port), client(h.port)
+    slow = raw(h.port)
+    slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    slow.sendall(b"< open ch >")
+    expect(slow, b"< ok >")
+    slow.sendall(b"< rawmode >")
+    expect(slow, b"< ok >")
+    n = 20_000
+    received = 0
+    done = threading.Event()
+
+    def reader() -> None:
+        nonlocal received
+        while received < n and not done.is_set():
+            if fast.recv(timeout=0.5) is not None:
+                received += 1
+
+    t = threading.Thread(target=reader)
+    t.start()
+    try:
+        t0 = time.monotonic()
+        for i in range(n):
+            sender.send(can.Message(arbitration_id=0x200 + (i % 256), data=bytes(8),
+                                    is_extended_id=False))
+            if i % 100 == 99:  # ~10,000 frames/s: a rate a Python reader keeps up with
+                time.sleep(max(0.0, t0 + (i + 1) / 10_000 - time.monotonic()))
+        t.join(60)
+        assert received == n  # the fast reader missed nothing
+        stats = h.hub.channels["ch"].stats
+        assert stats.dropped_clients == 1  # the one that never read
+        assert stats.frames == n
+    finally:
+        done.set()
+        t.join(5)
+        slow.close()
+        sender.shutdown()
+        fast.shutdown()
+        h.close()
+
+
+def test_client_cap() -> None:
+    h = HubThread(join_grace_s=0.0, max_clients=2)
+    a, b = raw(h.port), raw(h.port)
+    try:
+        c = socket.create_connection(("127.0.0.1", h.port), timeout=2)
+        assert c.recv(100).startswith(b"< error too many clients")
+        assert c.recv(100) == b""  # and closed
+        c.close()
+    finally:
+        a.close()
+        b.close()
+        h.close()
+
+
+def test_pacing_serialises_by_priority_and_takes_the_bit_time() -> None:
+    bitrate = 125_000
+    h = HubThread(join_grace_s=0.0, bitrate=bitrate)
+    tx, rx = raw(h.port), client(h.port)
+    try:
+        tx.sendall(b"< open ch >")
+        expect(tx, b"< ok >")
+        tx.sendall(b"< rawmode >")
+        expect(tx, b"< ok >")
+        time.sleep(0.05)
+        ids = [0x700, 0x300, 0x500, 0x100, 0x600, 0x200]
+        t0 = time.monotonic()
+        tx.sendall(b"".join(f"< send {i:03X} 8 0 0 0 0 0 0 0 0 >".encode() for i in ids))
+        got = frames_received(rx, len(ids))
+        elapsed = time.monotonic() - t0
+        # the first starts at once; the rest wait and leave lowest identifier first
+        assert [m.arbitration_id for m in got] == [0x700, 0x100, 0x200, 0x300, 0x500, 0x600]
+        # a lower bound only (it is what pacing guarantees): 5 frames had to wait their turn
+        assert elapsed >= 5 * frame_time_s(8, bitrate, extended=False)
+    finally:
+        tx.close()
+        rx.shutdown()
+        h.close()

@@ -7,11 +7,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import virtual_time
+import realtime_bench  # noqa: E402
+import virtual_time  # noqa: E402
 
 
 def main() -> int:
     virtual_time.main()
+    print()
+    realtime_bench.main(sys.argv[1:])
     return 0
 
 

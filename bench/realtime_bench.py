@@ -1,0 +1,223 @@
+"""Real-time figures: the hub's one-hop latency and throughput, the ECU's rx -> tx latency
+and cycle lateness with and without real-time priority. Printed side by side, never asserted.
+
+Every process binds or connects to 127.0.0.1 only; every load is bounded in count and time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ecu.busconfig import wait_for_port
+from ecu.contract import AliveCounter, load_contract
+
+HOST = "127.0.0.1"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((HOST, 0))
+        return int(s.getsockname()[1])
+
+
+def start_hub(port: int) -> subprocess.Popen[bytes]:
+    hub = subprocess.Popen([sys.executable, "-m", "sim_bus", "hub", "--port", str(port)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wait_for_port(HOST, port, 10)
+    return hub
+
+
+def stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGTERM) -> None:
+    proc.send_signal(sig)
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+# ------------------------------------------------------------------ hub latency
+def _receiver(port: int, n: int, ready: mp.Event, out: mp.Queue) -> None:  # type: ignore[type-arg]
+    import can
+
+    bus = can.Bus(interface="socketcand", channel="bench", host=HOST, port=port, tcp_tune=True)
+    ready.set()
+    lat = []
+    deadline = time.monotonic() + n / 1000 + 10
+    while len(lat) < n and time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.5)
+        if msg is not None and len(msg.data) == 8:
+            lat.append(time.monotonic_ns() - struct.unpack("<q", msg.data)[0])
+    bus.shutdown()
+    out.put(lat)
+
+
+def hub_latency(n: int = 5000, receivers: int = 3) -> dict[str, float]:
+    """A sender at 1 kHz and ``receivers`` stock python-can clients (4 clients in all),
+    each in its own process; one hop = send() in one process to recv() in another."""
+    import can
+
+    port = free_port()
+    hub = start_hub(port)
+    ctx = mp.get_context("spawn")
+    out: mp.Queue = ctx.Queue()  # type: ignore[type-arg]
+    readies = [ctx.Event() for _ in range(receivers)]
+    procs = [ctx.Process(target=_receiver, args=(port, n, r, out)) for r in readies]
+    for p in procs:
+        p.start()
+    for r in readies:
+        r.wait(20)
+    time.sleep(0.2)
+    bus = can.Bus(interface="socketcand", channel="bench", host=HOST, port=port, tcp_tune=True)
+    t0 = time.perf_counter()
+    for k in range(n):
+        deadline = t0 + k * 1e-3
+        while (rest := deadline - time.perf_counter()) > 0:
+            time.sleep(rest)
+        bus.send(can.Message(arbitration_id=0x08FF1021, is_extended_id=True,
+                             data=struct.pack("<q", time.monotonic_ns())))
+    lat = np.concatenate([np.array(out.get(timeout=60), dtype=float) for _ in procs]) / 1e3
+    for p in procs:
+        p.join(10)
+    bus.shutdown()
+    stop(hub, signal.SIGINT)
+    return {"hop_p50_us": float(np.percentile(lat, 50)), "hop_p99_us": float(np.percentile(lat, 99)),
+            "hop_max_us": float(lat.max()), "hop_samples": float(len(lat))}
+
+
+# ------------------------------------------------------------------ hub throughput
+def hub_throughput(n: int = 100_000) -> dict[str, float]:
+    """One raw sender writing pre-formatted frames as fast as the hub takes them, one raw
+    reader counting what arrives: frames/s through the hub (not through a Python client)."""
+    port = free_port()
+    hub = start_hub(port)
+
+    def handshake() -> socket.socket:
+        s = socket.create_connection((HOST, port))
+        s.recv(16)
+        s.sendall(b"< open bench >")
+        s.recv(16)
+        s.sendall(b"< rawmode >")
+        s.recv(16)
+        return s
+
+    rx, tx = handshake(), handshake()
+    time.sleep(0.1)
+    counted = 0
+    t_last = [0.0]
+
+    def reader() -> None:
+        nonlocal counted
+        rx.settimeout(5)
+        try:
+            while counted < n:
+                chunk = rx.recv(1 << 16)
+                if not chunk:
+                    break
+                counted += chunk.count(b"< frame")
+                t_last[0] = time.perf_counter()
+        except TimeoutError:
+            pass
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    line = b"< send 08FF1021 8 1 2 3 4 5 6 7 8 >"
+    t0 = time.perf_counter()
+    for _ in range(n // 1000):
+        tx.sendall(line * 1000)
+    thread.join(60)
+    elapsed = t_last[0] - t0
+    rx.close()
+    tx.close()
+    stop(hub, signal.SIGINT)
+    return {"frames_per_s": counted / elapsed if elapsed > 0 else float("nan"),
+            "frames_delivered": float(counted)}
+
+
+# ------------------------------------------------------------------ ECU latency
+def ecu_latency(duration_s: float, realtime: bool) -> dict[str, float]:
+    """Hub + plant + ECU processes, a driver stepping the target inside the area."""
+    import can
+
+    port = free_port()
+    hub = start_hub(port)
+    bus_args = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
+    rt = [] if realtime else ["--no-realtime"]
+    summary_file = Path(tempfile.mkstemp(suffix=".json")[1])
+    plant = subprocess.Popen([sys.executable, "-m", "sim_bus", "plant", *bus_args, *rt],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus_args, *rt,
+                            "--duration", str(duration_s + 2), "--summary-json", str(summary_file)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    contract = load_contract()
+    req = contract["PositionRequest"]
+    driver = can.Bus(interface="socketcand", channel="clutch", host=HOST, port=port,
+                     tcp_tune=True)
+    counter = AliveCounter()
+    t0 = time.perf_counter()
+    k = 0
+    while k * 0.01 < duration_s + 1.5:
+        while (rest := t0 + k * 0.01 - time.perf_counter()) > 0:
+            time.sleep(rest)
+        target = (3.5, 5.5, 4.0, 6.0, 3.0)[int(k * 0.01 / 0.3) % 5]
+        driver.send(can.Message(arbitration_id=req.frame_id, is_extended_id=True,
+                                data=req.encode({"Enable": 1, "TargetPosition": target},
+                                                counter.next())))
+        k += 1
+    ecu.wait(30)
+    driver.shutdown()
+    stop(plant)
+    stop(hub, signal.SIGINT)
+    summary = json.loads(summary_file.read_text())
+    summary_file.unlink()
+    return {key: float(v) for key, v in summary.items()}
+
+
+def main(argv: list[str] | None = None) -> dict[str, object]:
+    p = argparse.ArgumentParser()
+    p.add_argument("--ecu-seconds", type=float, default=10.0)
+    p.add_argument("--hop-frames", type=int, default=5000)
+    args = p.parse_args(argv)
+    print("hub (socketcand raw mode over loopback):")
+    lat = hub_latency(args.hop_frames)
+    print(f"  one hop at 1 kHz, 4 clients (1 sender, 3 receivers, separate processes): "
+          f"p50 {lat['hop_p50_us']:.0f} us, p99 {lat['hop_p99_us']:.0f} us, max "
+          f"{lat['hop_max_us']:.0f} us over {lat['hop_samples']:.0f} deliveries "
+          f"(target p99 < 200 us)")
+    thr = hub_throughput()
+    print(f"  throughput: {thr['frames_per_s']:.0f} frames/s ({thr['frames_delivered']:.0f} "
+          f"frames, one raw sender, one raw reader; target >= 20000)")
+    print(f"ECU on the hub with the plant, {args.ecu_seconds:.0f} s each:")
+    results = {}
+    for realtime in (True, False):
+        results[realtime] = ecu_latency(args.ecu_seconds, realtime)
+    print(f"  {'':34} {'real-time priority':>20} {'ordinary scheduling':>20}")
+    rows = [("rx -> tx latency p50 [us]", "latency_p50_us"),
+            ("rx -> tx latency p99 [us]", "latency_p99_us"),
+            ("rx -> tx latency max [us]", "latency_max_us"),
+            ("cycle lateness p99 [us]", "lateness_p99_us"),
+            ("cycle lateness p99.9 [us]", "lateness_p999_us"),
+            ("cycle lateness max [us]", "lateness_max_us"),
+            ("cycles", "cycles"), ("late cycles", "late_cycles"),
+            ("watchdog trips", "watchdog_trips")]
+    for label, key in rows:
+        print(f"  {label:<34} {results[True][key]:>20.0f} {results[False][key]:>20.0f}")
+    print(f"  (real-time priority granted: {bool(results[True]['realtime'])}; targets: "
+          f"latency p99 < 300 us, lateness p99.9 < 200 us with real-time priority)")
+    return {"hub_latency": lat, "hub_throughput": thr, "ecu": results}
+
+
+if __name__ == "__main__":
+    main()

@@ -32,7 +32,7 @@ bench: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check ecu sim_bus dbc tests bench
-	$(VENV)/bin/mypy ecu sim_bus dbc
+	$(VENV)/bin/mypy ecu sim_bus dbc bench
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

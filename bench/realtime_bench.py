@@ -18,6 +18,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -49,12 +50,18 @@ def stop(proc: subprocess.Popen[bytes], sig: int = signal.SIGTERM) -> None:
 
 
 # ------------------------------------------------------------------ hub latency
-def _receiver(port: int, n: int, ready: mp.Event, out: mp.Queue) -> None:  # type: ignore[type-arg]
+def _bus(port: int, channel: str = "bench"):  # type: ignore[no-untyped-def]
+    """A stock python-can socketcand client on the hub."""
     import can
 
-    bus = can.Bus(interface="socketcand", channel="bench", host=HOST, port=port, tcp_tune=True)
+    return can.Bus(interface="socketcand", channel=channel, host=HOST, port=port,
+                   tcp_tune=True)
+
+
+def _receiver(port: int, n: int, ready: Any, out: Any) -> None:
+    bus = _bus(port)
     ready.set()
-    lat = []
+    lat: list[int] = []
     deadline = time.monotonic() + n / 1000 + 10
     while len(lat) < n and time.monotonic() < deadline:
         msg = bus.recv(timeout=0.5)
@@ -65,8 +72,8 @@ def _receiver(port: int, n: int, ready: mp.Event, out: mp.Queue) -> None:  # typ
 
 
 def hub_latency(n: int = 5000, receivers: int = 3) -> dict[str, float]:
-    """A sender at 1 kHz and ``receivers`` stock python-can clients (4 clients in all),
-    each in its own process; one hop = send() in one process to recv() in another."""
+    """A sender at 1 kHz and ``receivers`` stock python-can clients (4 clients in all), each
+    in its own process; one hop = send() in one process to recv() in another."""
     import can
 
     port = free_port()
@@ -80,7 +87,7 @@ def hub_latency(n: int = 5000, receivers: int = 3) -> dict[str, float]:
     for r in readies:
         r.wait(20)
     time.sleep(0.2)
-    bus = can.Bus(interface="socketcand", channel="bench", host=HOST, port=port, tcp_tune=True)
+    bus = _bus(port)
     t0 = time.perf_counter()
     for k in range(n):
         deadline = t0 + k * 1e-3
@@ -95,6 +102,48 @@ def hub_latency(n: int = 5000, receivers: int = 3) -> dict[str, float]:
     stop(hub, signal.SIGINT)
     return {"hop_p50_us": float(np.percentile(lat, 50)), "hop_p99_us": float(np.percentile(lat, 99)),
             "hop_max_us": float(lat.max()), "hop_samples": float(len(lat))}
+
+
+def _tcp_echo_receiver(port: int, n: int, ready: Any, out: Any) -> None:
+    srv = socket.create_server((HOST, port))
+    ready.set()
+    conn, _ = srv.accept()
+    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    lat: list[int] = []
+    buf = b""
+    while len(lat) < n:
+        chunk = conn.recv(4096)
+        if not chunk:
+            break
+        buf += chunk
+        while len(buf) >= 8:
+            lat.append(time.monotonic_ns() - struct.unpack("<q", buf[:8])[0])
+            buf = buf[8:]
+    conn.close()
+    srv.close()
+    out.put(lat)
+
+
+def tcp_floor(n: int = 3000) -> dict[str, float]:
+    """The floor under any hop: plain TCP over loopback between two processes, no hub."""
+    port = free_port()
+    ctx = mp.get_context("spawn")
+    out: mp.Queue = ctx.Queue()  # type: ignore[type-arg]
+    ready = ctx.Event()
+    proc = ctx.Process(target=_tcp_echo_receiver, args=(port, n, ready, out))
+    proc.start()
+    ready.wait(20)
+    s = socket.create_connection((HOST, port))
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    t0 = time.perf_counter()
+    for k in range(n):
+        while (rest := t0 + k * 1e-3 - time.perf_counter()) > 0:
+            time.sleep(rest)
+        s.sendall(struct.pack("<q", time.monotonic_ns()))
+    lat = np.array(out.get(timeout=60), dtype=float) / 1e3
+    proc.join(10)
+    s.close()
+    return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99))}
 
 
 # ------------------------------------------------------------------ hub throughput
@@ -163,8 +212,7 @@ def ecu_latency(duration_s: float, realtime: bool) -> dict[str, float]:
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     contract = load_contract()
     req = contract["PositionRequest"]
-    driver = can.Bus(interface="socketcand", channel="clutch", host=HOST, port=port,
-                     tcp_tune=True)
+    driver = _bus(port, "clutch")
     counter = AliveCounter()
     t0 = time.perf_counter()
     k = 0
@@ -196,6 +244,13 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
           f"p50 {lat['hop_p50_us']:.0f} us, p99 {lat['hop_p99_us']:.0f} us, max "
           f"{lat['hop_max_us']:.0f} us over {lat['hop_samples']:.0f} deliveries "
           f"(target p99 < 200 us)")
+    lat2 = hub_latency(args.hop_frames, receivers=1)
+    print(f"  one hop at 1 kHz, 2 clients (1 sender, 1 receiver), for comparison: "
+          f"p50 {lat2['hop_p50_us']:.0f} us, p99 {lat2['hop_p99_us']:.0f} us, max "
+          f"{lat2['hop_max_us']:.0f} us")
+    floor = tcp_floor()
+    print(f"  floor, plain TCP between two processes at 1 kHz, no hub: p50 {floor['p50_us']:.0f} "
+          f"us, p99 {floor['p99_us']:.0f} us")
     thr = hub_throughput()
     print(f"  throughput: {thr['frames_per_s']:.0f} frames/s ({thr['frames_delivered']:.0f} "
           f"frames, one raw sender, one raw reader; target >= 20000)")
@@ -216,7 +271,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         print(f"  {label:<34} {results[True][key]:>20.0f} {results[False][key]:>20.0f}")
     print(f"  (real-time priority granted: {bool(results[True]['realtime'])}; targets: "
           f"latency p99 < 300 us, lateness p99.9 < 200 us with real-time priority)")
-    return {"hub_latency": lat, "hub_throughput": thr, "ecu": results}
+    return {"hub_latency": lat, "hub_latency_2_clients": lat2, "tcp_floor": floor,
+            "hub_throughput": thr,
+            "ecu": results}
 
 
 if __name__ == "__main__":

@@ -7,8 +7,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import realtime_bench  # noqa: E402
-import virtual_time  # noqa: E402
+import realtime_bench
+import virtual_time
 
 
 def main() -> int:

@@ -63,7 +63,8 @@ def main(runs: int = 5) -> dict[str, float]:
         j[0] += 1
 
     ctrl = SwitchedController(ecu_params)
-    u = ControllerInput(target_m=0.0045, enabled=True, x1_m=0.004, x2_m_s=0.0, x3_j=74.0,
+    u = ControllerInput(target_m=0.0045, enabled=True, x1_m=0.004, x2_m_s=0.0, ydot_m_s=0.0,
+                        x3_j=74.0,
                         p_a_pa=3.76e5, p_b_pa=1.013e5, theta=(4.0, 5.0), d_n_s_per_m=2000.0,
                         committed_supply_j=0.0, committed_exhaust_j=0.0,
                         supply_horizon_s=0.0025, exhaust_horizon_s=0.004)

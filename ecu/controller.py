@@ -20,9 +20,14 @@ Backstepping coordinates (14), with the physical sign::
 
 On ξ3 = 0 the design model is ξ̇1 = ξ2 - k·ξ1, M·ξ̇2 = -D·ξ2 - M·k²·ξ1 (Lyapunov function
 ½·M·k²·ξ1² + ½·M·ξ2² decreases as -M·k³·ξ1² - D·ξ2²): a position stiffness of D·k + M·k²
-[N/m]. k = 250 1/s gives 1.1e6 N/m, so a 0.2 mm error asks for 225 N, more than the 100 N
-Coulomb friction (a k sized for the design model alone, ~40 1/s, asks for 10 N and the piston
-sticks short of the target: reference/paper-reading-notes.md).
+[N/m]. k is chosen per target so that this stiffness is ``stiffness_ratio`` (2) times the
+actuator's own stiffness there with the valves closed (load slope + closed-chamber air
+spring, 3.5e5 N/m at 6 mm to 7e5 N/m at 3 mm): k ≈ 190-290 1/s, and a 0.2 mm error asks for
+140-280 N, more than the 100 N Coulomb friction. (A k sized for the design model alone,
+~40 1/s, asks for 10 N and the piston sticks short of the target:
+reference/paper-reading-notes.md. A fixed k over-corrects where the actuator is soft, near
+6 mm, and under-corrects where it is stiff; ratios 1.7-2.4 did equally well over a campaign
+of random sequences and parameter sets, 1.0 failed 5x more steps.)
 
 Laws::
 
@@ -36,16 +41,22 @@ Choices the paper leaves open, and why:
 
 * Ω1 (the stability region of w1) = {|ξ1| < omega1_position_m, |x2| < omega1_velocity_m_s}:
   near the target, where the backstepping law's linear position stiffness is valid.
-* w2's surface with α2/(λ2·M) ≈ x3* (750 J·kg / 10 kg for x3* ≈ 30-100 J) is, to first
-  order in ln(V_A/V_A*), "hold p_A at the target's equilibrium pressure p_A*": the piston is
-  then pushed towards x1* by A_A·p_A* - φ(x1)ᵀθ - A_A·P_0, which changes sign only at x1*.
+* w2's surface with α2 = 0 is x3 = x3*: put the final air in at once and let the air mass
+  place the piston (reference/paper-reading-notes.md), the fastest the valves allow. With
+  α2/(λ2·M) ≈ x3* it would be, to first order in ln(V_A/V_A*), "hold p_A at the target's
+  equilibrium pressure p_A*", which stalls the piston where the load curve is flat or falls
+  (beyond its peak near 9 mm a 12 mm target is never reached that way).
 * sgn on the 1 ms grid: |ξ3| (and |s|) below ``pulse_deadband_fraction`` of one pulse's
   air counts as 0 ("0 if ξ3 = 0" in (12)), otherwise the valves would chatter every cycle.
 * The commands in flight: a supply command acts 2 ms (+ bus latency) later, an exhaust
   command 3.5 ms later. x3 and x1 are predicted to the moment the new command can act, with
   the air the commands already sent will still move (a Smith-predictor correction).
+* Nudge: at rest outside the band with ξ3 inside the dead band (a wrong load model before
+  the adaptation has converged, or friction holding the piston), one 1 ms pulse towards the
+  target every ``nudge_interval_s``: position feedback with small pulses, whatever θ̂ says.
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
-  rest; control resumes when the error exceeds hold_exit_m or a new target arrives. For
+  rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
+  exceeds hold_exit_m or a new target arrives. For
   targets outside ``precise_area_m`` (where the requirement is relaxed and one pulse moves
   the piston about as far as the fine band) the wider relaxed bands apply.
 """
@@ -78,6 +89,7 @@ class ControllerInput:
     enabled: bool
     x1_m: float          # measured position
     x2_m_s: float        # estimated velocity
+    ydot_m_s: float      # filtered measured velocity (for "at rest")
     x3_j: float          # accumulated air p_A·V_A
     p_a_pa: float        # chamber A pressure (for the pulse size)
     p_b_pa: float        # chamber B pressure (estimated)
@@ -107,10 +119,13 @@ class SwitchedController:
         self.pulse_s = params.sensor.sample_period_s
         self.mode = Mode.OFF
         self._target_m: float | None = None
+        self._samples_since_pulse = 0
+        self._nudge_samples = max(1, round(self.c.nudge_interval_s / self.pulse_s))
 
     def reset(self) -> None:
         self.mode = Mode.OFF
         self._target_m = None
+        self._samples_since_pulse = 0
 
     def back_force_n(self, p_b_pa: float) -> float:
         """Force of chamber B and the rod side: A_B·p_B + A_0·P_0 [N] (= A_A·P_0 at p_B = P_0)."""
@@ -123,10 +138,30 @@ class SwitchedController:
         force = ph.load.force(target_m, theta) + self.back_force_n(p_b_pa)
         return ph.volume_a(target_m) * force / ph.p.area_a_m2
 
+    def natural_stiffness_n_per_m(self, target_m: float, theta: tuple[float, ...],
+                                  p_b_pa: float) -> float:
+        """The actuator's own stiffness at the target with the valves closed [N/m]:
+        d(φᵀθ̂)/dy + A_A²·p_A*/V_A(x1*) (load slope plus the closed chamber's isothermal air
+        spring, p_A* the pressure that holds the target)."""
+        ph = self.physics
+        a = ph.p
+        dy = 1e-5
+        slope = (ph.load.force(target_m + dy, theta) - ph.load.force(target_m - dy, theta)) / (2 * dy)
+        p_hold = (ph.load.force(target_m, theta) + self.back_force_n(p_b_pa)) / a.area_a_m2
+        return slope + a.area_a_m2**2 * p_hold / ph.volume_a(target_m)
+
+    def gain_k(self, target_m: float, theta: tuple[float, ...], d: float,
+               p_b_pa: float) -> float:
+        """k [1/s] with D̂·k + M·k² = stiffness_ratio · natural stiffness at the target."""
+        m = self.physics.p.mass_kg
+        stiffness = self.c.stiffness_ratio * max(
+            self.natural_stiffness_n_per_m(target_m, theta, p_b_pa), 1e3)
+        return (-d + math.sqrt(d * d + 4.0 * m * stiffness)) / (2.0 * m)
+
     def xi3_j(self, x1: float, x2: float, x3: float, target_m: float,
-              theta: tuple[float, ...], d: float, p_b_pa: float) -> float:
-        """ξ3 of eq. (14c), physical sign, chamber B at p̂_B [J]."""
-        ph, k = self.physics, self.c.k_per_s
+              theta: tuple[float, ...], d: float, p_b_pa: float, k: float) -> float:
+        """ξ3 of eq. (14c), physical sign, chamber B at p̂_B, backstepping gain k [J]."""
+        ph = self.physics
         a = ph.p
         xi1 = x1 - target_m
         xi2 = x2 + k * xi1
@@ -150,7 +185,8 @@ class SwitchedController:
             hold_enter, hold_exit = c.relaxed_hold_enter_m, c.relaxed_hold_exit_m
         if self.mode == Mode.HOLD and not new_target and error <= hold_exit:
             return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
-        if error < hold_enter and abs(u.x2_m_s) < c.rest_speed_m_s:
+        at_rest = abs(u.ydot_m_s) < c.rest_speed_m_s
+        if error < hold_enter and at_rest:
             self.mode = Mode.HOLD
             return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
 
@@ -165,8 +201,11 @@ class SwitchedController:
                      and abs(u.x2_m_s) < c.omega1_velocity_m_s)
         if in_omega1:
             self.mode = Mode.W1
-            xi3_s = self.xi3_j(x1_s, u.x2_m_s, x3_s, u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa)
-            xi3_e = self.xi3_j(x1_e, u.x2_m_s, x3_e, u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa)
+            k = self.gain_k(u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa)
+            xi3_s = self.xi3_j(x1_s, u.x2_m_s, x3_s, u.target_m, u.theta, u.d_n_s_per_m,
+                               u.p_b_pa, k)
+            xi3_e = self.xi3_j(x1_e, u.x2_m_s, x3_e, u.target_m, u.theta, u.d_n_s_per_m,
+                               u.p_b_pa, k)
         else:
             self.mode = Mode.W2
             log_ratio_s = math.log(ph.volume_a(x1_s) / ph.volume_a(u.target_m))
@@ -176,4 +215,12 @@ class SwitchedController:
             xi3_e = (c.lambda2 * (x3_e - x3_ref) - alpha_over_m * log_ratio_e) / c.lambda2
         supply = xi3_s < -c.pulse_deadband_fraction * pulse_in
         exhaust = not supply and xi3_e > c.pulse_deadband_fraction * pulse_out
+        if (in_omega1 and not supply and not exhaust and error > hold_exit and at_rest
+                and self._samples_since_pulse >= self._nudge_samples
+                and u.committed_supply_j == 0.0 and u.committed_exhaust_j == 0.0):
+            # at rest outside the band although ξ3 ~ 0: the load model is off (or friction
+            # holds the piston); position feedback with one small pulse towards the target
+            supply = u.x1_m < u.target_m
+            exhaust = not supply
+        self._samples_since_pulse = 0 if (supply or exhaust) else self._samples_since_pulse + 1
         return ControllerOutput(supply, exhaust, self.mode, xi3_s, x3_ref)

@@ -95,6 +95,7 @@ class EcuCore:
             theta, d = tuple(obs.state.theta), obs.state.d_n_s_per_m
         out = self.controller(ControllerInput(
             target_m=self.target_m, enabled=self.enabled, x1_m=y_measured_m, x2_m_s=x2,
+            ydot_m_s=obs.ydot_m_s,
             x3_j=x3, p_a_pa=p_a, p_b_pa=obs.p_b_pa, theta=theta, d_n_s_per_m=d,
             committed_supply_j=obs.committed_air_j(now, self._supply_horizon_ticks),
             committed_exhaust_j=obs.committed_air_j(now, self._exhaust_horizon_ticks),

@@ -144,7 +144,9 @@ class ObserverParams:
 class ControllerParams:
     """The dual-mode switched controller, eq. (11)-(14); the paper gives none of these."""
 
-    k_per_s: float = field(metadata=_num(0.0, 1e5, "1/s", True, "backstepping gain k"))
+    stiffness_ratio: float = field(metadata=_num(0.0, 100.0, "", True,
+                                                 "backstepping stiffness D k + M k^2 over the "
+                                                 "actuator's own stiffness at the target"))
     lambda2: float = field(metadata=_num(0.0, 1e6, "", True, "sliding surface weight of x3 error"))
     alpha2_j_kg: float = field(metadata=_num(0.0, 1e9, "J kg", False, "sliding surface weight of ln(V/V*)"))
     omega1_position_m: float = field(metadata=_num(0.0, 0.1, "m", True, "Ω1: |ξ1| below this"))
@@ -155,6 +157,8 @@ class ControllerParams:
     hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True, "valves closed within this, at rest"))
     hold_exit_m: float = field(metadata=_num(0.0, 0.01, "m", True, "control resumes outside this error"))
     rest_speed_m_s: float = field(metadata=_num(0.0, 1.0, "m/s", True, "at rest below this speed"))
+    nudge_interval_s: float = field(metadata=_num(0.0, 1.0, "s", True,
+                                                  "stuck outside the band: one pulse per this"))
     precise_area_m: tuple[float, ...] = field(metadata={"lo": 0.0, "hi": 0.5, "unit": "m"})
     relaxed_hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True,
                                                       "hold_enter_m for targets outside the area"))

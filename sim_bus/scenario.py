@@ -11,7 +11,7 @@ A scenario file (every key but ``name``, ``duration_s`` and ``reference`` has a 
       - {t_s: 0.1, position_mm: 12.0}
     observer_initial: {theta: [5, 9], D: 4500}   # default: the parameter file's theta0 / d0
     plant: {actuator: {coulomb_friction_n: 120}} # overrides of the plant's (true) parameters
-    ecu: {controller: {k_per_s: 150}}            # overrides of the ECU's parameters
+    ecu: {controller: {stiffness_ratio: 1.2}}            # overrides of the ECU's parameters
     feedback: observer                  # or pressure_sensor (paper Fig. 7 comparison)
     bitrate: 500000                     # of the simulated bus
     noise: true                         # sensor noise

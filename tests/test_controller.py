@@ -28,7 +28,7 @@ def state(x1_mm: float, target_mm: float, x3: float | None = None, x2: float = 0
     x1 = x1_mm * 1e-3
     x3 = holding_air_j(x1) if x3 is None else x3
     return ControllerInput(
-        target_m=target_mm * 1e-3, enabled=enabled, x1_m=x1, x2_m_s=x2, x3_j=x3,
+        target_m=target_mm * 1e-3, enabled=enabled, x1_m=x1, x2_m_s=x2, ydot_m_s=x2, x3_j=x3,
         p_a_pa=x3 / (V_A0 + A_A * x1), p_b_pa=P0, theta=THETA, d_n_s_per_m=D,
         committed_supply_j=committed_supply, committed_exhaust_j=0.0,
         supply_horizon_s=0.0025, exhaust_horizon_s=0.004)
@@ -36,16 +36,30 @@ def state(x1_mm: float, target_mm: float, x3: float | None = None, x2: float = 0
 
 def test_xi3_matches_a_hand_computation(params: ParameterSet) -> None:
     c = SwitchedController(params)
-    k = params.controller.k_per_s
     x1, target = 4.5e-3, 4.0e-3
+    k = c.gain_k(target, THETA, D, P0)
     xi1 = x1 - target
     xi2 = 0.0 + k * xi1
     force = load_n(x1) - D * k * xi1 + A_A * P0 - M * k * xi2
     by_hand = holding_air_j(x1) - (V_A0 + A_A * x1) / A_A * force
     assert by_hand == pytest.approx((V_A0 + A_A * x1) / A_A * (D * k + M * k * k) * xi1)
-    assert c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0) == pytest.approx(
+    assert c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0, k) == pytest.approx(
         by_hand, rel=1e-12)
     assert c.x3_ref_j(target, THETA, P0) == pytest.approx(holding_air_j(target), rel=1e-12)
+
+
+def test_gain_k_gives_the_asked_stiffness(params: ParameterSet) -> None:
+    """D·k + M·k² = ratio · (dφᵀθ/dy + A_A²·p*/V_A) at the target (hand-differentiated load)."""
+    c = SwitchedController(params)
+    y = 4.0e-3
+    slope = THETA[0] * 1000.0 * 500.0 * math.exp(-500.0 * y) - THETA[1] * 4000.0
+    p_hold = (load_n(y) + A_A * P0) / A_A
+    natural = slope + A_A**2 * p_hold / (V_A0 + A_A * y)
+    assert c.natural_stiffness_n_per_m(y, THETA, P0) == pytest.approx(natural, rel=1e-5)
+    k = c.gain_k(y, THETA, D, P0)
+    assert D * k + M * k * k == pytest.approx(params.controller.stiffness_ratio * natural, rel=1e-5)
+    # 0.2 mm off asks for more than the 100 N Coulomb friction
+    assert (D * k + M * k * k) * 0.2e-3 > params.actuator.coulomb_friction_n
 
 
 def test_near_and_above_the_target_w1_exhausts(params: ParameterSet) -> None:
@@ -61,7 +75,8 @@ def test_near_and_below_the_target_w1_supplies(params: ParameterSet) -> None:
 def test_w1_inside_half_a_pulse_closes_both_valves(params: ParameterSet) -> None:
     c = SwitchedController(params)
     x1, target = 4.3e-3, 4.0e-3
-    x3_zero = holding_air_j(x1) - c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0)
+    k = c.gain_k(target, THETA, D, P0)
+    x3_zero = holding_air_j(x1) - c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0, k)
     # ξ3 = 0.01 J; a 1 ms pulse moves ~0.4 (exhaust) to ~1 J (supply)
     out = c(state(4.3, 4.0, x3=x3_zero + 0.01))
     assert (out.mode, out.supply, out.exhaust) == (Mode.W1, False, False)
@@ -82,7 +97,8 @@ def test_air_in_flight_is_counted(params: ParameterSet) -> None:
     c = SwitchedController(params)
     target = 4.0e-3
     x1 = 3.9e-3
-    x3_zero = holding_air_j(x1) - c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0)
+    k = c.gain_k(target, THETA, D, P0)
+    x3_zero = holding_air_j(x1) - c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0, k)
     short = 0.8  # J: more than half a supply pulse (~1.06 J at 3.8 bar) short -> supply
     assert c(state(3.9, 4.0, x3=x3_zero - short)).supply
     # the same shortfall already on its way through a sent command: no new supply

@@ -63,7 +63,8 @@ observer:
 
 # The dual-mode switched controller, eq. (11)-(14). Choices and reasons in ecu/controller.py.
 controller:
-  k_per_s: 165.0                       # D k + M k^2 = 6.0e5 N/m: 0.2 mm asks for 120 N > F
+  stiffness_ratio: 2.0                 # k from D k + M k^2 = ratio x the actuator's own
+                                       # stiffness at the target (3.5e5 - 7e5 N/m)
   lambda2: 1.0
   alpha2_j_kg: 0.0                     # w2 surface = x3 -> x3*: the final air in one shot
   omega1_position_m: 0.003             # Omega1: within 3 mm of the target ...
@@ -72,6 +73,9 @@ controller:
   hold_enter_m: 0.0001                 # valves closed within 0.1 mm, at rest
   hold_exit_m: 0.00016                 # control resumes beyond 0.16 mm (the band is 0.2)
   rest_speed_m_s: 0.002
+  # Stuck outside the band with xi3 ~ 0 (a wrong load model, friction): one pulse towards
+  # the target per interval, long enough for the piston to answer a pulse (~1/omega ~ 5 ms).
+  nudge_interval_s: 0.008
   # Outside the engage/disengage area the requirement is relaxed (0.5 mm) and the load curve
   # is flat: one 1 ms pulse moves the piston ~0.2 mm at 12 mm, as much as the fine band, and
   # the valves would chatter. There the hold band is wider.

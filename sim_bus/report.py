@@ -84,11 +84,17 @@ def observer_figures(scenario: Scenario, trace: dict[str, np.ndarray]) -> dict[s
     return {
         "pA_rms_error_kPa": round(float(np.sqrt(np.mean(err**2))), 3) if len(err) else float("nan"),
         "pA_max_error_kPa": round(float(np.max(np.abs(err))), 3) if len(err) else float("nan"),
-        "load_force_error_N": round(float(trace["load_force_hat_n"][-1] - trace["load_force_n"][-1]), 2),
+        "load_force_error_N": _finite_or_none(
+            float(trace["load_force_hat_n"][-1] - trace["load_force_n"][-1]), 2),
         "theta_final": [round(float(trace["theta1_hat"][-1]), 4),
                         round(float(trace["theta2_hat"][-1]), 4)],
         "D_final": round(float(trace["d_hat"][-1]), 1),
     }
+
+
+def _finite_or_none(value: float, digits: int) -> float | None:
+    """None for a figure the run could not measure (the true load is not on a real bus)."""
+    return round(value, digits) if np.isfinite(value) else None
 
 
 def build_report(scenario: Scenario, trace: dict[str, np.ndarray], wall_s: float,
@@ -121,10 +127,11 @@ def format_table(report: dict[str, Any]) -> str:
             f"{'yes' if s['in_area'] else 'no':>5} {s['limit_s'] * 1e3:5.0f}ms {s['band_mm']:5.2f} "
             f"{settle:>8} {s['ss_error_mm']:7.3f}  {'pass' if s['passed'] else 'FAIL'}")
     o = report["observer"]
+    force = ("n/a (the true force is not on the bus)" if o["load_force_error_N"] is None
+             else f"{o['load_force_error_N']} N")
     lines.append(f"observer: p_A RMS error {o['pA_rms_error_kPa']} kPa (max "
                  f"{o['pA_max_error_kPa']} kPa) after the first step; load+friction force "
-                 f"error at the end {o['load_force_error_N']} N; theta {o['theta_final']}, "
-                 f"D {o['D_final']}")
+                 f"error at the end {force}; theta {o['theta_final']}, D {o['D_final']}")
     tm = report["timing"]
     lines.append(f"timing: {tm['simulated_s']} s simulated in {tm['wall_s']} s wall "
                  f"({tm['speed_x_real_time']}x real time)")
@@ -171,6 +178,9 @@ def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | st
     ax3b.legend(loc="upper right", fontsize=8)
     ax[4].plot(t, trace["load_force_n"], "k-", lw=1, label="load + friction (true)")
     ax[4].plot(t, trace["load_force_hat_n"], "C1--", lw=1, label="load + friction (estimate)")
+    if not np.isfinite(trace["load_force_n"]).any():
+        ax[4].text(0.5, 0.5, "true load + friction force: not on the bus (real-time run)",
+                   ha="center", va="center", transform=ax[4].transAxes)
     ax[4].set_ylabel("force [N]")
     ax[4].set_xlabel("time [s]")
     ax[4].legend(loc="upper right", fontsize=8)

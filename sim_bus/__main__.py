@@ -74,6 +74,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         from ecu.busconfig import open_bus
         from sim_bus.realtime_run import run_realtime
 
+        ignored = [key for key, value in (("plant", scenario.plant), ("ecu", scenario.ecu),
+                                          ("observer_initial", scenario.observer_initial))
+                   if value]
+        if scenario.feedback != "observer":
+            ignored.append("feedback")
+        if ignored:
+            print(f"warning: {scenario.source}: {', '.join(ignored)} cannot reach the plant and "
+                  f"ECU processes already on the bus; start them with the matching --set / "
+                  f"--feedback / --pressure-sensor options (python -m sim_bus demo does)",
+                  file=sys.stderr)
+
+        _enter_realtime(args, "sim_bus.run")
         bus = open_bus(args)
         try:
             trace, wall_s = run_realtime(scenario, bus, load_contract(), args.wait)
@@ -104,7 +116,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     import signal
 
     from ecu.busconfig import open_bus
-    from ecu.realtime import enter_realtime, freeze_garbage_collector
+    from ecu.realtime import freeze_garbage_collector
     from sim_bus.plant import ClutchPlant
     from sim_bus.plant_node import PlantNode
     from sim_bus.plant_process import PlantProcess
@@ -119,9 +131,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     plant.do_step(0.0, 1e-3)  # warm up (JIT-compiled kernels load now)
     plant.set_state(ClutchPlant(params, seed=args.seed, noise=args.noise,
                                 y0_m=args.from_mm * 1e-3).get_state())
-    if args.realtime:
-        for warning in enter_realtime(args.rt_priority, True, args.cpu):
-            logging.getLogger("sim_bus.plant").warning("%s", warning)
+    _enter_realtime(args, "sim_bus.plant")
     freeze_garbage_collector()
 
     def stop(signum: int, _frame: object) -> None:
@@ -142,7 +152,25 @@ def cmd_hub(args: argparse.Namespace) -> int:
     from sim_bus.hub import run_hub
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s hub %(levelname)s %(message)s")
+    _enter_realtime(args, "sim_bus.hub")
     return run_hub(args.host, args.port, args.bitrate, args.stats_interval, args.max_clients)
+
+
+def _add_realtime_options(p: argparse.ArgumentParser, priority: int) -> None:
+    p.add_argument("--no-realtime", dest="realtime", action="store_false",
+                   help="do not ask for SCHED_FIFO / mlockall (default: ask, warn if refused)")
+    p.add_argument("--rt-priority", type=int, default=priority,
+                   help=f"SCHED_FIFO priority (default {priority}; the ECU takes 50)")
+    p.add_argument("--cpu", type=int, help="pin the process to this CPU")
+
+
+def _enter_realtime(args: argparse.Namespace, logger: str) -> None:
+    """Real-time priority for a bus process, where permitted (a warning where not)."""
+    from ecu.realtime import enter_realtime
+
+    if args.realtime:
+        for warning in enter_realtime(args.rt_priority, True, args.cpu):
+            logging.getLogger(logger).warning("%s", warning)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -182,6 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", type=float, default=15.0, metavar="S",
                    help="real time: wait this long for the plant and the ECU to appear")
     add_bus_arguments(p)
+    _add_realtime_options(p, 30)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("plant", help="the plant emulator on a bus, on the wall clock")
@@ -193,10 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also send the optional PressureSensor frame")
     p.add_argument("--from-mm", type=float, default=0.0, help="start at rest here")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("--no-realtime", dest="realtime", action="store_false",
-                   help="do not ask for SCHED_FIFO / mlockall")
-    p.add_argument("--rt-priority", type=int, default=40)
-    p.add_argument("--cpu", type=int)
+    _add_realtime_options(p, 40)
     p.set_defaults(func=cmd_plant)
 
     sub.add_parser("demo", help="hub, plant and ECU as processes, a scenario in real time "
@@ -210,6 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
                    help="log per-channel statistics every S seconds")
     p.add_argument("--max-clients", type=int, default=64)
+    _add_realtime_options(p, 45)
     p.set_defaults(func=cmd_hub)
     return parser
 

@@ -7,9 +7,7 @@ Every process is stopped when the demo ends, also when it is interrupted or fail
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -20,6 +18,7 @@ from typing import Any
 from ecu.busconfig import open_bus, wait_for_port
 from ecu.contract import load_contract
 from ecu.params import _flatten
+from ecu.realtime import enter_realtime
 from sim_bus.realtime_run import run_realtime
 from sim_bus.report import build_report, format_table, write_plot, write_report
 from sim_bus.scenario import Scenario, load_scenario
@@ -96,13 +95,16 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
     try:
         print(f"demo: hub on 127.0.0.1:{port}, plant and ECU as separate processes, "
               f"scenario {scenario.name}", flush=True)
-        procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port)], capture=True)
+        procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port), *rt], capture=True)
         wait_for_port("127.0.0.1", port, 10.0)
         procs.start("plant", ["-m", "sim_bus", "plant", *bus_args, "--seed", str(scenario.seed),
                               "--from-mm", str(scenario.initial_position_mm), *rt,
                               *(["--pressure-sensor"] if scenario.feedback == "pressure_sensor"
                                 else []), *set_args(scenario.plant)], capture=True)
         procs.start("ecu", ["-m", "ecu", *bus_args, *rt, *ecu_args(scenario)], capture=True)
+        if realtime_priority:
+            for warning in enter_realtime(30, True, None):
+                print(f"demo: {warning}", file=sys.stderr)
         ns = argparse.Namespace(interface="socketcand", channel=CHANNEL, bitrate=None,
                                 context=None, bus_arg=[f"port={port}"], connect_timeout=10.0)
         bus = open_bus(ns)
@@ -137,6 +139,4 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-realtime", action="store_true",
                    help="run the plant and the ECU without real-time priority")
     args = p.parse_args(argv)
-    with contextlib.suppress(AttributeError):
-        os.nice(0)
     return run_demo(args.scenario, args.out, not args.no_realtime)

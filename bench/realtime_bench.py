@@ -34,8 +34,8 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_hub(port: int) -> subprocess.Popen[bytes]:
-    hub = subprocess.Popen([sys.executable, "-m", "sim_bus", "hub", "--port", str(port)],
+def start_hub(port: int, *extra: str) -> subprocess.Popen[bytes]:
+    hub = subprocess.Popen([sys.executable, "-m", "sim_bus", "hub", "--port", str(port), *extra],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wait_for_port(HOST, port, 10)
     return hub
@@ -197,13 +197,14 @@ def hub_throughput(n: int = 100_000) -> dict[str, float]:
 
 # ------------------------------------------------------------------ ECU latency
 def ecu_latency(duration_s: float, realtime: bool) -> dict[str, float]:
-    """Hub + plant + ECU processes, a driver stepping the target inside the area."""
+    """Hub + plant + ECU processes, a driver stepping the target inside the area; with
+    ``realtime`` the hub, the plant and the ECU ask for SCHED_FIFO, without it none does."""
     import can
 
     port = free_port()
-    hub = start_hub(port)
-    bus_args = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
     rt = [] if realtime else ["--no-realtime"]
+    hub = start_hub(port, *rt)
+    bus_args = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
     summary_file = Path(tempfile.mkstemp(suffix=".json")[1])
     plant = subprocess.Popen([sys.executable, "-m", "sim_bus", "plant", *bus_args, *rt],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

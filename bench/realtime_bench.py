@@ -196,7 +196,7 @@ def hub_throughput(n: int = 100_000) -> dict[str, float]:
 
 
 # ------------------------------------------------------------------ ECU latency
-def ecu_latency(duration_s: float, realtime: bool) -> dict[str, float]:
+def ecu_latency(duration_s: float, realtime: bool, spin_us: float = 0.0) -> dict[str, float]:
     """Hub + plant + ECU processes, a driver stepping the target inside the area; with
     ``realtime`` the hub, the plant and the ECU ask for SCHED_FIFO, without it none does."""
     import can
@@ -208,7 +208,7 @@ def ecu_latency(duration_s: float, realtime: bool) -> dict[str, float]:
     summary_file = Path(tempfile.mkstemp(suffix=".json")[1])
     plant = subprocess.Popen([sys.executable, "-m", "sim_bus", "plant", *bus_args, *rt],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus_args, *rt,
+    ecu = subprocess.Popen([sys.executable, "-m", "ecu", *bus_args, *rt, "--spin-us", str(spin_us),
                             "--duration", str(duration_s + 2), "--summary-json", str(summary_file)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     contract = load_contract()
@@ -256,10 +256,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     print(f"  throughput: {thr['frames_per_s']:.0f} frames/s ({thr['frames_delivered']:.0f} "
           f"frames, one raw sender, one raw reader; target >= 20000)")
     print(f"ECU on the hub with the plant, {args.ecu_seconds:.0f} s each:")
-    results = {}
-    for realtime in (True, False):
-        results[realtime] = ecu_latency(args.ecu_seconds, realtime)
-    print(f"  {'':34} {'real-time priority':>20} {'ordinary scheduling':>20}")
+    configs = {"real-time priority": (True, 0.0), "real-time + 300 us spin": (True, 300.0),
+               "ordinary scheduling": (False, 0.0)}
+    results = {name: ecu_latency(args.ecu_seconds, rt, spin) for name, (rt, spin) in configs.items()}
+    print(f"  {'':30}" + "".join(f"{name:>25}" for name in configs))
     rows = [("rx -> tx latency p50 [us]", "latency_p50_us"),
             ("rx -> tx latency p99 [us]", "latency_p99_us"),
             ("rx -> tx latency max [us]", "latency_max_us"),
@@ -269,9 +269,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
             ("cycles", "cycles"), ("late cycles", "late_cycles"),
             ("watchdog trips", "watchdog_trips")]
     for label, key in rows:
-        print(f"  {label:<34} {results[True][key]:>20.0f} {results[False][key]:>20.0f}")
-    print(f"  (real-time priority granted: {bool(results[True]['realtime'])}; targets: "
-          f"latency p99 < 300 us, lateness p99.9 < 200 us with real-time priority)")
+        print(f"  {label:<30}" + "".join(f"{results[name][key]:>25.0f}" for name in configs))
+    print(f"  (real-time priority granted: {bool(results['real-time priority']['realtime'])}; "
+          f"targets: latency p99 < 300 us, lateness p99.9 < 200 us with real-time priority)")
     return {"hub_latency": lat, "hub_latency_2_clients": lat2, "tcp_floor": floor,
             "hub_throughput": thr,
             "ecu": results}

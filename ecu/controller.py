@@ -51,6 +51,10 @@ Choices the paper leaves open, and why:
 * The commands in flight: a supply command acts 2 ms (+ bus latency) later, an exhaust
   command 3.5 ms later. x3 and x1 are predicted to the moment the new command can act, with
   the air the commands already sent will still move (a Smith-predictor correction).
+* A valve that would move the piston away from the target is opened only when the piston's
+  coasting position x1 + ẏ·anticipation_s is already beyond the band (an overshoot to
+  anticipate); otherwise such a command comes from the load model's error (θ̂ far off
+  before the adaptation has converged), not from a control need.
 * Nudge: at rest outside the band with ξ3 inside the dead band (a wrong load model before
   the adaptation has converged, or friction holding the piston), one 1 ms pulse towards the
   target every ``nudge_interval_s``: position feedback with small pulses, whatever θ̂ says.
@@ -215,6 +219,12 @@ class SwitchedController:
             xi3_e = (c.lambda2 * (x3_e - x3_ref) - alpha_over_m * log_ratio_e) / c.lambda2
         supply = xi3_s < -c.pulse_deadband_fraction * pulse_in
         exhaust = not supply and xi3_e > c.pulse_deadband_fraction * pulse_out
+        # a valve that moves the piston away from the target is only right when the piston
+        # would otherwise overshoot it: with the coasting position still short of the band,
+        # such a command comes from the load model's error, not from a control need
+        coast_m = u.x1_m + u.ydot_m_s * c.anticipation_s
+        supply = supply and coast_m < u.target_m + hold_exit
+        exhaust = exhaust and coast_m > u.target_m - hold_exit
         if (in_omega1 and not supply and not exhaust and error > hold_exit and at_rest
                 and self._samples_since_pulse >= self._nudge_samples
                 and u.committed_supply_j == 0.0 and u.committed_exhaust_j == 0.0):

@@ -157,6 +157,8 @@ class ControllerParams:
     hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True, "valves closed within this, at rest"))
     hold_exit_m: float = field(metadata=_num(0.0, 0.01, "m", True, "control resumes outside this error"))
     rest_speed_m_s: float = field(metadata=_num(0.0, 1.0, "m/s", True, "at rest below this speed"))
+    anticipation_s: float = field(metadata=_num(0.0, 1.0, "s", False,
+                                                "horizon of the coasting position x1 + ẏ·t"))
     nudge_interval_s: float = field(metadata=_num(0.0, 1.0, "s", True,
                                                   "stuck outside the band: one pulse per this"))
     precise_area_m: tuple[float, ...] = field(metadata={"lo": 0.0, "hi": 0.5, "unit": "m"})

@@ -144,3 +144,13 @@ def test_outside_the_area_the_hold_band_is_the_relaxed_one(params: ParameterSet)
     off_mm = 0.5 * (c.hold_exit_m + c.relaxed_hold_enter_m) * 1e3
     assert SwitchedController(params)(state(12.0 - off_mm, 12.0)).mode == Mode.HOLD
     assert SwitchedController(params)(state(4.0 - off_mm, 4.0)).mode == Mode.W1
+
+
+def test_no_valve_pushes_a_resting_piston_away_from_the_target(params: ParameterSet) -> None:
+    """0.9 mm short, at rest, with air that the (wrong) load model calls too much: no
+    exhaust; a nudge towards the target instead. Moving fast towards it, exhaust is right."""
+    too_much = holding_air_j(4.0e-3) + 3.0
+    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W1, True, False)
+    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=0.09))
+    assert (out.supply, out.exhaust) == (False, True)

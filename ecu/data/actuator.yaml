@@ -76,6 +76,9 @@ controller:
   # Stuck outside the band with xi3 ~ 0 (a wrong load model, friction): one pulse towards
   # the target per interval, long enough for the piston to answer a pulse (~1/omega ~ 5 ms).
   nudge_interval_s: 0.008
+  # Push away from the target only when the piston would coast past it within this time
+  # (~2/omega of the closed chamber).
+  anticipation_s: 0.01
   # Outside the engage/disengage area the requirement is relaxed (0.5 mm) and the load curve
   # is flat: one 1 ms pulse moves the piston ~0.2 mm at 12 mm, as much as the fine band, and
   # the valves would chatter. There the hold band is wider.

@@ -9,6 +9,8 @@ import logging
 import sys
 from collections.abc import Sequence
 
+import can
+
 from ecu.busconfig import add_bus_arguments
 from ecu.contract import ContractError, load_contract
 from ecu.params import ParameterError, load_parameters, parse_override
@@ -252,6 +254,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except (ParameterError, ContractError, ValueError, ConnectionError, RuntimeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except can.CanError as exc:
+        print(f"error: the bus: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
 
 

@@ -220,6 +220,8 @@ def ecu_latency(duration_s: float, realtime: bool, spin_us: float = 0.0) -> dict
     while k * 0.01 < duration_s + 1.5:
         while (rest := t0 + k * 0.01 - time.perf_counter()) > 0:
             time.sleep(rest)
+        while driver.recv(timeout=0.0) is not None:
+            pass  # a client that never reads is dropped by the hub (its backlog is capped)
         target = (3.5, 5.5, 4.0, 6.0, 3.0)[int(k * 0.01 / 0.3) % 5]
         driver.send(can.Message(arbitration_id=req.frame_id, is_extended_id=True,
                                 data=req.encode({"Enable": 1, "TargetPosition": target},

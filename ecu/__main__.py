@@ -95,6 +95,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(summary.format(), flush=True)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
+    if service.bus_error:
+        print(f"error: the bus failed: {service.bus_error}", file=sys.stderr)
+        return 1
     return 0
 
 

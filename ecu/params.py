@@ -327,7 +327,7 @@ def parse_override(text: str) -> tuple[str, Any]:
 def merge_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: str) -> dict[str, Any]:
     """Return a copy of ``data`` with dotted-key (or nested-mapping) overrides applied."""
     out = copy.deepcopy(data)
-    for dotted, value in _flatten(overrides):
+    for dotted, value in flatten_overrides(overrides):
         parts = dotted.split(".")
         node: Any = out
         for i, part in enumerate(parts[:-1]):
@@ -340,12 +340,13 @@ def merge_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: 
     return out
 
 
-def _flatten(mapping: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+def flatten_overrides(mapping: Mapping[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """``{"actuator": {"mass_kg": 9}}`` → ``[("actuator.mass_kg", 9)]`` (dotted keys pass)."""
     items: list[tuple[str, Any]] = []
     for key, value in mapping.items():
         dotted = f"{prefix}.{key}" if prefix else str(key)
         if isinstance(value, Mapping) and value:
-            items.extend(_flatten(value, dotted))
+            items.extend(flatten_overrides(value, dotted))
         else:
             items.append((dotted, value))
     return items
@@ -404,7 +405,7 @@ def load_parameters(
         _check_consistency(params)
         return params
     data = merge_overrides(data, overrides, override_source)
-    overridden = [key for key, _ in _flatten(overrides)]
+    overridden = [key for key, _ in flatten_overrides(overrides)]
     try:
         params = build(ParameterSet, data, str(path))
         params = dataclasses.replace(params, source=str(path))

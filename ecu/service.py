@@ -86,11 +86,26 @@ class EcuService:
         self.late_cycles = 0
         self.watchdog_trips = 0
         self.stop_requested = False
+        self.bus_error: str | None = None
 
     def send(self, frame_id: int, data: bytes) -> None:
         self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=True))
 
     def run(self, duration_s: float | None = None) -> ServiceSummary:
+        """Serve until stopped (or ``duration_s``); a lost bus ends the run with an error
+        logged and ``bus_error`` set, never with a traceback."""
+        try:
+            self._loop(duration_s)
+        except (can.CanError, OSError) as exc:
+            self.bus_error = f"{type(exc).__name__}: {exc}"
+            log.error("the bus failed: %s; stopping", self.bus_error)
+        try:
+            self.send(*self.node.safe_state_frame())
+        except (can.CanError, OSError) as exc:
+            log.error("could not send the final valves-closed frame: %s", exc)
+        return self.summary()
+
+    def _loop(self, duration_s: float | None) -> None:
         now = self.clock.now
         t0 = now()
         k = 1
@@ -141,8 +156,6 @@ class EcuService:
                 blind = False
             elif msg.arbitration_id == self.request_id:
                 last_request = t_rx
-        self.send(*self.node.safe_state_frame())
-        return self.summary()
 
     def summary(self) -> ServiceSummary:
         p50, p99 = self.latency.percentiles_us(50, 99)

@@ -12,8 +12,8 @@ class ValveDelayLine:
 
     ``command(tick, supply, exhaust)`` records a command given at ``tick``; ``advance(tick)``
     makes every command due by ``tick`` effective and returns the valve state for the tick;
-    ``state_at(tick)`` looks ahead (for ticks no further ahead than the shortest delay the
-    answer is final: every command that can act by then has been given).
+    ``next_change`` and ``open_ticks`` look ahead (for ticks no further ahead than the
+    shortest delay the answer is final: every command that can act by then has been given).
     """
 
     def __init__(self, supply_delay_ticks: int, exhaust_delay_ticks: int) -> None:
@@ -68,18 +68,6 @@ class ValveDelayLine:
                 open_ticks += stop - t
             counts.append(open_ticks)
         return counts[0], counts[1]
-
-    def state_at(self, tick: int) -> tuple[bool, bool]:
-        supply, exhaust = self.supply_open, self.exhaust_open
-        for due, value in self.supply_queue:
-            if due > tick:
-                break
-            supply = value
-        for due, value in self.exhaust_queue:
-            if due > tick:
-                break
-            exhaust = value
-        return supply, exhaust
 
     def snapshot(self) -> tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]:
         return (self.supply_open, self.exhaust_open, tuple(self.supply_queue),

@@ -147,7 +147,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     finally:
         bus.shutdown()
     print(summary.format(), flush=True)
-    return 0
+    return 1 if process.bus_error else 0
 
 
 def cmd_hub(args: argparse.Namespace) -> int:

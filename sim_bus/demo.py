@@ -17,7 +17,7 @@ from typing import Any
 
 from ecu.busconfig import open_bus, wait_for_port
 from ecu.contract import load_contract
-from ecu.params import _flatten
+from ecu.params import flatten_overrides
 from ecu.realtime import enter_realtime
 from sim_bus.realtime_run import run_realtime
 from sim_bus.report import build_report, format_table, write_plot, write_report
@@ -35,7 +35,7 @@ def free_port() -> int:
 def set_args(overrides: dict[str, Any]) -> list[str]:
     """A scenario's override mapping as ``--set key=value`` arguments."""
     out = []
-    for key, value in _flatten(overrides):
+    for key, value in flatten_overrides(overrides):
         out += ["--set", f"{key}={json.dumps(value)}"]
     return out
 

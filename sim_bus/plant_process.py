@@ -49,6 +49,7 @@ class PlantProcess:
         self.lateness = LatencyRecorder()
         self.late_samples = 0
         self.stop_requested = False
+        self.bus_error: str | None = None
 
     def _advance_to(self, t_rel: float) -> None:
         tick = math.ceil(t_rel / self.h - 1e-9)
@@ -56,6 +57,19 @@ class PlantProcess:
             self.plant.do_step(self.plant.t, (tick - self.plant.tick) * self.h)
 
     def run(self, duration_s: float | None = None) -> PlantSummary:
+        """Serve until stopped (or ``duration_s``); a lost bus ends the run with an error
+        logged, never with a traceback."""
+        try:
+            self._loop(duration_s)
+        except (can.CanError, OSError) as exc:
+            self.bus_error = f"{type(exc).__name__}: {exc}"
+            log.error("the bus failed: %s; stopping", self.bus_error)
+        p99 = self.lateness.percentiles_us(99)[0]
+        return PlantSummary(samples=self.node.samples, valve_frames=self.node.valve_frames,
+                            bad_frames=self.node.bad_frames, late_samples=self.late_samples,
+                            lateness_p99_us=p99, lateness_max_us=self.lateness.maximum * 1e6)
+
+    def _loop(self, duration_s: float | None) -> None:
         now = self.clock.now
         t0 = now()
         k = 0
@@ -87,7 +101,3 @@ class PlantProcess:
             if msg.arbitration_id == self.node.valve_codec.frame_id:
                 self._advance_to(now() - t0)
                 self.node.on_frame(msg.arbitration_id, bytes(msg.data))
-        p99 = self.lateness.percentiles_us(99)[0]
-        return PlantSummary(samples=self.node.samples, valve_frames=self.node.valve_frames,
-                            bad_frames=self.node.bad_frames, late_samples=self.late_samples,
-                            lateness_p99_us=p99, lateness_max_us=self.lateness.maximum * 1e6)

@@ -136,3 +136,22 @@ def test_a_faulty_sensor_sample_is_not_used(ecu: Running, contract: BusContract)
     assert answer is not None and answer["SupplyValve"] == 0 and answer["ExhaustValve"] == 0
     status = receive(ecu.tester, contract, "ClutchECUStatus", timeout=1.0)
     assert status is not None and int(status["FaultFlags"]) & Fault.SENSOR_STATUS
+
+
+def test_a_lost_bus_ends_the_service_cleanly(params: ParameterSet, contract: BusContract) -> None:
+    """The hub drops the ECU (a socket reset): an error is logged, a summary returned."""
+
+    class LostBus(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="lost")
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            raise ConnectionResetError(104, "Connection reset by peer")
+
+        def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+            raise can.CanOperationError("the socketcand server closed the connection")
+
+    service = EcuService(LostBus(), EcuNode(EcuCore(params), contract), contract)
+    summary = service.run(duration_s=1.0)
+    assert service.bus_error is not None and "closed the connection" in service.bus_error
+    assert summary.position_frames == 0

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import multiprocessing as mp
 import signal
 import socket
@@ -26,6 +27,8 @@ from ecu.busconfig import wait_for_port
 from ecu.contract import AliveCounter, load_contract
 
 HOST = "127.0.0.1"
+# the stock client logs every TCP read that ends mid-frame at WARNING (can-notes.md)
+logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
 
 
 def free_port() -> int:
@@ -59,6 +62,7 @@ def _bus(port: int, channel: str = "bench"):  # type: ignore[no-untyped-def]
 
 
 def _receiver(port: int, n: int, ready: Any, out: Any) -> None:
+    logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
     bus = _bus(port)
     ready.set()
     lat: list[int] = []

@@ -106,6 +106,12 @@ class EcuCore:
         self.last = out
         return out
 
+    def skip_samples(self, n: int) -> None:
+        """``n`` position samples were lost on the bus (their alive counters never came):
+        keep the sample clock, and so the valve delay line, aligned with the actuator's.
+        The observer is not integrated over the gap; it resumes from its last state."""
+        self.sample_index += n
+
     def estimates(self) -> EcuEstimates:
         s = self.observer.state
         return EcuEstimates(mode=self.last.mode, y_m=s.y_m, v_m_s=s.v_m_s,

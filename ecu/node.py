@@ -9,7 +9,9 @@ Reaction to bad input, frame by frame (the ECU never stops on a bad frame):
 
 * unknown identifier: ignored, counted;
 * wrong length or bad CRC: the frame is dropped, counted, and the matching fault flag set;
-* an alive counter that skips or repeats: counted (a repeat is dropped as stale);
+* an alive counter that skips or repeats: counted (a repeat is dropped as stale); lost
+  position samples advance the core's sample clock, so the observer's valve delays stay
+  aligned with the actuator's;
 * a sensor status other than OK, or a position outside the stroke: that sample is not fed
   to the observer; the ECU answers with both valves closed and sets the fault flag.
 
@@ -104,6 +106,8 @@ class EcuNode:
             return []
         if step > 0:
             self.counters.lost_frames[codec.name] = self.counters.lost_frames.get(codec.name, 0) + step
+            if codec.name == "ClutchPosition":
+                self.core.skip_samples(step)
         return handler(values)
 
     def _on_request(self, values: dict[str, float]) -> list[Frame]:

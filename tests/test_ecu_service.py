@@ -155,3 +155,15 @@ def test_a_lost_bus_ends_the_service_cleanly(params: ParameterSet, contract: Bus
     summary = service.run(duration_s=1.0)
     assert service.bus_error is not None and "closed the connection" in service.bus_error
     assert summary.position_frames == 0
+
+
+def test_lost_position_frames_keep_the_sample_clock_aligned(params: ParameterSet,
+                                                            contract: BusContract) -> None:
+    """Alive counter 0, 1, then 5: three samples lost; the core's clock jumps by three."""
+    node = EcuNode(EcuCore(params), contract)
+    pos = contract["ClutchPosition"]
+    for counter in (0, 1, 5):
+        node.on_frame(pos.frame_id, pos.encode({"SensorStatus": 0, "PistonPosition": 0.0},
+                                               counter))
+    assert node.counters.lost_frames == {"ClutchPosition": 3}
+    assert node.core.sample_index == 3 + 3

@@ -252,7 +252,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (ParameterError, ContractError, ValueError, ConnectionError, RuntimeError) as exc:
+    except (ParameterError, ContractError, ValueError, ConnectionError, RuntimeError,
+            OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except can.CanError as exc:

@@ -140,7 +140,10 @@ def format_table(report: dict[str, Any]) -> str:
 
 
 def write_report(report: dict[str, Any], path: Path | str) -> None:
-    Path(path).write_text(json.dumps(report, indent=2) + "\n")
+    """Write the JSON report, creating its folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2) + "\n")
 
 
 def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | str) -> None:
@@ -151,6 +154,7 @@ def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | st
     import matplotlib.pyplot as plt
 
     t = trace["t_s"]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(5, 1, figsize=(10, 12), sharex=True)
     ax[0].plot(t, trace["target_m"] * 1e3, "k-", lw=1, label="reference")
     ax[0].plot(t, trace["y_m"] * 1e3, "C0--", lw=1, label="position (true)")

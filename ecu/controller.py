@@ -55,6 +55,12 @@ Choices the paper leaves open, and why:
   coasting position x1 + ẏ·anticipation_s is already beyond the band (an overshoot to
   anticipate); otherwise such a command comes from the load model's error (θ̂ far off
   before the adaptation has converged), not from a control need.
+* Detuning: a lightly damped or heavy actuator can fall into a limit cycle, supply and
+  exhaust pulses alternating around the target at its mechanical period (~30 ms). Every
+  ``detune_reversals`` reversals of the valve direction since the last new target multiply
+  k by ``detune_factor``; a new target restores it. (``python -m sim_bus campaign --runs 80``,
+  seeds 1000 / 5000: 17 / 11 failed steps without, 11 / 10 with 6 reversals, 8 / 8 with 4;
+  4 also leaves the Fig. 3 steps closer to the band, so 6.)
 * Nudge: at rest outside the band with ξ3 inside the dead band (a wrong load model before
   the adaptation has converged, or friction holding the piston), one 1 ms pulse towards the
   target every ``nudge_interval_s``: position feedback with small pulses, whatever θ̂ says.
@@ -125,11 +131,19 @@ class SwitchedController:
         self._target_m: float | None = None
         self._samples_since_pulse = 0
         self._nudge_samples = max(1, round(self.c.nudge_interval_s / self.pulse_s))
+        self._last_direction = 0
+        self._reversals = 0
 
     def reset(self) -> None:
         self.mode = Mode.OFF
         self._target_m = None
         self._samples_since_pulse = 0
+
+    @property
+    def gain_scale(self) -> float:
+        """k is multiplied by detune_factor after every detune_reversals supply <-> exhaust
+        reversals since the last new target (a limit cycle lowers its own loop gain)."""
+        return float(self.c.detune_factor ** (self._reversals // self.c.detune_reversals))
 
     def back_force_n(self, p_b_pa: float) -> float:
         """Force of chamber B and the rod side: A_B·p_B + A_0·P_0 [N] (= A_A·P_0 at p_B = P_0)."""
@@ -182,6 +196,9 @@ class SwitchedController:
             return ControllerOutput(False, False, Mode.OFF, 0.0, x3_ref)
         new_target = self._target_m is None or abs(u.target_m - self._target_m) > 1e-7
         self._target_m = u.target_m
+        if new_target:
+            self._reversals = 0
+            self._last_direction = 0
         error = abs(u.x1_m - u.target_m)
         if c.precise_area_m[0] <= u.target_m <= c.precise_area_m[1]:
             hold_enter, hold_exit = c.hold_enter_m, c.hold_exit_m
@@ -205,7 +222,7 @@ class SwitchedController:
                      and abs(u.x2_m_s) < c.omega1_velocity_m_s)
         if in_omega1:
             self.mode = Mode.W1
-            k = self.gain_k(u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa)
+            k = self.gain_k(u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa) * self.gain_scale
             xi3_s = self.xi3_j(x1_s, u.x2_m_s, x3_s, u.target_m, u.theta, u.d_n_s_per_m,
                                u.p_b_pa, k)
             xi3_e = self.xi3_j(x1_e, u.x2_m_s, x3_e, u.target_m, u.theta, u.d_n_s_per_m,
@@ -233,4 +250,9 @@ class SwitchedController:
             supply = u.x1_m < u.target_m
             exhaust = not supply
         self._samples_since_pulse = 0 if (supply or exhaust) else self._samples_since_pulse + 1
+        direction = 1 if supply else -1 if exhaust else 0
+        if direction and self._last_direction and direction != self._last_direction:
+            self._reversals += 1
+        if direction:
+            self._last_direction = direction
         return ControllerOutput(supply, exhaust, self.mode, xi3_s, x3_ref)

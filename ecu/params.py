@@ -157,6 +157,8 @@ class ControllerParams:
     hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True, "valves closed within this, at rest"))
     hold_exit_m: float = field(metadata=_num(0.0, 0.01, "m", True, "control resumes outside this error"))
     rest_speed_m_s: float = field(metadata=_num(0.0, 1.0, "m/s", True, "at rest below this speed"))
+    detune_reversals: int = field(metadata={"doc": "valve reversals per detuning step"})
+    detune_factor: float = field(metadata=_num(0.0, 1.0, "", True, "k multiplier per step"))
     anticipation_s: float = field(metadata=_num(0.0, 1.0, "s", False,
                                                 "horizon of the coasting position x1 + ẏ·t"))
     nudge_interval_s: float = field(metadata=_num(0.0, 1.0, "s", True,
@@ -227,6 +229,8 @@ def _check_consistency(p: ParameterSet) -> None:
     c = p.controller
     if c.hold_enter_m > c.hold_exit_m:
         raise ParameterError(src, "controller.hold_enter_m", "must not exceed hold_exit_m")
+    if c.detune_reversals < 1:
+        raise ParameterError(src, "controller.detune_reversals", "must be at least 1")
     if c.relaxed_hold_enter_m > c.relaxed_hold_exit_m:
         raise ParameterError(src, "controller.relaxed_hold_enter_m",
                              "must not exceed relaxed_hold_exit_m")

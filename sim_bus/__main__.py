@@ -150,6 +150,17 @@ def cmd_plant(args: argparse.Namespace) -> int:
     return 1 if process.bus_error else 0
 
 
+def cmd_campaign(args: argparse.Namespace) -> int:
+    from sim_bus.campaign import format_campaign, run_campaign, write_campaign
+
+    result = run_campaign(args.runs, args.seed, args.jobs, args.params)
+    print(format_campaign(result))
+    if args.report:
+        write_campaign(result, args.report)
+        print(f"report: {args.report}")
+    return 0 if result["failed"] == 0 and not result["errors"] else 1
+
+
 def cmd_hub(args: argparse.Namespace) -> int:
     from sim_bus.hub import run_hub
 
@@ -226,6 +237,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     _add_realtime_options(p, 40)
     p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("campaign", help="random clutch sequences over random actuators, "
+                       "in virtual time on all cores")
+    p.add_argument("--runs", type=int, default=40)
+    p.add_argument("--seed", type=int, default=0, help="run i uses seed + i")
+    p.add_argument("--jobs", type=int, help="processes (default: one per core)")
+    p.add_argument("--params", metavar="FILE", help="the parameter file the draws vary")
+    p.add_argument("--report", metavar="OUT.json")
+    p.set_defaults(func=cmd_campaign)
 
     sub.add_parser("demo", help="hub, plant and ECU as processes, a scenario in real time "
                    "(python -m sim_bus demo --help)", add_help=False)

@@ -154,3 +154,15 @@ def test_no_valve_pushes_a_resting_piston_away_from_the_target(params: Parameter
     assert (out.mode, out.supply, out.exhaust) == (Mode.W1, True, False)
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=0.09))
     assert (out.supply, out.exhaust) == (False, True)
+
+
+def test_a_limit_cycle_detunes_the_gain_and_a_new_target_restores_it(
+        params: ParameterSet) -> None:
+    c = SwitchedController(params)
+    n = params.controller.detune_reversals
+    assert c.gain_scale == 1.0
+    for i in range(2 * n + 1):  # alternately short of and beyond the target: reversals
+        c(state(3.7 if i % 2 == 0 else 4.3, 4.0))
+    assert c.gain_scale == pytest.approx(params.controller.detune_factor ** 2)
+    c(state(3.7, 4.5))  # a new target
+    assert c.gain_scale == 1.0

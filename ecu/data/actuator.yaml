@@ -76,6 +76,10 @@ controller:
   # Stuck outside the band with xi3 ~ 0 (a wrong load model, friction): one pulse towards
   # the target per interval, long enough for the piston to answer a pulse (~1/omega ~ 5 ms).
   nudge_interval_s: 0.008
+  # A limit cycle around the target lowers its own gain: every 6 supply <-> exhaust
+  # reversals since the last new target, k x 0.7.
+  detune_reversals: 6
+  detune_factor: 0.7
   # Push away from the target only when the piston would coast past it within this time
   # (~2/omega of the closed chamber).
   anticipation_s: 0.01

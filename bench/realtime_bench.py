@@ -23,18 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from ecu.busconfig import wait_for_port
+from ecu.busconfig import free_port, wait_for_port
 from ecu.contract import AliveCounter, load_contract
 
 HOST = "127.0.0.1"
 # the stock client logs every TCP read that ends mid-frame at WARNING (can-notes.md)
 logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((HOST, 0))
-        return int(s.getsockname()[1])
 
 
 def start_hub(port: int, *extra: str) -> subprocess.Popen[bytes]:

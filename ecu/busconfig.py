@@ -54,6 +54,13 @@ def bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     return kwargs
 
 
+def free_port(host: str = HUB_HOST) -> int:
+    """A TCP port on ``host`` that nothing listens on now (for a hub of one's own)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
 def wait_for_port(host: str, port: int, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while True:

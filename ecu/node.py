@@ -20,6 +20,7 @@ Fault flags (ClutchECUStatus.FaultFlags) latch from one status frame to the next
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from enum import IntFlag
 
@@ -48,9 +49,9 @@ class NodeCounters:
     requests: int = 0
     unknown_frames: int = 0   # identifiers the DBC does not know
     ignored_frames: int = 0   # frames of the contract that are not for the ECU
-    bad_frames: dict[str, int] = field(default_factory=dict)
-    lost_frames: dict[str, int] = field(default_factory=dict)
-    stale_frames: dict[str, int] = field(default_factory=dict)
+    bad_frames: Counter[str] = field(default_factory=Counter)
+    lost_frames: Counter[str] = field(default_factory=Counter)
+    stale_frames: Counter[str] = field(default_factory=Counter)
     rejected_samples: int = 0
 
 
@@ -93,7 +94,7 @@ class EcuNode:
         try:
             values = codec.decode(data)
         except FrameError:
-            self.counters.bad_frames[codec.name] = self.counters.bad_frames.get(codec.name, 0) + 1
+            self.counters.bad_frames[codec.name] += 1
             if codec.name == "ClutchPosition":
                 self.faults |= Fault.POSITION_E2E
             elif codec.name == "PositionRequest":
@@ -102,10 +103,10 @@ class EcuNode:
         monitor = self._monitors[codec.name]
         step = monitor.update(int(values["AliveCounter"]))
         if step < 0:
-            self.counters.stale_frames[codec.name] = self.counters.stale_frames.get(codec.name, 0) + 1
+            self.counters.stale_frames[codec.name] += 1
             return []
         if step > 0:
-            self.counters.lost_frames[codec.name] = self.counters.lost_frames.get(codec.name, 0) + step
+            self.counters.lost_frames[codec.name] += step
             if codec.name == "ClutchPosition":
                 self.core.skip_samples(step)
         return handler(values)

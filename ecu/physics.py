@@ -70,9 +70,7 @@ class OrificeFlow:
 
     def __init__(self, cda_m2: float, gas_constant: float, temperature_k: float,
                  kappa: float) -> None:
-        self.cda_m2 = cda_m2
         self.coefficients = orifice_coefficients(cda_m2, gas_constant, temperature_k, kappa)
-        self.critical_ratio = float(self.coefficients[k.CRITICAL_RATIO])
 
     def __call__(self, p_up: float, p_down: float) -> float:
         """Mass flow from ``p_up`` to ``p_down`` [Pa]; negative when p_down > p_up."""
@@ -142,19 +140,6 @@ class ActuatorPhysics:
     def volume_b(self, y: float) -> float:
         """V_B(y) = V_B0 - A_B·y [m³]."""
         return self.p.volume_b0_m3 - self.p.area_b_m2 * y
-
-    def valve_flow(self, p_a: float, supply_open: bool, exhaust_open: bool) -> float:
-        """w_v: mass flow into chamber A [kg/s] = s·q_S(P_S→p_A) - e·q_E(p_A→P_0)."""
-        w = 0.0
-        if supply_open:
-            w += self.supply(self.p.supply_pressure_pa, p_a)
-        if exhaust_open:
-            w -= self.exhaust(p_a, self.p.ambient_pressure_pa)
-        return w
-
-    def vent_flow(self, p_b: float) -> float:
-        """w_r: mass flow into chamber B through its vent [kg/s], signed."""
-        return self.vent(self.p.ambient_pressure_pa, p_b)
 
     def holding_pressure_a(self, y: float, theta: tuple[float, ...] | None = None) -> float:
         """p_A that holds y at rest with p_B = P_0 and no friction [Pa]:

@@ -9,13 +9,12 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import socket
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
-from ecu.busconfig import open_bus, wait_for_port
+from ecu.busconfig import free_port, open_bus, wait_for_port
 from ecu.contract import load_contract
 from ecu.params import flatten_overrides
 from ecu.realtime import enter_realtime
@@ -24,12 +23,6 @@ from sim_bus.report import build_report, format_table, write_plot, write_report
 from sim_bus.scenario import Scenario, load_scenario
 
 CHANNEL = "clutch"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def set_args(overrides: dict[str, Any]) -> list[str]:

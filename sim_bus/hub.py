@@ -36,7 +36,7 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-from ecu.contract import frame_time_s
+from ecu.contract import frame_bits_worst_case, frame_time_s
 
 log = logging.getLogger("sim_bus.hub")
 
@@ -49,7 +49,7 @@ MAX_LINE = 128  # "< send 1FFFFFFF 8 ff ff ff ff ff ff ff ff >" is 43 characters
 class ChannelStats:
     frames: int = 0
     bytes: int = 0
-    bits: float = 0.0
+    bits: int = 0
     dropped_clients: int = 0
     started: float = field(default_factory=time.monotonic)
 
@@ -103,7 +103,7 @@ class Channel:
         encoded = line.encode("ascii")
         self.stats.frames += 1
         self.stats.bytes += len(data)
-        self.stats.bits += frame_time_s(len(data), 1.0, extended)
+        self.stats.bits += frame_bits_worst_case(len(data), extended)
         for client in tuple(self.clients):
             if client is not sender:
                 client.deliver(encoded)

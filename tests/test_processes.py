@@ -19,7 +19,7 @@ import can
 import pytest
 
 from dbc import DBC_PATH
-from ecu.busconfig import wait_for_port
+from ecu.busconfig import free_port, wait_for_port
 
 pytestmark = pytest.mark.realtime
 
@@ -38,11 +38,6 @@ def vcan_reason() -> str | None:
         return "no vcan0 interface (modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0)"
     return None
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def start(*args: str) -> subprocess.Popen[str]:

@@ -217,13 +217,14 @@ def ecu_latency(duration_s: float, realtime: bool, spin_us: float = 0.0) -> dict
     t0 = time.perf_counter()
     k = 0
     while k * 0.01 < duration_s + 1.5:
+        enable = int(k >= 1)  # Enable 0 first: the arming edge
         while (rest := t0 + k * 0.01 - time.perf_counter()) > 0:
             time.sleep(rest)
         while driver.recv(timeout=0.0) is not None:
             pass  # a client that never reads is dropped by the hub (its backlog is capped)
         target = (3.5, 5.5, 4.0, 6.0, 3.0)[int(k * 0.01 / 0.3) % 5]
         driver.send(can.Message(arbitration_id=req.frame_id, is_extended_id=True,
-                                data=req.encode({"Enable": 1, "TargetPosition": target},
+                                data=req.encode({"Enable": enable, "TargetPosition": target},
                                                 counter.next())))
         k += 1
     ecu.wait(30)
@@ -232,7 +233,10 @@ def ecu_latency(duration_s: float, realtime: bool, spin_us: float = 0.0) -> dict
     stop(hub, signal.SIGINT)
     summary = json.loads(summary_file.read_text())
     summary_file.unlink()
-    return {key: float(v) for key, v in summary.items()}
+    runner, node = summary["runner"], summary["node"]
+    return {**{key: float(v) for key, v in runner.items() if isinstance(v, int | float)},
+            "watchdog_trips": float(node["watchdog_trips"]),
+            "accepted_samples": float(node["accepted_samples"])}
 
 
 def main(argv: list[str] | None = None) -> dict[str, object]:
@@ -264,11 +268,11 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     rows = [("rx -> tx latency p50 [us]", "latency_p50_us"),
             ("rx -> tx latency p99 [us]", "latency_p99_us"),
             ("rx -> tx latency max [us]", "latency_max_us"),
-            ("cycle lateness p99 [us]", "lateness_p99_us"),
-            ("cycle lateness p99.9 [us]", "lateness_p999_us"),
-            ("cycle lateness max [us]", "lateness_max_us"),
-            ("cycles", "cycles"), ("late cycles", "late_cycles"),
-            ("watchdog trips", "watchdog_trips")]
+            ("tick lateness p99 [us]", "lateness_p99_us"),
+            ("tick lateness p99.9 [us]", "lateness_p999_us"),
+            ("tick lateness max [us]", "lateness_max_us"),
+            ("ticks", "ticks"), ("missed deadlines", "missed_deadlines"),
+            ("samples accepted", "accepted_samples"), ("watchdog trips", "watchdog_trips")]
     for label, key in rows:
         print(f"  {label:<30}" + "".join(f"{results[name][key]:>25.0f}" for name in configs))
     print(f"  (real-time priority granted: {bool(results['real-time priority']['realtime'])}; "

@@ -70,6 +70,12 @@ def main(runs: int = 5) -> dict[str, float]:
                         supply_horizon_s=0.0025, exhaust_horizon_s=0.004)
     core = EcuCore(ecu_params)
     core.set_request(0.004, True)
+    n = [0]
+
+    def core_step() -> None:
+        core.step(0.004, 10 * n[0])
+        n[0] += 1
+
     codec = contract["ClutchPosition"]
     valves = contract["ValveCommand"]
     frame = codec.encode({"SensorStatus": 0, "PistonPosition": 4.0}, 1)
@@ -77,7 +83,7 @@ def main(runs: int = 5) -> dict[str, float]:
         "plant do_step(1 ms)": per_call_us(plant_step),
         "observer update (1 ms)": per_call_us(observer_update),
         "controller call": per_call_us(lambda: ctrl(u)),
-        "ECU core step (observer + controller)": per_call_us(lambda: core.step(0.004)),
+        "ECU core step (observer + controller)": per_call_us(core_step),
         "encode ClutchPosition": per_call_us(
             lambda: codec.encode({"SensorStatus": 0, "PistonPosition": 4.0}, 1)),
         "decode ClutchPosition": per_call_us(lambda: codec.decode(frame)),

@@ -10,6 +10,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import signal
@@ -23,7 +24,7 @@ from ecu.core import EcuCore, Feedback
 from ecu.node import EcuNode
 from ecu.params import ParameterError, load_parameters, parse_override
 from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
-from ecu.service import EcuService
+from ecu.runner import WallClockRunner
 
 log = logging.getLogger("ecu")
 
@@ -40,8 +41,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--feedback", choices=[f.value for f in Feedback], default="observer",
                    help="feed the controller the observer (default) or a pressure sensor")
     g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    g.add_argument("--watchdog-ms", type=float, default=3.0,
-                   help="close the valves when no position frame came for this long (default 3)")
+    g.add_argument("--watchdog-ms", type=float,
+                   help="close the valves when no accepted position sample came for this long "
+                   "(default: safety.watchdog_s of the parameter file, 3 ms)")
+    g.add_argument("--request-timeout-ms", type=float,
+                   help="REQUEST_TIMEOUT when no accepted PositionRequest came for this long "
+                   "(default: safety.request_timeout_s, 100 ms)")
+    g.add_argument("--on-request-timeout", choices=("close", "keep"),
+                   help="close the valves and disarm (default), or keep the last target")
     g.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     g = p.add_argument_group("real time")
     g.add_argument("--no-realtime", dest="realtime", action="store_false",
@@ -70,33 +77,42 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # python-can's CanError and friends: name them, no traceback
         print(f"error: cannot open the bus: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
-    node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract)
-    service = EcuService(bus, node, contract, WallClock(args.spin_us * 1e-6),
-                         realtime=False, watchdog_s=args.watchdog_ms * 1e-3)
+    safety = params.safety
+    if args.watchdog_ms is not None:
+        safety = dataclasses.replace(safety, watchdog_s=args.watchdog_ms * 1e-3)
+    if args.request_timeout_ms is not None:
+        safety = dataclasses.replace(safety, request_timeout_s=args.request_timeout_ms * 1e-3)
+    if args.on_request_timeout is not None:
+        safety = dataclasses.replace(safety, request_timeout_action=args.on_request_timeout)
+    node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract, safety)
+    runner = WallClockRunner(bus, node, WallClock(args.spin_us * 1e-6))
     # warm up (JIT-compiled kernels load here, not in the first cycle), then real time
-    EcuCore(params).step(0.0)
+    EcuCore(params).step(0.0, 0)
     if args.realtime:
         warnings = enter_realtime(args.rt_priority, True, args.cpu)
         for w in warnings:
             log.warning("%s", w)
-        service.realtime = not any("SCHED_FIFO" in w for w in warnings)
+        runner.realtime = not any("SCHED_FIFO" in w for w in warnings)
     freeze_garbage_collector()
 
     def stop(signum: int, _frame: object) -> None:
-        service.stop_requested = True
+        runner.stop_requested = True
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
-    log.info("ECU running on %s", bus.channel_info)
+    log.info("ECU running on %s (disarmed until a PositionRequest Enable 0 -> 1)", bus.channel_info)
     try:
-        summary = service.run(args.duration)
+        summary = runner.run(args.duration)
     finally:
         bus.shutdown()
-    print(summary.format(), flush=True)
+    print(f"ECU summary: {node.counters.format()}; faults now: {node.describe_faults()}\n"
+          f"{summary.format_timing()}", flush=True)
     if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
-    if service.bus_error:
-        print(f"error: the bus failed: {service.bus_error}", file=sys.stderr)
+        Path(args.summary_json).write_text(json.dumps(
+            {"runner": summary.as_dict(), "node": dataclasses.asdict(node.counters)},
+            indent=2) + "\n")
+    if summary.bus_error:
+        print(f"error: the bus failed: {summary.bus_error}", file=sys.stderr)
         return 1
     return 0
 

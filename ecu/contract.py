@@ -32,6 +32,9 @@ from cantools.database.can import Message
 
 from dbc import DBC_PATH
 
+#: A CAN frame as the nodes see it: (29-bit identifier, data bytes).
+Frame = tuple[int, bytes]
+
 CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "AliveCounter"
 COUNTER_MODULO = 16
@@ -79,6 +82,10 @@ class FrameError(ValueError):
 
 class CrcError(FrameError):
     """The CRC-8 of a protected frame does not match its payload."""
+
+
+class RangeError(FrameError):
+    """A received signal lies outside its DBC range; the message names the signal."""
 
 
 def crc8_sae_j1850(data: bytes | bytearray, crc: int = 0xFF) -> int:
@@ -136,6 +143,19 @@ class SignalLayout:
     maximum: float
     unit: str
     mask: int  # (1 << length) - 1
+
+    @property
+    def raw_min(self) -> int:
+        return -(1 << (self.length - 1)) if self.signed else 0
+
+    @property
+    def raw_max(self) -> int:
+        return (1 << (self.length - 1)) - 1 if self.signed else self.mask
+
+    @property
+    def tolerance(self) -> float:
+        """Half a raw step: a value at the range's edge may round to either side."""
+        return 0.5 * abs(self.scale)
 
 
 @dataclass(frozen=True)
@@ -197,12 +217,15 @@ class MessageCodec:
         values: Mapping[str, float],
         counter: int | None = None,
         saturate: bool = False,
+        check_range: bool = True,
     ) -> bytes:
         """Encode physical ``values`` (every signal except CRC and AliveCounter) to bytes.
 
         For a protected message ``counter`` (0..15) is required and the CRC is computed.
         A value outside the signal's [minimum, maximum] is an error naming the message and
-        signal, unless ``saturate`` (for diagnostic frames whose estimates may leave the range).
+        signal, unless ``saturate`` (for diagnostic frames whose estimates may leave the range)
+        or not ``check_range`` (fault injection: a valid frame carrying an out-of-range value;
+        the raw value must still fit the signal's bits).
         """
         raw_frame = 0
         for sig in self._payload:
@@ -220,23 +243,29 @@ class MessageCodec:
             if not sig.minimum <= value <= sig.maximum:
                 if saturate and not math.isnan(value):
                     value = min(max(value, sig.minimum), sig.maximum)
-                else:
+                elif check_range or not math.isfinite(value):
                     raise ContractError(
                         f"{self.name}.{sig.name} = {value!r} {sig.unit} is outside "
                         f"[{sig.minimum}, {sig.maximum}]"
                     )
             raw = round((value - sig.offset) / sig.scale)
+            if not check_range and not sig.raw_min <= raw <= sig.raw_max:
+                raise ContractError(
+                    f"{self.name}.{sig.name} = {value!r} {sig.unit} does not fit in "
+                    f"{sig.length} bits")
             raw_frame |= (raw & sig.mask) << sig.start
         data = bytearray(raw_frame.to_bytes(self.dlc, "little"))
         if self.protected:
             data[0] = crc8_sae_j1850(self.data_id + data[1:])
         return bytes(data)
 
-    def decode(self, data: bytes | bytearray, check_crc: bool = True) -> dict[str, float]:
+    def decode(self, data: bytes | bytearray, check_crc: bool = True,
+               check_range: bool = False) -> dict[str, float]:
         """Decode bytes to physical values (CRC and AliveCounter included, as integers).
 
         Raises FrameError when the length is not the DLC, CrcError when a protected frame's
-        CRC does not match.
+        CRC does not match, RangeError (with ``check_range``) when a signal lies outside its
+        DBC [minimum, maximum].
         """
         if len(data) != self.dlc:
             raise FrameError(f"{self.name}: {len(data)} data bytes, the DBC says {self.dlc}")
@@ -253,7 +282,12 @@ class MessageCodec:
             raw = (raw_frame >> sig.start) & sig.mask
             if sig.signed and raw >> (sig.length - 1):
                 raw -= 1 << sig.length
-            out[sig.name] = raw * sig.scale + sig.offset if sig.scale != 1 or sig.offset else raw
+            value = raw * sig.scale + sig.offset if sig.scale != 1 or sig.offset else raw
+            if check_range and not sig.minimum - sig.tolerance <= value <= sig.maximum + sig.tolerance:
+                raise RangeError(
+                    f"{self.name}.{sig.name} = {value:g} {sig.unit} is outside its DBC range "
+                    f"[{sig.minimum:g}, {sig.maximum:g}]")
+            out[sig.name] = value
         return out
 
 
@@ -263,22 +297,39 @@ class AliveCounterMonitor:
     ``update(counter)`` returns the number of frames missing since the last one (0 when the
     counter advanced by exactly 1), or -1 when the counter did not advance (a stale or
     repeated frame). The first frame after ``reset`` is always accepted.
+
+    With the receive time ``t_s`` and the sender's ``period_s`` the gap is judged on the
+    clock too, so that a gap of 16 frames or more is not taken for a repeat (nor 17 lost
+    frames for 1): of the frame counts that the counter step allows (step, step + 16, ...),
+    the one closest to the time elapsed in periods is taken; a step of 0 is a repeat only
+    when less than half a counter cycle (8 periods) has passed.
     """
 
     def __init__(self) -> None:
         self.last: int | None = None
+        self.last_t: float | None = None
         self.lost = 0
         self.repeated = 0
 
     def reset(self) -> None:
         self.last = None
+        self.last_t = None
 
-    def update(self, counter: int) -> int:
+    def update(self, counter: int, t_s: float | None = None, period_s: float | None = None) -> int:
         last, self.last = self.last, counter
+        last_t, self.last_t = self.last_t, t_s
         if last is None:
             return 0
         step = (counter - last) % COUNTER_MODULO
-        if step == 0:
+        if t_s is not None and last_t is not None and period_s:
+            elapsed = (t_s - last_t) / period_s
+            if step == 0 and elapsed < COUNTER_MODULO / 2:
+                self.repeated += 1
+                self.last_t = last_t  # a repeat does not move the time of the last frame
+                return -1
+            cycles = max(round((elapsed - step) / COUNTER_MODULO), 1 if step == 0 else 0)
+            step += COUNTER_MODULO * cycles
+        elif step == 0:
             self.repeated += 1
             return -1
         self.lost += step - 1

@@ -82,13 +82,14 @@ from ecu.physics import ActuatorPhysics
 
 
 class Mode(IntEnum):
-    """Controller mode, as in the ClutchECUStatus frame."""
+    """Mode, as in the ClutchECUStatus frame (FAULT and DISARMED are set by ``ecu.node``)."""
 
     OFF = 0
     HOLD = 1
     W1 = 2
     W2 = 3
     FAULT = 4
+    DISARMED = 5
 
 
 @dataclass(frozen=True)
@@ -138,6 +139,8 @@ class SwitchedController:
         self.mode = Mode.OFF
         self._target_m = None
         self._samples_since_pulse = 0
+        self._last_direction = 0
+        self._reversals = 0
 
     @property
     def gain_scale(self) -> float:

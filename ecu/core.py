@@ -1,24 +1,31 @@
 """The ECU core: one position sample in, one valve command out; observer and controller inside.
 
-Driven the same way by the real-time service loop and by the virtual-time co-simulation.
-No frames here (``ecu.node`` maps frames to this), no clock (time is the sample count).
+Driven the same way in real time and in virtual time. No frames here (``ecu.node`` maps
+frames to this) and no clock: time comes in with each sample, as the integration tick n of
+its receive time (h = 0.1 ms).
 
-Timing of one sample k (t_k = k·T, T = 1 ms, h = 0.1 ms, integration tick = t/h):
+Timing of one sample received at tick n (T = 1 ms, the sample period):
 
-1. the observer takes y(t_k) and integrates [t_k, t_k + T) with y held (sample-and-hold);
-2. the controller decides u_k from the estimates at t_k + T and the air the commands already
-   sent will still move before u_k can act (u_k acts at t_k + delay + bus latency);
-3. u_k is recorded in the observer's valve delay line and returned.
+1. the observer takes y and integrates from where it stands to n + T with y held
+   (sample-and-hold), so the real time between samples is integrated over;
+2. the controller decides u from the estimates at n + T and the air the commands already
+   sent will still move before u can act (u acts at n + delay + bus latency);
+3. u is recorded in the observer's valve delay line at n and returned.
+
+Every other valve state the ECU puts on the bus (valves closed by a fault, the watchdog,
+a rejected sample, disarming) is recorded too (``command_closed``), so the observer
+integrates the air that really flows.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import StrEnum
 
 from ecu.controller import ControllerInput, ControllerOutput, Mode, SwitchedController
 from ecu.observer import AdaptiveObserver
-from ecu.params import ParameterSet
+from ecu.params import ParameterSet, SafetyParams
 
 
 class Feedback(StrEnum):
@@ -59,7 +66,6 @@ class EcuCore:
         self._exhaust_horizon_ticks = self.observer.valves.exhaust_delay_ticks - self.sample_ticks
         self._supply_horizon_s = self.observer.valves.supply_delay_ticks * h
         self._exhaust_horizon_s = self.observer.valves.exhaust_delay_ticks * h
-        self.sample_index = 0
         self.started = False
         self.target_m = 0.0
         self.enabled = False
@@ -69,19 +75,26 @@ class EcuCore:
         self.target_m = target_m
         self.enabled = enabled
 
-    def step(self, y_measured_m: float, p_a_measured_pa: float | None = None) -> ControllerOutput:
-        """Take one position sample [m] (and, in the pressure-sensor variant, p_A [Pa]).
+    def reset(self) -> None:
+        """Forget the estimates: the next sample starts the observer afresh (at rest there,
+        with the initial θ̂0 and D̂0), and the controller starts from mode OFF."""
+        self.started = False
+        self.controller.reset()
+
+    def step(self, y_measured_m: float, tick: int, p_a_measured_pa: float | None = None,
+             slots: int = 1) -> ControllerOutput:
+        """Take one position sample [m] received at integration tick ``tick``, ``slots``
+        sample periods after the previous one (and, in the pressure-sensor variant, p_A [Pa]).
 
         The pressure-sensor variant falls back to the observer's estimates for a sample
         without a pressure reading (before the first one, or while the sensor is faulty).
         """
         obs = self.observer
         if not self.started:
-            obs.state = obs.initial_state(y_measured_m, list(self.theta0), self.d0)
-            obs.velocity_filter.reset(y_measured_m)
+            obs.reset(y_measured_m, tick, list(self.theta0), self.d0)
             self.started = True
-        tick = self.sample_index * self.sample_ticks
-        obs.update(y_measured_m, tick)
+            slots = 1
+        obs.update(y_measured_m, tick, slots)
         now = tick + self.sample_ticks
         if self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None:
             p_a = p_a_measured_pa
@@ -102,15 +115,36 @@ class EcuCore:
             supply_horizon_s=self._supply_horizon_s, exhaust_horizon_s=self._exhaust_horizon_s,
         ))
         obs.command(tick, out.supply, out.exhaust)
-        self.sample_index += 1
         self.last = out
         return out
 
-    def skip_samples(self, n: int) -> None:
-        """``n`` position samples were lost on the bus (their alive counters never came):
-        keep the sample clock, and so the valve delay line, aligned with the actuator's.
-        The observer is not integrated over the gap; it resumes from its last state."""
-        self.sample_index += n
+    def command_closed(self, tick: int, mode: Mode) -> None:
+        """The ECU put both valves closed on the bus at ``tick`` (not the controller's
+        decision): the observer's delay line hears it, the controller starts afresh."""
+        self.observer.command(tick, False, False)
+        self.controller.reset()
+        self.last = ControllerOutput(False, False, mode, 0.0, 0.0)
+
+    def diverged(self, limits: SafetyParams) -> str | None:
+        """Why the estimates are not credible (non-finite or beyond physical bounds), or None."""
+        obs = self.observer
+        s = obs.state
+        values = {"y_hat": s.y_m, "v_hat": s.v_m_s, "z_hat": s.z, "m_a_hat": s.m_a_kg,
+                  "m_b_hat": s.m_b_kg, "D_hat": s.d_n_s_per_m, "ydot": obs.ydot_m_s}
+        for i, th in enumerate(s.theta):
+            values[f"theta_hat[{i}]"] = float(th)
+        for name, value in values.items():
+            if not math.isfinite(value):
+                return f"{name} = {value}"
+        stroke = self.params.actuator.stroke_m
+        if not -limits.estimate_margin_m <= s.y_m <= stroke + limits.estimate_margin_m:
+            return f"y_hat = {s.y_m * 1e3:.2f} mm is beyond the stroke"
+        if abs(s.v_m_s) > limits.max_estimated_speed_m_s:
+            return f"v_hat = {s.v_m_s:.2f} m/s"
+        for name, p in (("p_a_hat", obs.p_a_pa), ("p_b_hat", obs.p_b_pa)):
+            if not 0.0 < p <= limits.max_estimated_pressure_pa:
+                return f"{name} = {p:.0f} Pa"
+        return None
 
     def estimates(self) -> EcuEstimates:
         s = self.observer.state

@@ -29,7 +29,8 @@ N_CONSTANTS = 31
 CHOKED, SUBSONIC, LINEAR, CRITICAL_RATIO, E1, E2 = range(6)
 
 # Observer gains vector: Γ already chosen for the sample's position (30x inside the area)
-L_Y, L_V, L_M, GAMMA_THETA, GAMMA_D, D_MIN, D_MAX = range(7)
+L_Y, L_V, L_M, GAMMA_THETA, GAMMA_D, D_MIN, D_MAX, THETA_MIN, THETA_MAX = range(9)
+N_GAINS = 9
 
 
 class LoadBasis(NamedTuple):
@@ -134,7 +135,8 @@ def observer_steps(x: np.ndarray, theta: np.ndarray, n: int, h: float, y: float,
     """n explicit-Euler steps of eq. (8)-(10) with y, ẏ and the valves held.
 
     x = [ŷ, v̂, ẑ, m̂_A, m̂_B, D̂] and θ̂ are updated in place; φ(y) is ``phi_y``;
-    g holds the gains (L_Y, L_V, L_M, GAMMA_THETA, GAMMA_D, D_MIN, D_MAX).
+    g holds the gains (L_Y, L_V, L_M, GAMMA_THETA, GAMMA_D, D_MIN, D_MAX, THETA_MIN,
+    THETA_MAX).
     """
     yh, vh, zh, m_a, m_b, d = x[0], x[1], x[2], x[3], x[4], x[5]
     v_a = c[V_A0] + c[AREA_A] * y
@@ -155,7 +157,8 @@ def observer_steps(x: np.ndarray, theta: np.ndarray, n: int, h: float, y: float,
         w_r = orifice_flow(c, VENT, c[P_0], p_b)
         if adapting:
             for i in range(theta.shape[0]):
-                theta[i] -= h * g[GAMMA_THETA] * phi_y[i] * v_err
+                theta[i] = min(max(theta[i] - h * g[GAMMA_THETA] * phi_y[i] * v_err,
+                                   g[THETA_MIN]), g[THETA_MAX])
             d = min(max(d - h * g[GAMMA_D] * vh * v_err, g[D_MIN]), g[D_MAX])
         if speed > 0.0:
             z_ss = vh / speed

@@ -1,165 +1,428 @@
-"""The ECU's protocol layer: CAN frames in, CAN frames out, over ``EcuCore``.
+"""The ECU node: frames in with their receive time, a periodic tick, frames out.
 
-Clock-free: the caller (the real-time service or the virtual-time co-simulation) hands in
-each received frame and sends what comes back (a ValveCommand for each ClutchPosition), and
-asks for ``status_frames`` on their 10 ms cycle. Every frame goes through the bus contract
-(CRC and alive counter checked, values scaled); nothing here packs bytes.
+Clock-free. The caller (``ecu.runner``'s wall-clock runner, or the virtual-time
+co-simulation) hands in each received frame with the time it was received and calls
+``on_tick`` every sample period with the time; the node answers with the frames to send.
+Time, safety and every fault reaction live here, so virtual time runs exactly the code that
+real time runs. Every frame goes through the bus contract; nothing here packs bytes.
 
-Reaction to bad input, frame by frame (the ECU never stops on a bad frame):
+Frames in (rules and flags in ``ecu.safety``):
 
-* unknown identifier: ignored, counted;
-* wrong length or bad CRC: the frame is dropped, counted, and the matching fault flag set;
-* an alive counter that skips or repeats: counted (a repeat is dropped as stale); lost
-  position samples advance the core's sample clock, so the observer's valve delays stay
-  aligned with the actuator's;
-* a sensor status other than OK, or a position outside the stroke: that sample is not fed
-  to the observer; the ECU answers with both valves closed and sets the fault flag.
+* unknown identifier, or a frame of the contract the ECU does not read: ignored, counted;
+* wrong length, bad CRC, a signal outside its DBC range, a repeated alive counter (judged
+  with the receive times, so a gap of 16 frames or more is not a repeat): dropped, counted,
+  flagged; such a frame is never acted on and never refreshes a timeout;
+* ClutchPosition: the sensor status, the stroke range and the rate limit are checked; an
+  accepted sample goes to the observer at its receive time and is answered with the
+  controller's ValveCommand (closed unless armed and enabled); a rejected sample is
+  answered with valves closed, counted and flagged, and still advances the ECU's clock;
+* PositionRequest: target and enable; an accepted one refreshes the request timeout and
+  drives arming (Enable 0, then 1: armed);
+* PressureSensor: range and status checked; a reading is used for
+  ``pressure_expiry_samples`` sample periods.
 
-Fault flags (ClutchECUStatus.FaultFlags) latch from one status frame to the next.
+Every tick: the watchdog (no accepted sample for ``watchdog_s``: valves closed every tick
+until the samples return), the request timeout, and on their own cycles
+(GenMsgCycleTime) ClutchECUStatus and ObserverEstimates.
+
+Anything that goes wrong inside (an exception, an estimate that diverged) puts the node in
+FAULT: valves closed at once, the observer reset at the next good sample, disarmed; the
+node keeps serving. Every valve state the node puts on the bus goes into the observer's
+valve delay line.
 """
 
 from __future__ import annotations
 
+import logging
+import math
 from collections import Counter
 from dataclasses import dataclass, field
-from enum import IntFlag
 
-from ecu.contract import AliveCounter, AliveCounterMonitor, BusContract, FrameError
+from ecu.contract import AliveCounter, AliveCounterMonitor, BusContract, Frame, FrameError, RangeError
 from ecu.controller import Mode
 from ecu.core import EcuCore
+from ecu.params import SafetyParams
+from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, fault_names
 
-Frame = tuple[int, bytes]
+log = logging.getLogger("ecu.node")
 
-
-class Fault(IntFlag):
-    POSITION_TIMEOUT = 1 << 0
-    POSITION_E2E = 1 << 1
-    REQUEST_TIMEOUT = 1 << 2
-    REQUEST_E2E = 1 << 3
-    IMPLAUSIBLE_POSITION = 1 << 4
-    SENSOR_STATUS = 1 << 5
-    ESTIMATE_DIVERGED = 1 << 6
+__all__ = ["EcuNode", "Fault", "Frame", "NodeCounters"]
 
 
 @dataclass
 class NodeCounters:
-    """What the node has seen, for the service summary and for tests."""
+    """What the node has seen and done, for the service summary and for tests."""
 
-    positions: int = 0
-    requests: int = 0
-    unknown_frames: int = 0   # identifiers the DBC does not know
-    ignored_frames: int = 0   # frames of the contract that are not for the ECU
-    bad_frames: Counter[str] = field(default_factory=Counter)
-    lost_frames: Counter[str] = field(default_factory=Counter)
-    stale_frames: Counter[str] = field(default_factory=Counter)
-    rejected_samples: int = 0
+    positions: int = 0            # ClutchPosition frames that passed E2E
+    accepted_samples: int = 0
+    requests: int = 0             # accepted PositionRequest frames
+    unknown_frames: int = 0       # identifiers the DBC does not know
+    ignored_frames: int = 0       # frames of the contract that are not for the ECU
+    bad_frames: Counter[str] = field(default_factory=Counter)    # CRC, length, range
+    lost_frames: Counter[str] = field(default_factory=Counter)   # alive-counter gaps
+    stale_frames: Counter[str] = field(default_factory=Counter)  # repeated counters
+    rejected_samples: Counter[str] = field(default_factory=Counter)  # by fault name
+    watchdog_trips: int = 0
+    request_timeouts: int = 0
+    internal_errors: int = 0
+    divergences: int = 0
+    not_following: int = 0
+    armings: int = 0
+    latched_faults: int = 0
+    transmit_failures: int = 0
+
+    def format(self) -> str:
+        rejected = sum(self.rejected_samples.values())
+        return (f"{self.positions} position frames, {self.accepted_samples} samples accepted, "
+                f"{rejected} rejected, {sum(self.bad_frames.values())} bad, "
+                f"{sum(self.lost_frames.values())} lost and "
+                f"{sum(self.stale_frames.values())} stale frames; {self.requests} requests, "
+                f"{self.armings} armings; {self.watchdog_trips} watchdog trips, "
+                f"{self.request_timeouts} request timeouts, {self.latched_faults} latched faults "
+                f"({self.divergences} diverged, {self.internal_errors} internal, "
+                f"{self.not_following} not following)")
 
 
 class EcuNode:
     """One ECU on a bus: position samples in, valve commands (and status) out."""
 
-    def __init__(self, core: EcuCore, contract: BusContract) -> None:
+    def __init__(self, core: EcuCore, contract: BusContract,
+                 safety: SafetyParams | None = None) -> None:
         self.core = core
         self.contract = contract
+        params = core.params
+        self.safety = safety or params.safety
         self.valve_codec = contract["ValveCommand"]
         self.status_codec = contract["ClutchECUStatus"]
         self.estimates_codec = contract["ObserverEstimates"]
+        self.position_codec = contract["ClutchPosition"]
+        self.request_codec = contract["PositionRequest"]
+        self.pressure_codec = contract["PressureSensor"]
+        self.period_s = self.position_codec.cycle_s
         self._handlers = {
-            contract["ClutchPosition"].frame_id: self._on_position,
-            contract["PositionRequest"].frame_id: self._on_request,
-            contract["PressureSensor"].frame_id: self._on_pressure,
+            self.position_codec.name: self._on_position,
+            self.request_codec.name: self._on_request,
+            self.pressure_codec.name: self._on_pressure,
         }
-        self._monitors = {name: AliveCounterMonitor()
-                          for name in ("ClutchPosition", "PositionRequest", "PressureSensor")}
+        self._monitors = {name: AliveCounterMonitor() for name in self._handlers}
         self._valve_counter = AliveCounter()
         self._status_counter = AliveCounter()
-        self.stroke_m = core.params.actuator.stroke_m
-        self.faults = Fault(0)
+        self.stroke_m = params.actuator.stroke_m
+        self.h = params.simulation.integration_step_s
+        a = params.actuator
+        self.plausibility = PositionPlausibility(self.safety, self.stroke_m, self.period_s)
+        self.not_following = NotFollowingMonitor(
+            self.safety, max(a.supply_delay_s, a.exhaust_delay_s) + params.observer.transport_delay_s)
         self.counters = NodeCounters()
-        self.p_a_measured_pa: float | None = None
-        self.samples = 0
-        self.last_sample_rejected = False
+        # time
+        self.t_origin: float | None = None
+        self._tick = 0
+        self._next_status = 0
+        self._next_estimates = 0
+        self.status_period_s = self.status_codec.cycle_s
+        self.estimates_period_s = self.estimates_codec.cycle_s
+        # safety state
+        self.armed = False
+        self.arm_ready = False          # an accepted Enable = 0 since the last disarm
+        self.latched = Fault(0)         # latched faults, until the next arming edge
+        self.events = Fault(0)          # flags raised since the last status frame
+        self.blind = False              # the watchdog holds the valves closed
+        self.request_timed_out = False
+        self.sample_rejected: Fault = Fault(0)  # why the last sample was rejected
+        self.reset_pending = False      # the observer starts afresh at the next good sample
+        self.last_position_t: float | None = None
+        self.last_request_t: float | None = None
+        self.target_m = 0.0
+        self.request_enable = False
+        self.p_a_reading: tuple[float, float] | None = None  # (Pa, receive time)
+        self._pending_slots = 0         # sample periods since the last accepted sample
+        self.supply = self.exhaust = False  # the valve state last put on the bus
+
+    # ----------------------------------------------------------------- time
+    def _start(self, t_s: float) -> None:
+        if self.t_origin is None:
+            self.t_origin = t_s
+
+    def tick_of(self, t_s: float) -> int:
+        """The integration tick of ``t_s`` (whole 0.1 ms since the node's first event), never
+        before the last one used: the observer's valve delay line only moves forward."""
+        assert self.t_origin is not None
+        self._tick = max(self._tick, round((t_s - self.t_origin) / self.h))
+        return self._tick
 
     # ----------------------------------------------------------------- frames in
-    def on_frame(self, frame_id: int, data: bytes) -> list[Frame]:
-        """Handle one received frame; return the frames to send in answer."""
+    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
+        """Handle one frame received at ``t_s`` [s]; return the frames to send in answer."""
+        self._start(t_s)
+        try:
+            return self._on_frame(frame_id, data, t_s)
+        except Exception as exc:  # nothing inside ends the ECU: FAULT, valves closed, serve on
+            return self._internal_error(exc, t_s)
+
+    def _on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
         codec = self.contract.by_frame_id(frame_id)
-        handler = self._handlers.get(codec.frame_id) if codec is not None else None
         if codec is None:
             self.counters.unknown_frames += 1
             return []
+        handler = self._handlers.get(codec.name)
         if handler is None:
             self.counters.ignored_frames += 1
             return []
         try:
-            values = codec.decode(data)
-        except FrameError:
+            values = codec.decode(data, check_range=True)
+        except FrameError as exc:
             self.counters.bad_frames[codec.name] += 1
-            if codec.name == "ClutchPosition":
-                self.faults |= Fault.POSITION_E2E
-            elif codec.name == "PositionRequest":
-                self.faults |= Fault.REQUEST_E2E
+            if codec is self.position_codec:
+                self.events |= Fault.POSITION_E2E
+            elif codec is self.request_codec:
+                self.events |= (Fault.REQUEST_INVALID if isinstance(exc, RangeError)
+                                else Fault.REQUEST_E2E)
+            else:
+                self.events |= Fault.PRESSURE_SENSOR
             return []
-        monitor = self._monitors[codec.name]
-        step = monitor.update(int(values["AliveCounter"]))
+        step = self._monitors[codec.name].update(int(values["AliveCounter"]), t_s, codec.cycle_s)
         if step < 0:
             self.counters.stale_frames[codec.name] += 1
+            if codec is self.position_codec:
+                self.events |= Fault.POSITION_E2E
+            elif codec is self.request_codec:
+                self.events |= Fault.REQUEST_E2E
             return []
         if step > 0:
             self.counters.lost_frames[codec.name] += step
-            if codec.name == "ClutchPosition":
-                self.core.skip_samples(step)
-        return handler(values)
+        return handler(values, t_s, step + 1)
 
-    def _on_request(self, values: dict[str, float]) -> list[Frame]:
+    def _on_request(self, values: dict[str, float], t_s: float, _slots: int) -> list[Frame]:
+        target_m = values["TargetPosition"] * 1e-3
+        if not 0.0 <= target_m <= self.stroke_m:
+            self.counters.bad_frames[self.request_codec.name] += 1
+            self.events |= Fault.REQUEST_INVALID
+            return []
         self.counters.requests += 1
-        self.core.set_request(values["TargetPosition"] * 1e-3, bool(values["Enable"]))
+        self.last_request_t = t_s
+        self.request_timed_out = False
+        enable = bool(values["Enable"])
+        self.target_m = target_m
+        self.request_enable = enable
+        if not enable:
+            self.armed = False
+            self.arm_ready = True
+        elif not self.armed and self.arm_ready:
+            self.armed = True
+            self.arm_ready = False
+            self.latched = Fault(0)
+            self.counters.armings += 1
+            if self.sample_rejected & Fault.IMPLAUSIBLE_POSITION:
+                self.plausibility.resync()  # an operator's explicit edge re-synchronises
+            log.info("armed (Enable 0 -> 1)")
         return []
 
-    def _on_pressure(self, values: dict[str, float]) -> list[Frame]:
-        self.p_a_measured_pa = values["PressureA"] * 1e3 if values["SensorStatus"] == 0 else None
-        return []
-
-    def _on_position(self, values: dict[str, float]) -> list[Frame]:
-        self.counters.positions += 1
-        y_m = values["PistonPosition"] * 1e-3
-        supply = exhaust = False
-        self.last_sample_rejected = True
-        if values["SensorStatus"] != 0:
-            self.faults |= Fault.SENSOR_STATUS
-            self.counters.rejected_samples += 1
-        elif not -0.5e-3 <= y_m <= self.stroke_m + 0.5e-3:
-            self.faults |= Fault.IMPLAUSIBLE_POSITION
-            self.counters.rejected_samples += 1
+    def _on_pressure(self, values: dict[str, float], t_s: float, _slots: int) -> list[Frame]:
+        p_pa = values["PressureA"] * 1e3
+        lim = self.safety
+        if values["SensorStatus"] != 0 or not lim.pressure_min_pa <= p_pa <= lim.pressure_max_pa:
+            self.events |= Fault.PRESSURE_SENSOR
+            self.p_a_reading = None
         else:
-            out = self.core.step(y_m, self.p_a_measured_pa)
-            supply, exhaust = out.supply, out.exhaust
-            self.last_sample_rejected = False
-        self.samples += 1
-        return [self.valve_frame(supply, exhaust)]
+            self.p_a_reading = (p_pa, t_s)
+        return []
+
+    def _pressure_now(self, t_s: float) -> float | None:
+        """The pressure reading, while it is younger than ``pressure_expiry_samples`` periods."""
+        if self.p_a_reading is None:
+            return None
+        p_pa, t_read = self.p_a_reading
+        if t_s - t_read > self.safety.pressure_expiry_samples * self.period_s + 1e-9:
+            self.p_a_reading = None
+            self.events |= Fault.PRESSURE_SENSOR
+            return None
+        return p_pa
+
+    def _on_position(self, values: dict[str, float], t_s: float, slots: int) -> list[Frame]:
+        self.counters.positions += 1
+        tick = self.tick_of(t_s)
+        y_m = values["PistonPosition"] * 1e-3
+        self._pending_slots += slots
+        reason = Fault(0)
+        if values["SensorStatus"] != 0:
+            reason = Fault.SENSOR_STATUS
+        elif self.plausibility.check(y_m, slots) is not None:
+            reason = Fault.IMPLAUSIBLE_POSITION
+        if reason:
+            self.sample_rejected = reason
+            self.events |= reason
+            self.counters.rejected_samples[reason.name or "?"] += 1
+            return [self._closed(tick, Mode.FAULT, t_s)]
+        self.sample_rejected = Fault(0)
+        self.counters.accepted_samples += 1
+        self.last_position_t = t_s
+        self.blind = False
+        if self.reset_pending:
+            self.core.reset()
+            self.reset_pending = False
+        p_a = self._pressure_now(t_s)
+        self.core.set_request(self.target_m, self.armed and self.request_enable)
+        out = self.core.step(y_m, tick, p_a, self._pending_slots)
+        self._pending_slots = 0
+        why = self.core.diverged(self.safety)
+        if why is not None:
+            self.counters.divergences += 1
+            log.error("estimate diverged (%s): valves closed, observer reset, disarmed", why)
+            self._latch(Fault.ESTIMATE_DIVERGED)
+            return [self._closed(tick, Mode.FAULT, t_s)]
+        if self.not_following.check(t_s, self.core.observer.ydot_m_s):
+            self.counters.not_following += 1
+            log.error("the piston moves at %.3f m/s with both valves closed: not following",
+                      self.core.observer.ydot_m_s)
+            self._latch(Fault.NOT_FOLLOWING, reset=False)
+            return [self._closed(tick, Mode.FAULT, t_s)]
+        return [self.valve_frame(out.supply, out.exhaust, t_s)]
+
+    # ----------------------------------------------------------------- ticks
+    def on_tick(self, t_s: float) -> list[Frame]:
+        """The periodic tick at ``t_s`` [s] (every sample period): timeouts and status."""
+        self._start(t_s)
+        try:
+            return self._on_tick(t_s)
+        except Exception as exc:
+            return self._internal_error(exc, t_s)
+
+    def _on_tick(self, t_s: float) -> list[Frame]:
+        assert self.t_origin is not None
+        out: list[Frame] = []
+        lim = self.safety
+        since = self.last_position_t if self.last_position_t is not None else self.t_origin
+        if t_s - since > lim.watchdog_s:
+            self.events |= Fault.POSITION_TIMEOUT
+            if not self.blind:
+                self.blind = True
+                if self.last_position_t is not None:  # not the wait for the first sample
+                    self.counters.watchdog_trips += 1
+                    log.warning("no accepted position sample for %.1f ms: valves closed",
+                                (t_s - since) * 1e3)
+            out.append(self._closed(self.tick_of(t_s), Mode.FAULT, t_s))
+        since = self.last_request_t if self.last_request_t is not None else self.t_origin
+        if t_s - since > lim.request_timeout_s and not self.request_timed_out:
+            self.request_timed_out = True
+            self.counters.request_timeouts += 1
+            self.events |= Fault.REQUEST_TIMEOUT
+            if lim.request_timeout_action == "close" and (self.armed or self.request_enable):
+                log.warning("no accepted PositionRequest for %.0f ms: valves closed, disarmed",
+                            (t_s - since) * 1e3)
+                self._latch(Fault.REQUEST_TIMEOUT, reset=False)
+                self.request_enable = False
+                if not out:
+                    out.append(self._closed(self.tick_of(t_s), Mode.FAULT, t_s))
+        elapsed = t_s - self.t_origin + 1e-9
+        if elapsed >= self._next_status * self.status_period_s:
+            out.append(self.status_frame())
+            self._next_status = math.floor(elapsed / self.status_period_s) + 1
+        if elapsed >= self._next_estimates * self.estimates_period_s:
+            out.append(self.estimates_frame())
+            self._next_estimates = math.floor(elapsed / self.estimates_period_s) + 1
+        return out
+
+    def transmit_failed(self, frame_id: int) -> None:
+        """The runner could not send a frame (after its retries): flag and count it."""
+        self.events |= Fault.TRANSMIT
+        self.counters.transmit_failures += 1
+
+    def on_stop(self, t_s: float) -> list[Frame]:
+        """The last word: both valves closed."""
+        self._start(t_s)
+        return [self._closed(self.tick_of(t_s), Mode.OFF, t_s)]
+
+    # ----------------------------------------------------------------- faults
+    def _latch(self, fault: Fault, reset: bool = True) -> None:
+        """A latched fault: disarm (re-arming needs an Enable 0 -> 1 edge), flag it until then."""
+        self.latched |= fault
+        self.events |= fault
+        self.armed = False
+        self.arm_ready = False
+        self.counters.latched_faults += 1
+        if reset:
+            self.reset_pending = True
+
+    def _internal_error(self, exc: Exception, t_s: float) -> list[Frame]:
+        self.counters.internal_errors += 1
+        if self.counters.internal_errors <= 10 or self.counters.internal_errors % 1000 == 0:
+            log.error("internal error #%d: valves closed, observer reset, disarmed",
+                      self.counters.internal_errors, exc_info=exc)
+        self._latch(Fault.INTERNAL)
+        try:
+            return [self._closed(self.tick_of(t_s), Mode.FAULT, t_s)]
+        except Exception:  # the delay line itself failed: still send the safe frame
+            return [self._encode_valves(False, False)]
+
+    @property
+    def forcing(self) -> bool:
+        """The valves are held closed by a fault condition that is present now."""
+        return bool(self.blind or self.sample_rejected or self.reset_pending
+                    or (self.request_timed_out and self.latched & Fault.REQUEST_TIMEOUT))
+
+    def mode(self) -> Mode:
+        """What the status frame reports: Fault while a fault holds the valves closed,
+        Disarmed until an arming edge, Off while not enabled, else the controller's mode."""
+        if self.forcing:
+            return Mode.FAULT
+        if not self.armed:
+            return Mode.OFF if self.arm_ready else Mode.DISARMED
+        if not self.request_enable:
+            return Mode.OFF
+        return self.core.last.mode
+
+    def fault_flags(self) -> Fault:
+        """Active conditions, latched faults and the flags raised since the last status."""
+        active = self.latched | self.events | self.sample_rejected
+        if self.blind:
+            active |= Fault.POSITION_TIMEOUT
+        if self.request_timed_out:
+            active |= Fault.REQUEST_TIMEOUT
+        return active
 
     # ----------------------------------------------------------------- frames out
-    def valve_frame(self, supply: bool, exhaust: bool) -> Frame:
+    def _encode_valves(self, supply: bool, exhaust: bool) -> Frame:
         data = self.valve_codec.encode({"SupplyValve": int(supply), "ExhaustValve": int(exhaust)},
                                        self._valve_counter.next())
         return self.valve_codec.frame_id, data
 
-    def safe_state_frame(self) -> Frame:
-        """Both valves closed: sent on shutdown and when samples stop arriving."""
-        return self.valve_frame(False, False)
+    def valve_frame(self, supply: bool, exhaust: bool, t_s: float) -> Frame:
+        """A ValveCommand as the controller decided it (already in the delay line)."""
+        self.supply, self.exhaust = supply, exhaust
+        self.not_following.commanded(t_s, supply or exhaust)
+        return self._encode_valves(supply, exhaust)
 
-    def status_frames(self) -> list[Frame]:
-        """ClutchECUStatus and ObserverEstimates, sent by the caller on their 10 ms cycle."""
+    def _closed(self, tick: int, mode: Mode, t_s: float) -> Frame:
+        """Both valves closed, put into the observer's delay line."""
+        self.core.command_closed(tick, mode)
+        return self.valve_frame(False, False, t_s)
+
+    def status_frame(self) -> Frame:
+        """ClutchECUStatus: mode, fault flags (then cleared of the raised events), estimates."""
         est = self.core.estimates()
-        mode = Mode.FAULT if self.last_sample_rejected else est.mode
-        status = self.status_codec.encode({
-            "Mode": int(mode), "FaultFlags": int(self.faults),
-            "EstimatedPosition": est.y_m * 1e3, "EstimatedVelocity": est.v_m_s,
+        flags = self.fault_flags()
+        data = self.status_codec.encode({
+            "Mode": int(self.mode()), "FaultFlags": int(flags),
+            "EstimatedPosition": _finite(est.y_m * 1e3), "EstimatedVelocity": _finite(est.v_m_s),
         }, self._status_counter.next(), saturate=True)
+        self.events = Fault(0)
+        return self.status_codec.frame_id, data
+
+    def estimates_frame(self) -> Frame:
+        est = self.core.estimates()
         theta = (*est.theta, 0.0, 0.0)
-        estimates = self.estimates_codec.encode({
-            "EstPressureA": est.p_a_pa * 1e-3, "EstPressureB": est.p_b_pa * 1e-3,
-            "EstTheta1": theta[0], "EstTheta2": theta[1], "EstDamping": est.d_n_s_per_m,
+        data = self.estimates_codec.encode({
+            "EstPressureA": _finite(est.p_a_pa * 1e-3), "EstPressureB": _finite(est.p_b_pa * 1e-3),
+            "EstTheta1": _finite(theta[0]), "EstTheta2": _finite(theta[1]),
+            "EstDamping": _finite(est.d_n_s_per_m),
         }, saturate=True)
-        self.faults = Fault(0)
-        return [(self.status_codec.frame_id, status), (self.estimates_codec.frame_id, estimates)]
+        return self.estimates_codec.frame_id, data
+
+    def describe_faults(self) -> str:
+        return ", ".join(fault_names(self.fault_flags())) or "none"
+
+
+def _finite(value: float) -> float:
+    """A diagnostic value as the frame can carry it (0 for a non-finite estimate, which the
+    divergence check has already flagged)."""
+    return value if math.isfinite(value) else 0.0

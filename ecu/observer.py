@@ -17,7 +17,7 @@ Equations, physical sign of the load (see ``ecu.physics``); y is the measured po
 with p̂_A = m̂_A·R·T0/V_A(y), p̂_B = m̂_B·R·T0/V_B(y). The signs of (9)-(10) follow from
 the Lyapunov function ½·M·ṽ² + ½·θ̃ᵀΓ⁻¹θ̃ + D̃²/(2γ_D) with the minus sign of the load.
 
-Departures from the paper, each for a reason given in reference/paper-reading-notes.md:
+Departures from the paper, each for a reason given in docs/model.md:
 
 * ẏ comes from an alpha-beta filter of the 1 ms position samples (no lag on a ramp,
   ~0.75 mm/s of noise at σ_y = 1.3 µm), held over the sample.
@@ -26,7 +26,12 @@ Departures from the paper, each for a reason given in reference/paper-reading-no
 * (8c) is advanced by its exact solution for v̂, |ẏ| held over the 0.1 ms step and ẑ is
   kept in [-1, 1]: standing still, (8c) integrates v̂ with no decay and tiny velocity
   errors would walk ẑ (and the friction force F·ẑ) without bound.
-* D̂ is kept in [d_min, d_max] (projection), so it stays physical.
+* D̂ is kept in [d_min, d_max] and each θ̂_i in ``theta_bounds`` (projection), so the
+  estimates stay physical and cannot walk off under noise that opens the gate.
+* Time is the receive time of each sample, in whole integration ticks: the state is
+  integrated over the real time between samples (a late or lost sample does not shift the
+  observer's clock against the actuator's), and the velocity filter takes the number of
+  sample periods between samples from the alive counter.
 * u(t - τ): the command the ECU sent, delayed by the valve delay plus the bus latency
   (``transport_delay_s``) through the same ``ValveDelayLine`` the plant uses.
 """
@@ -64,12 +69,13 @@ class AlphaBetaFilter:
         self.position = y0
         self.velocity = 0.0
 
-    def update(self, y: float) -> float:
-        """Take one sample [m]; return the velocity estimate [m/s]."""
-        predicted = self.position + self.period_s * self.velocity
+    def update(self, y: float, slots: int = 1) -> float:
+        """Take one sample [m], ``slots`` sample periods after the previous one (more than 1
+        after lost samples); return the velocity estimate [m/s]."""
+        predicted = self.position + slots * self.period_s * self.velocity
         residual = y - predicted
         self.position = predicted + self.alpha * residual
-        self.velocity += self.beta_over_t * residual
+        self.velocity += self.beta_over_t / slots * residual
         return self.velocity
 
 
@@ -110,11 +116,12 @@ class AdaptiveObserver:
         )
         self.velocity_filter = AlphaBetaFilter(o.velocity_filter_alpha, o.velocity_filter_beta,
                                                params.sensor.sample_period_s, y0_m)
-        gains = np.zeros(7)
+        gains = np.zeros(k.N_GAINS)
         gains[k.L_Y], gains[k.L_V], gains[k.L_M] = o.l_y_per_s, o.l_v_n_s_per_m, o.l_m_kg_m2
         gains[k.GAMMA_D], gains[k.D_MIN], gains[k.D_MAX] = (
             o.gamma_d, o.d_min_n_s_per_m, o.d_max_n_s_per_m)
         gains[k.GAMMA_THETA] = o.gamma_theta
+        gains[k.THETA_MIN], gains[k.THETA_MAX] = o.theta_bounds
         self._gains = gains
         self._gains_area = gains.copy()
         self._gains_area[k.GAMMA_THETA] = o.gamma_theta * o.gamma_theta_area_factor
@@ -122,6 +129,7 @@ class AdaptiveObserver:
         self.ydot_m_s = 0.0
         self.y_measured_m = y0_m
         self.adapting = False
+        self.tick = 0  # the integration tick the state stands at
         theta = list(o.theta0 if theta0 is None else theta0)
         self.state = self.initial_state(y0_m, theta, o.d0_n_s_per_m if d0 is None else d0)
 
@@ -140,17 +148,28 @@ class AdaptiveObserver:
         """Record the valve command the ECU sent at integration tick ``tick``."""
         self.valves.command(tick, supply, exhaust)
 
-    def update(self, y_measured_m: float, tick: int) -> None:
-        """Take the position sample of ``tick`` and integrate to the next sample (y held)."""
+    def reset(self, y_m: float, tick: int, theta: list[float], d: float) -> None:
+        """Start afresh at rest at ``y_m`` at integration tick ``tick``."""
+        self.state = self.initial_state(y_m, theta, d)
+        self.velocity_filter.reset(y_m)
+        self.y_measured_m = y_m
+        self.ydot_m_s = 0.0
+        self.tick = tick
+
+    def update(self, y_measured_m: float, tick: int, slots: int = 1) -> None:
+        """Take the position sample received at integration tick ``tick`` (``slots`` sample
+        periods after the previous one) and integrate from where the state stands to one
+        sample period after ``tick``, y held: over the real time between samples, so a late
+        or lost sample is integrated over, an early one shortens the step."""
         self.y_measured_m = y_measured_m
-        ydot = self.velocity_filter.update(y_measured_m)
+        ydot = self.velocity_filter.update(y_measured_m, slots)
         self.ydot_m_s = ydot
         self.adapting = abs(ydot) >= self.o.adaptation_min_speed_m_s
         o, ph = self.o, self.physics
         gains = (self._gains_area if o.gamma_area_m[0] <= y_measured_m <= o.gamma_area_m[1]
                  else self._gains)
         ph.load.basis(y_measured_m, self._phi)
-        t, end = tick, tick + self.sample_ticks
+        t, end = self.tick, tick + self.sample_ticks
         while t < end:
             supply, exhaust = self.valves.advance(t)
             stop = min(end, self.valves.next_change(t))
@@ -158,6 +177,7 @@ class AdaptiveObserver:
                            supply, exhaust, self.adapting, ph.constants, gains,
                            *ph.load.kernel_basis, self._phi)
             t = stop
+        self.tick = max(self.tick, end)
 
     # -------------------------------------------------------------- outputs
     @property

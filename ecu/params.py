@@ -71,6 +71,9 @@ class ActuatorParams:
     vent_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", False, "C_d A_r of the chamber-B vent"))
     supply_delay_s: float = field(metadata=_num(0.0, 0.1, "s", False, "supply valve response delay"))
     exhaust_delay_s: float = field(metadata=_num(0.0, 0.1, "s", False, "exhaust valve response delay"))
+    command_timeout_s: float = field(default=0.003, metadata=_num(
+        0.0, 1.0, "s", True, "the actuator closes both valves when no valid ValveCommand "
+        "arrived for this long (its own watchdog)"))
 
     @property
     def area_rod_m2(self) -> float:
@@ -138,6 +141,8 @@ class ObserverParams:
     transport_delay_s: float = field(metadata=_num(0.0, 0.01, "s", False,
                                     "bus latency from a position sample to the valve frame "
                                     "acting, added to the valve delays"))
+    theta_bounds: tuple[float, ...] = field(default=(-20.0, 20.0), metadata={
+        "lo": -1e3, "hi": 1e3, "doc": "projection: every θ̂_i is kept in [low, high]"})
 
 
 @dataclass(frozen=True)
@@ -171,6 +176,48 @@ class ControllerParams:
 
 
 @dataclass(frozen=True)
+class SafetyParams:
+    """The ECU's fault detection and reactions (``ecu.safety``); every field has a default,
+    so a parameter file may leave the section out."""
+
+    watchdog_s: float = field(default=0.003, metadata=_num(
+        0.0, 1.0, "s", True, "valves closed when no accepted position sample came for this long"))
+    request_timeout_s: float = field(default=0.1, metadata=_num(
+        0.0, 100.0, "s", True, "REQUEST_TIMEOUT when no accepted PositionRequest came for this long"))
+    request_timeout_action: str = field(default="close", metadata={
+        "choices": ("close", "keep"),
+        "doc": "on a request timeout: close the valves and disarm, or keep the last target"})
+    position_margin_m: float = field(default=0.0005, metadata=_num(
+        0.0, 0.01, "m", False, "a position sample beyond the stroke by more than this is implausible"))
+    max_position_rate_m_s: float = field(default=1.0, metadata=_num(
+        0.0, 100.0, "m/s", True, "the fastest the piston can move: a bigger jump between samples "
+        "is implausible"))
+    position_jump_margin_m: float = field(default=0.0002, metadata=_num(
+        0.0, 0.01, "m", False, "allowance for sensor noise on top of the rate limit"))
+    max_position_jump_m: float = field(default=0.003, metadata=_num(
+        0.0, 0.1, "m", True, "cap of the rate-limit allowance after a long gap (a bigger jump "
+        "from the last accepted sample is never accepted; re-arming re-synchronises)"))
+    pressure_expiry_samples: int = field(default=2, metadata={
+        "doc": "a pressure-sensor reading is used for this many position sample periods"})
+    pressure_min_pa: float = field(default=5.0e4, metadata=_num(
+        0.0, 1e7, "Pa", False, "plausible absolute chamber pressure, lower bound"))
+    pressure_max_pa: float = field(default=1.5e6, metadata=_num(
+        0.0, 1e7, "Pa", True, "plausible absolute chamber pressure, upper bound"))
+    max_estimated_speed_m_s: float = field(default=5.0, metadata=_num(
+        0.0, 1e3, "m/s", True, "an estimate beyond this speed has diverged"))
+    max_estimated_pressure_pa: float = field(default=3.0e6, metadata=_num(
+        0.0, 1e8, "Pa", True, "an estimated pressure beyond this (or not positive) has diverged"))
+    estimate_margin_m: float = field(default=0.005, metadata=_num(
+        0.0, 1.0, "m", True, "a position estimate beyond the stroke by more than this has diverged"))
+    not_following_settle_s: float = field(default=0.02, metadata=_num(
+        0.0, 10.0, "s", True, "valves closed this long (after their delays): the piston must be "
+        "at rest"))
+    not_following_speed_m_s: float = field(default=0.02, metadata=_num(
+        0.0, 10.0, "m/s", True, "moving faster than this with the valves closed and settled: "
+        "NOT_FOLLOWING"))
+
+
+@dataclass(frozen=True)
 class ParameterSet:
     """Everything the plant (and, as its model, the ECU) needs."""
 
@@ -180,6 +227,7 @@ class ParameterSet:
     simulation: SimulationParams
     observer: ObserverParams
     controller: ControllerParams
+    safety: SafetyParams = field(default_factory=SafetyParams)
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
 
@@ -223,6 +271,10 @@ def _check_consistency(p: ParameterSet) -> None:
                              f"has {len(o.theta0)} values for {len(p.load.basis)} basis terms")
     if len(o.gamma_area_m) != 2 or o.gamma_area_m[0] >= o.gamma_area_m[1]:
         raise ParameterError(src, "observer.gamma_area_m", "must be [low, high] with low < high")
+    if len(o.theta_bounds) != 2 or o.theta_bounds[0] >= o.theta_bounds[1]:
+        raise ParameterError(src, "observer.theta_bounds", "must be [low, high] with low < high")
+    if not all(o.theta_bounds[0] <= t <= o.theta_bounds[1] for t in o.theta0):
+        raise ParameterError(src, "observer.theta0", "must lie within observer.theta_bounds")
     if not o.d_min_n_s_per_m <= o.d0_n_s_per_m <= o.d_max_n_s_per_m:
         raise ParameterError(src, "observer.d0_n_s_per_m",
                              "must lie within [d_min_n_s_per_m, d_max_n_s_per_m]")
@@ -236,6 +288,11 @@ def _check_consistency(p: ParameterSet) -> None:
                              "must not exceed relaxed_hold_exit_m")
     if len(c.precise_area_m) != 2 or c.precise_area_m[0] >= c.precise_area_m[1]:
         raise ParameterError(src, "controller.precise_area_m", "must be [low, high] with low < high")
+    sf = p.safety
+    if sf.pressure_expiry_samples < 1:
+        raise ParameterError(src, "safety.pressure_expiry_samples", "must be at least 1")
+    if sf.pressure_min_pa >= sf.pressure_max_pa:
+        raise ParameterError(src, "safety.pressure_min_pa", "must be below pressure_max_pa")
 
 
 def _type_name(value: object) -> str:

@@ -87,23 +87,29 @@ def cmd_run(args: argparse.Namespace) -> int:
                   f"--feedback / --pressure-sensor options (python -m sim_bus demo does)",
                   file=sys.stderr)
 
-        _enter_realtime(args, "sim_bus.run")
+        rt = _enter_realtime(args, "sim_bus.run")
         bus = open_bus(args)
         try:
-            trace, wall_s = run_realtime(scenario, bus, load_contract(), args.wait)
+            result = run_realtime(scenario, bus, load_contract(), args.wait, rt)
         finally:
             bus.shutdown()
-        report = build_report(scenario, trace, wall_s, {"mode": "realtime",
-                                                        "bus": {"channel_info": bus.channel_info}})
+        trace = result.trace
+        report = build_report(scenario, trace, result.wall_s, result.record, {
+            "mode": "realtime", "bus": {"channel_info": bus.channel_info},
+            "driver": result.runner.as_dict(), "unreachable_faults": result.unreachable_faults})
+        if result.unreachable_faults:
+            print(f"warning: faults the driver cannot produce on a live bus, not injected: "
+                  f"{'; '.join(result.unreachable_faults)}", file=sys.stderr)
     else:
         from sim_bus.cosim import run_cosimulation
 
-        result = run_cosimulation(scenario, plant_params, ecu_params)
-        report = build_report(scenario, result.trace, result.wall_s,
-                              {"mode": "virtual_time",
-                               "bus": {"bitrate": scenario.bitrate, "frames": result.bus_frames,
-                                       "load": round(result.bus_load, 4)}})
-        trace = result.trace
+        sim = run_cosimulation(scenario, plant_params, ecu_params)
+        trace = sim.trace
+        report = build_report(scenario, trace, sim.wall_s, sim.driver.record, {
+            "mode": "virtual_time",
+            "bus": {"bitrate": scenario.bitrate, "frames": sim.bus_frames,
+                    "load": round(sim.bus_load, 4)},
+            "faults": sim.injected})
     print(format_table(report))
     if args.report:
         write_report(report, args.report)
@@ -119,35 +125,38 @@ def cmd_plant(args: argparse.Namespace) -> int:
 
     from ecu.busconfig import open_bus
     from ecu.realtime import freeze_garbage_collector
+    from ecu.runner import WallClockRunner
     from sim_bus.plant import ClutchPlant
     from sim_bus.plant_node import PlantNode
-    from sim_bus.plant_process import PlantProcess
 
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s plant %(levelname)s %(message)s")
     params = _load_params(args)
     bus = open_bus(args)
     plant = ClutchPlant(params, seed=args.seed, noise=args.noise, y0_m=args.from_mm * 1e-3)
-    process = PlantProcess(bus, PlantNode(plant, load_contract(),
-                                          pressure_sensor=args.pressure_sensor))
+    node = PlantNode(plant, load_contract(), pressure_sensor=args.pressure_sensor)
     plant.do_step(0.0, 1e-3)  # warm up (JIT-compiled kernels load now)
     plant.set_state(ClutchPlant(params, seed=args.seed, noise=args.noise,
                                 y0_m=args.from_mm * 1e-3).get_state())
-    _enter_realtime(args, "sim_bus.plant")
+    runner = WallClockRunner(bus, node)
+    runner.realtime = _enter_realtime(args, "sim_bus.plant")
     freeze_garbage_collector()
 
     def stop(signum: int, _frame: object) -> None:
-        process.stop_requested = True
+        runner.stop_requested = True
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
     logging.getLogger("sim_bus.plant").info("plant running on %s", bus.channel_info)
     try:
-        summary = process.run(args.duration)
+        summary = runner.run(args.duration)
     finally:
         bus.shutdown()
-    print(summary.format(), flush=True)
-    return 1 if process.bus_error else 0
+    print(f"plant summary: {node.samples} samples sent ({node.skipped_samples} sample slots "
+          f"skipped), {node.valve_frames} valve frames applied, {node.bad_frames} bad and "
+          f"{node.stale_frames} stale frames, {node.command_timeouts} command timeouts "
+          f"(valves closed by the actuator)\n{summary.format_timing()}", flush=True)
+    return 1 if summary.bus_error else 0
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
@@ -177,13 +186,17 @@ def _add_realtime_options(p: argparse.ArgumentParser, priority: int) -> None:
     p.add_argument("--cpu", type=int, help="pin the process to this CPU")
 
 
-def _enter_realtime(args: argparse.Namespace, logger: str) -> None:
-    """Real-time priority for a bus process, where permitted (a warning where not)."""
+def _enter_realtime(args: argparse.Namespace, logger: str) -> bool:
+    """Real-time priority for a bus process, where permitted (a warning where not); True
+    when the process runs with SCHED_FIFO."""
     from ecu.realtime import enter_realtime
 
-    if args.realtime:
-        for warning in enter_realtime(args.rt_priority, True, args.cpu):
-            logging.getLogger(logger).warning("%s", warning)
+    if not args.realtime:
+        return False
+    warnings = enter_realtime(args.rt_priority, True, args.cpu)
+    for warning in warnings:
+        logging.getLogger(logger).warning("%s", warning)
+    return not any("SCHED_FIFO" in w for w in warnings)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,7 +11,8 @@ One sample period, at 500 kbit/s: at t_k the plant sends ClutchPosition (240 µs
 wire), the ECU answers at once with ValveCommand (200 µs), which the plant applies from
 t_k + 0.5 ms, i.e. the observer's ``transport_delay_s``. Every 10 ms the test driver's
 PositionRequest, the ECU's status and estimate frames and the plant's truth frame share
-the bus too.
+the bus too. The scenario's faults (``sim_bus.faults``) act between each sender and the
+bus, and on the nodes (stalls) and the actuator's valves.
 """
 
 from __future__ import annotations
@@ -19,21 +20,25 @@ from __future__ import annotations
 import heapq
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from ecu.contract import BusContract, frame_time_s, load_contract
+from ecu.contract import BusContract, Frame, frame_time_s, load_contract
 from ecu.core import EcuCore, Feedback
 from ecu.node import EcuNode
 from ecu.params import ParameterSet
+from ecu.runner import Node
+from sim_bus.driver import ScenarioDriver
+from sim_bus.faults import FaultInjector
 from sim_bus.plant import ClutchPlant
 from sim_bus.plant_node import PlantNode
 from sim_bus.scenario import Scenario
+from sim_bus.trace import TraceBuilder
 
 NS = 1_000_000_000
 
-PLANT, ECU, DRIVER = "plant", "ecu", "driver"
+ACTUATOR, ECU, DRIVER = "actuator", "ecu", "driver"
 
 
 class SimulatedBus:
@@ -72,21 +77,6 @@ class SimulatedBus:
 
 
 @dataclass
-class Trace:
-    """One row per 1 ms sample, taken at the sample instant (SI units)."""
-
-    columns: tuple[str, ...] = (
-        "t_s", "target_m", "y_m", "v_m_s", "p_a_pa", "p_b_pa", "z",
-        "y_hat_m", "v_hat_m_s", "p_a_hat_pa", "p_b_hat_pa", "d_hat", "theta1_hat", "theta2_hat",
-        "supply", "exhaust", "mode", "load_force_n", "load_force_hat_n")
-    rows: list[tuple[float, ...]] = field(default_factory=list)
-
-    def array(self) -> dict[str, np.ndarray]:
-        data = np.array(self.rows, dtype=float)
-        return {name: data[:, i] for i, name in enumerate(self.columns)}
-
-
-@dataclass
 class SimResult:
     scenario: Scenario
     trace: dict[str, np.ndarray]
@@ -95,11 +85,23 @@ class SimResult:
     bus_load: float
     ecu_node: EcuNode
     plant_node: PlantNode
+    driver: ScenarioDriver
+    injected: list[dict[str, object]]
+
+
+NODE_ORDER = (ACTUATOR, DRIVER, ECU)  # who ticks first when ticks coincide
 
 
 def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params: ParameterSet,
                      contract: BusContract | None = None) -> SimResult:
-    """Run ``scenario`` in virtual time; return the trace and what the bus carried."""
+    """Run ``scenario`` in virtual time; return the trace and what the bus carried.
+
+    The nodes are the ones the wall-clock runner serves (``EcuNode``, ``PlantNode``,
+    ``ScenarioDriver``): each ticks on its own period at t = k·period (integer ns), and
+    gets every frame of the others at the end of its time on the wire. A stalled node
+    processes nothing: frames to it wait (and keep their receive times), and its one
+    late tick comes at the end of the stall (skip, never burst), as on the wall clock.
+    """
     contract = contract or load_contract()
     pressure_sensor = scenario.feedback == Feedback.PRESSURE_SENSOR
     plant = ClutchPlant(plant_params, seed=scenario.seed, noise=scenario.noise,
@@ -109,72 +111,98 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
     core = EcuCore(ecu_params, init.theta if init else None, init.D if init else None,
                    Feedback(scenario.feedback))
     ecu_node = EcuNode(core, contract)
-    request_codec = contract["PositionRequest"]
-    request_counter = 0
+    driver = ScenarioDriver(scenario, contract)
+    injector = FaultInjector(scenario.faults, contract, scenario.duration_s, scenario.seed)
     bus = SimulatedBus(scenario.bitrate)
-
-    sample_ns = round(plant_params.sensor.sample_period_s * NS)
-    tick_ns = round(plant_params.simulation.integration_step_s * NS)
-    request_every = round(request_codec.cycle_s * NS / sample_ns)
-    status_every = round(contract["ClutchECUStatus"].cycle_s * NS / sample_ns)
-    n_samples = round(scenario.duration_s * NS / sample_ns)
-    h = plant_params.simulation.integration_step_s
+    nodes: dict[str, Node] = {ACTUATOR: plant_node, DRIVER: driver, ECU: ecu_node}
+    period_ns = {name: round(node.period_s * NS) for name, node in nodes.items()}
+    next_tick = dict.fromkeys(nodes, 0)
+    held: dict[str, list[tuple[int, int, bytes]]] = {name: [] for name in nodes}
+    delayed: list[tuple[int, int, str, int, bytes]] = []
+    stuck_changes = [round(t * NS) for t in injector.change_times()]
+    end_ns = round(scenario.duration_s * NS)
+    seq = 0
     friction = plant_params.actuator.coulomb_friction_n
-    trace = Trace()
-    rows = trace.rows
+    damping = plant_params.actuator.damping_n_s_per_m
+    trace = TraceBuilder()
 
-    def advance_plant(t_ns: int) -> None:
-        tick = -(-t_ns // tick_ns)  # the tick at or after t
-        if tick > plant.tick:
-            plant.do_step(plant.t, (tick - plant.tick) * h)
+    def send(sender: str, frames: list[Frame], t_ns: int) -> None:
+        nonlocal seq
+        for frame_id, data in frames:
+            out = injector.outgoing(sender, frame_id, data, t_ns / NS)
+            if out is None:
+                continue
+            release_ns = max(round(out[0] * NS), t_ns)
+            if release_ns > t_ns:
+                heapq.heappush(delayed, (release_ns, seq, sender, frame_id, out[1]))
+                seq += 1
+            else:
+                bus.queue(sender, frame_id, out[1])
 
-    wall0 = time.perf_counter()
-    k = 0
-    end_ns = n_samples * sample_ns
-    while True:
-        t_sample = k * sample_ns if k < n_samples else end_ns
-        flight = bus.in_flight
-        if flight is not None and flight[0] <= t_sample:
-            t_ns, sender, frame_id, data = bus.finish()
-            if sender != PLANT:
-                advance_plant(t_ns)
-                plant_node.on_frame(frame_id, data)
-            if sender != ECU:
-                for out_id, out_data in ecu_node.on_frame(frame_id, data):
-                    bus.queue(ECU, out_id, out_data)
-            bus.start_next(t_ns)
-            continue
-        if k == n_samples:
-            break
-        # the sample instant t_k
-        advance_plant(t_sample)
-        t_s = t_sample / NS
-        target_mm = scenario.target_at(t_s)
+    def stalled(name: str, t_ns: int) -> bool:
+        return injector.stall_end(name, t_ns / NS) is not None
+
+    def record(t_ns: int) -> None:
         est = core.observer.state
         y = plant.y
-        rows.append((
-            t_s, target_mm * 1e-3, y, plant.v, plant.p_a, plant.p_b, plant.z,
-            est.y_m, est.v_m_s, core.observer.p_a_pa, core.observer.p_b_pa, est.d_n_s_per_m,
-            est.theta[0], est.theta[1] if len(est.theta) > 1 else math.nan,
-            float(core.last.supply), float(core.last.exhaust), float(core.last.mode),
-            plant.physics.load.force(y) + plant_params.actuator.damping_n_s_per_m * plant.v
-            + friction * plant.z,
-            core.observer.load_and_friction_force_n(y),
-        ))
-        for frame_id, data in plant_node.sample_frames():
-            bus.queue(PLANT, frame_id, data)
-        if k % request_every == 0:
-            bus.queue(DRIVER, request_codec.frame_id, request_codec.encode(
-                {"Enable": 1, "TargetPosition": target_mm}, request_counter))
-            request_counter += 1
-        if k % status_every == status_every - 1:
-            for frame_id, data in ecu_node.status_frames():
-                bus.queue(ECU, frame_id, data)
-        bus.start_next(t_sample)
-        k += 1
+        theta = est.theta
+        trace.add({
+            "t_s": t_ns / NS, "target_m": scenario.target_at(t_ns / NS) * 1e-3, "y_m": y,
+            "y_measured_m": plant.y_measured, "v_m_s": plant.v, "p_a_pa": plant.p_a,
+            "p_b_pa": plant.p_b, "z": plant.z, "y_hat_m": est.y_m, "v_hat_m_s": est.v_m_s,
+            "p_a_hat_pa": core.observer.p_a_pa, "p_b_hat_pa": core.observer.p_b_pa,
+            "d_hat": est.d_n_s_per_m, "theta1_hat": theta[0],
+            "theta2_hat": theta[1] if len(theta) > 1 else math.nan,
+            "supply": float(ecu_node.supply), "exhaust": float(ecu_node.exhaust),
+            "mode": float(ecu_node.mode()),
+            "load_force_n": plant.physics.load.force(y) + damping * plant.v + friction * plant.z,
+            "load_force_hat_n": core.observer.load_and_friction_force_n(y),
+        })
+
+    wall0 = time.perf_counter()
+    inf = 1 << 62
+    while True:
+        t_flight = bus.in_flight[0] if bus.in_flight is not None else inf
+        t_delayed = delayed[0][0] if delayed else inf
+        t_stuck = stuck_changes[0] if stuck_changes else inf
+        name = min(NODE_ORDER, key=lambda n: next_tick[n])
+        t_tick = next_tick[name]
+        t = min(t_flight, t_delayed, t_stuck, t_tick)
+        if t >= end_ns:
+            break
+        if t == t_flight:
+            t_ns, sender, frame_id, data = bus.finish()
+            for receiver, node in nodes.items():
+                if receiver == sender:
+                    continue
+                if stalled(receiver, t_ns):
+                    held[receiver].append((t_ns, frame_id, data))
+                else:
+                    send(receiver, node.on_frame(frame_id, data, t_ns / NS), t_ns)
+        elif t == t_delayed:
+            _, _, sender, frame_id, data = heapq.heappop(delayed)
+            bus.queue(sender, frame_id, data)
+        elif t == t_stuck:
+            stuck_changes.pop(0)
+            plant_node.advance_to(t / NS)
+            plant.stuck = injector.stuck_valves(t / NS)
+        else:
+            node = nodes[name]
+            stall_end = injector.stall_end(name, t / NS)
+            if stall_end is not None:
+                next_tick[name] = max(round(stall_end * NS), t + 1)
+                continue
+            for t_rx, frame_id, data in held[name]:
+                send(name, node.on_frame(frame_id, data, t_rx / NS), t)
+            held[name].clear()
+            send(name, node.on_tick(t / NS), t)
+            if name == ACTUATOR:
+                record(t)
+            next_tick[name] = (t // period_ns[name] + 1) * period_ns[name]
+        bus.start_next(t)
     wall_s = time.perf_counter() - wall0
     return SimResult(
         scenario=scenario, trace=trace.array(), wall_s=wall_s, bus_frames=bus.frames,
-        bus_load=bus.busy_ns / max(n_samples * sample_ns, 1), ecu_node=ecu_node,
-        plant_node=plant_node,
+        bus_load=bus.busy_ns / max(end_ns, 1), ecu_node=ecu_node, plant_node=plant_node,
+        driver=driver, injected=injector.counts(),
     )

@@ -102,13 +102,14 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
                                 context=None, bus_arg=[f"port={port}"], connect_timeout=10.0)
         bus = open_bus(ns)
         try:
-            trace, wall = run_realtime(scenario, bus, load_contract(), wait_s=20.0)
+            result = run_realtime(scenario, bus, load_contract(), wait_s=20.0)
         finally:
             bus.shutdown()
-        report = build_report(scenario, trace, wall, {"mode": "realtime"})
+        report = build_report(scenario, result.trace, result.wall_s, result.record,
+                              {"mode": "realtime", "driver": result.runner.as_dict()})
         print(format_table(report))
         write_report(report, out_dir / "demo.json")
-        write_plot(scenario, trace, out_dir / "demo.png")
+        write_plot(scenario, result.trace, out_dir / "demo.png")
         ecu_out = procs.stop("ecu")
         plant_out = procs.stop("plant")
         hub_out = procs.stop("hub", signal.SIGINT)

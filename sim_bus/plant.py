@@ -16,7 +16,8 @@ state z: for the step's velocity v it is advanced by the exact solution of the l
 ``z ← sgn(v) + (z - sgn(v))·exp(-(K_z/F)·|v|·h)``, because K_z/F·|v|·h exceeds 2 (explicit
 Euler unstable) at piston speeds above ~0.4 m/s.
 
-Valves: a command set at time t acts at t + 2 ms (supply) / t + 3.5 ms (exhaust).
+Valves: a command set at time t acts at t + 2 ms (supply) / t + 3.5 ms (exhaust); a valve
+in ``stuck`` (fault injection) is open or closed whatever it is commanded.
 End stops at y = 0 and y = stroke: inelastic, velocity into the stop set to zero.
 Sensors: position and both pressures with seeded white noise, sampled every 1 ms
 (sample-and-hold).
@@ -100,6 +101,8 @@ class ClutchPlant:
         self.rng = np.random.default_rng(seed)
         self.x = np.zeros(5)  # [y, v, z, m_A, m_B]
         self.totals = np.zeros(3)  # integrated supply, exhaust and vent flow [kg]
+        #: a valve stuck open (True) or closed (False) whatever it is commanded; None: follows
+        self.stuck: dict[str, bool | None] = {"supply": None, "exhaust": None}
         self.tick = 0
         self.set_equilibrium(y0_m, z0)
 
@@ -182,6 +185,11 @@ class ClutchPlant:
         ph = self.physics
         while self.tick < end:
             supply_open, exhaust_open = self.valves.advance(self.tick)
+            stuck_supply, stuck_exhaust = self.stuck["supply"], self.stuck["exhaust"]
+            if stuck_supply is not None:
+                supply_open = stuck_supply
+            if stuck_exhaust is not None:
+                exhaust_open = stuck_exhaust
             next_sample = (self.tick // self.sample_ticks + 1) * self.sample_ticks
             stop = min(end, next_sample, self.valves.next_change(self.tick))
             plant_steps(self.x, stop - self.tick, self.dt, supply_open, exhaust_open,

@@ -1,11 +1,25 @@
-"""The plant emulator's protocol layer: valve frames in, sensor (and truth) frames out."""
+"""The plant emulator's node: valve frames in, sensor (and truth) frames out, clock-free.
+
+The caller hands in each received frame with its receive time and calls ``on_tick`` every
+sample period (1 ms); the plant is advanced to the integration tick at or after each of
+those times, so a valve command acts from the moment it reached the actuator.
+
+* ``on_tick(t)``: the sensor frames of the sample at t: ClutchPosition, PressureSensor when
+  fitted, PlantTruth every ``truth_every`` samples. The alive counter counts sample slots
+  (t / T), so a sample the emulator skipped (a stalled process) shows as a counter gap.
+* The actuator's own command timeout: when no valid ValveCommand arrived for
+  ``actuator.command_timeout_s`` both valves close (counted), so a frozen or crashed ECU
+  cannot leave a valve open.
+* ``on_frame``: a ValveCommand with a good CRC, length and a fresh alive counter sets the
+  valves (each acts after its delay); anything else is not the actuator's business.
+"""
 
 from __future__ import annotations
 
-from ecu.contract import AliveCounter, AliveCounterMonitor, BusContract, FrameError
-from sim_bus.plant import ClutchPlant
+import math
 
-Frame = tuple[int, bytes]
+from ecu.contract import AliveCounterMonitor, BusContract, Frame, FrameError
+from sim_bus.plant import ClutchPlant
 
 
 class PlantNode:
@@ -22,45 +36,83 @@ class PlantNode:
         self.truth_codec = contract["PlantTruth"]
         self.pressure_codec = contract["PressureSensor"]
         self.valve_codec = contract["ValveCommand"]
-        self._position_counter = AliveCounter()
-        self._pressure_counter = AliveCounter()
+        self.period_s = self.position_codec.cycle_s
+        self.command_timeout_s = plant.params.actuator.command_timeout_s
         self._valve_monitor = AliveCounterMonitor()
+        self.t_origin: float | None = None
         self.samples = 0
+        self.skipped_samples = 0
         self.valve_frames = 0
         self.bad_frames = 0
+        self.stale_frames = 0
+        self.command_timeouts = 0
+        self.last_command_t: float | None = None
+        self._timed_out = False
+        self._last_slot = -1
 
-    def sample_frames(self) -> list[Frame]:
-        """The frames of one sample instant (the plant's sample-and-hold outputs)."""
+    def advance_to(self, t_s: float) -> None:
+        """Integrate the plant to the integration tick at or after ``t_s``."""
+        if self.t_origin is None:
+            self.t_origin = t_s
+        tick = math.ceil((t_s - self.t_origin) / self.plant.dt - 1e-6)
+        if tick > self.plant.tick:
+            self.plant.do_step(self.plant.t, (tick - self.plant.tick) * self.plant.dt)
+
+    def on_tick(self, t_s: float) -> list[Frame]:
+        """The sample at ``t_s``: command timeout first, then the sensor frames."""
+        self.advance_to(t_s)
+        assert self.t_origin is not None
+        since = self.last_command_t if self.last_command_t is not None else self.t_origin
+        if not self._timed_out and t_s - since > self.command_timeout_s:
+            self._timed_out = True
+            if self.last_command_t is not None:
+                self.command_timeouts += 1
+            self.plant.set_inputs(False, False)
+        slot = round((t_s - self.t_origin) / self.period_s)
+        if slot <= self._last_slot:
+            return []  # two ticks in one sample slot: one sample
+        if self._last_slot >= 0:
+            self.skipped_samples += slot - self._last_slot - 1
+        self._last_slot = slot
+        return self.sample_frames(slot)
+
+    def sample_frames(self, slot: int) -> list[Frame]:
+        """The frames of sample slot ``slot`` (the plant's sample-and-hold outputs)."""
         p = self.plant
         frames = [(self.position_codec.frame_id, self.position_codec.encode(
-            {"SensorStatus": 0, "PistonPosition": p.y_measured * 1e3},
-            self._position_counter.next(), saturate=True))]
+            {"SensorStatus": 0, "PistonPosition": p.y_measured * 1e3}, slot, saturate=True))]
         if self.pressure_sensor:
             frames.append((self.pressure_codec.frame_id, self.pressure_codec.encode(
-                {"SensorStatus": 0, "PressureA": p.p_a_measured * 1e-3},
-                self._pressure_counter.next(), saturate=True)))
-        if self.samples % self.truth_every == 0:
+                {"SensorStatus": 0, "PressureA": p.p_a_measured * 1e-3}, slot, saturate=True)))
+        if slot % self.truth_every == 0:
             frames.append((self.truth_codec.frame_id, self.truth_codec.encode(
                 {"TruePressureA": p.p_a * 1e-3, "TruePressureB": p.p_b * 1e-3,
                  "TrueVelocity": p.v, "TruePosition": p.y * 1e3}, saturate=True)))
         self.samples += 1
         return frames
 
-    def on_frame(self, frame_id: int, data: bytes) -> bool:
-        """Apply a valve command frame now; other frames are not the actuator's business.
+    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
+        """Apply a valve command frame received at ``t_s``; nothing is sent in answer.
 
-        A frame with a bad CRC or length is dropped (the valves keep their last command);
-        a repeated alive counter is dropped as stale. Returns True when the valves were set.
+        A frame with a bad CRC or length is dropped (the valves keep their last command
+        until the command timeout); a repeated alive counter is dropped as stale.
         """
         if frame_id != self.valve_codec.frame_id:
-            return False
+            return []
         try:
-            values = self.valve_codec.decode(data)
+            values = self.valve_codec.decode(data, check_range=True)
         except FrameError:
             self.bad_frames += 1
-            return False
-        if self._valve_monitor.update(int(values["AliveCounter"])) < 0:
-            return False
+            return []
+        if self._valve_monitor.update(int(values["AliveCounter"]), t_s, self.period_s) < 0:
+            self.stale_frames += 1
+            return []
+        self.advance_to(t_s)
         self.plant.set_inputs(bool(values["SupplyValve"]), bool(values["ExhaustValve"]))
         self.valve_frames += 1
-        return True
+        self.last_command_t = t_s
+        self._timed_out = False
+        return []
+
+    def on_stop(self, t_s: float) -> list[Frame]:
+        return []

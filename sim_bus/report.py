@@ -9,6 +9,13 @@ Per step (one position request, held until the next):
 * ``ss_error_mm``: the largest |true position - target| over the last 20 ms before the next
   request (or the end of the run).
 * ``passed``: settle_s not null, settle_s ≤ the limit and ss_error_mm ≤ the band.
+* ``judged``: false for a step requested with ``enable: false`` and for a step whose window
+  overlaps a fault; such a step is reported but only the expectations judge it.
+
+Expectations (``sim_bus.scenario``) are judged from the bus record of the scenario driver
+(ValveCommand and ClutchECUStatus frames with their times) and the true position of the
+trace; each gets ``passed`` and what was seen. The run passes when every judged step and
+every expectation passes.
 
 Observer figures: ``pA_rms_error_kPa``, the RMS of p̂_A - p_A from the second step's request
 on (after the first step has excited the observer); ``load_force_error_N``, the error of
@@ -24,7 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from sim_bus.scenario import Scenario
+from ecu.controller import Mode
+from ecu.safety import fault_names, parse_fault
+from sim_bus.driver import BusRecord
+from sim_bus.scenario import MODE_NAMES, Scenario
 
 SS_WINDOW_S = 0.020
 
@@ -40,6 +50,7 @@ class StepResult:
     settle_s: float | None
     ss_error_mm: float
     passed: bool
+    judged: bool = True
 
 
 def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[StepResult]:
@@ -49,8 +60,10 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
     out = []
     previous = scenario.initial_position_mm
     points = scenario.reference
+    faults = scenario.fault_windows()
     for i, point in enumerate(points):
         t_end = points[i + 1].t_s if i + 1 < len(points) else scenario.duration_s
+        judged = point.enable and not any(a < t_end and point.t_s < b for a, b in faults)
         in_area = lo <= previous <= hi and lo <= point.position_mm <= hi
         limit, band = ((req.settle_s, req.band_mm) if in_area
                        else (req.relaxed_settle_s, req.relaxed_band_mm))
@@ -70,9 +83,52 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
             t_s=round(point.t_s, 9), from_mm=previous, target_mm=point.position_mm,
             in_area=in_area, limit_s=limit, band_mm=band,
             settle_s=None if settle is None else round(settle, 6),
-            ss_error_mm=round(ss_error, 4), passed=passed))
+            ss_error_mm=round(ss_error, 4), passed=passed, judged=judged))
         previous = point.position_mm
     return out
+
+
+def judge_expectations(scenario: Scenario, record: BusRecord,
+                       trace: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    """Each expectation with ``passed`` and what was seen in its window."""
+    out = []
+    for e in scenario.expect:
+        lo, hi = e.window
+        seen: list[Any]
+        if e.valves is not None:
+            obs = [(t, s or x) for t, s, x in record.valves if lo - 1e-9 <= t <= hi + 1e-9]
+            want_open = e.valves == "open"
+            ok = [is_open == want_open for _, is_open in obs]
+            seen = [{"t_s": round(t, 6), "valves": "open" if o else "closed"} for t, o in obs]
+        elif e.position_mm is not None:
+            window = (trace["t_s"] >= lo - 1e-9) & (trace["t_s"] <= hi + 1e-9)
+            y = trace["y_m"][window] * 1e3
+            ok = [bool(e.position_mm[0] <= v <= e.position_mm[1]) for v in y]
+            seen = [round(float(y.min()), 4), round(float(y.max()), 4)] if len(y) else []
+        else:
+            obs_s = [(t, m, f) for t, m, f in record.status if lo - 1e-9 <= t <= hi + 1e-9]
+            if e.fault is not None:
+                flag = int(parse_fault(e.fault))
+                ok = [bool(f & flag) for _, _, f in obs_s]
+            else:
+                ok = [Mode(m).name.lower() == str(e.mode).lower() for _, m, _ in obs_s]
+            seen = [{"t_s": round(t, 6), "mode": MODE_LABELS.get(m, str(m)),
+                     "faults": fault_names(f)} for t, m, f in obs_s]
+        passed = bool(ok) and (all(ok) if e.every else any(ok))
+        first_match = None if e.every or not passed else seen[ok.index(True)]
+        out.append({"expect": e.describe(), "passed": passed, "observations": len(ok),
+                    "seen": first_match if first_match is not None else _summary(seen)})
+    return out
+
+
+MODE_LABELS = {int(m): label for m, label in zip(Mode, MODE_NAMES, strict=True)}
+
+
+def _summary(seen: list[Any]) -> Any:
+    """What was seen, short: a position range as it is, else the first and last few."""
+    if len(seen) <= 6 or not isinstance(seen[0], dict):
+        return seen
+    return [*seen[:3], "...", *seen[-3:]]
 
 
 def observer_figures(scenario: Scenario, trace: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -98,16 +154,22 @@ def _finite_or_none(value: float, digits: int) -> float | None:
 
 
 def build_report(scenario: Scenario, trace: dict[str, np.ndarray], wall_s: float,
-                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
+                 record: BusRecord, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     steps = judge_steps(scenario, trace["t_s"], trace["y_m"])
+    expectations = judge_expectations(scenario, record, trace)
     simulated = float(scenario.duration_s)
+    failed_steps = sum(1 for s in steps if s.judged and not s.passed)
+    failed_expectations = sum(1 for e in expectations if not e["passed"])
     return {
         "scenario": scenario.name,
         "source": scenario.source,
         "seed": scenario.seed,
         "feedback": scenario.feedback,
-        "passed": all(s.passed for s in steps),
+        "passed": failed_steps == 0 and failed_expectations == 0,
+        "failed_steps": failed_steps,
+        "failed_expectations": failed_expectations,
         "steps": [asdict(s) for s in steps],
+        "expectations": expectations,
         "observer": observer_figures(scenario, trace),
         "timing": {"simulated_s": simulated, "wall_s": round(wall_s, 4),
                    "speed_x_real_time": round(simulated / wall_s, 1) if wall_s > 0 else None},
@@ -125,7 +187,11 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append(
             f"{s['t_s']:6.2f} {s['from_mm']:6.2f} {s['target_mm']:6.2f} "
             f"{'yes' if s['in_area'] else 'no':>5} {s['limit_s'] * 1e3:5.0f}ms {s['band_mm']:5.2f} "
-            f"{settle:>8} {s['ss_error_mm']:7.3f}  {'pass' if s['passed'] else 'FAIL'}")
+            f"{settle:>8} {s['ss_error_mm']:7.3f}  "
+            f"{('pass' if s['passed'] else 'FAIL') if s['judged'] else 'not judged'}")
+    for e in report["expectations"]:
+        lines.append(f"expect {e['expect']}: {'pass' if e['passed'] else 'FAIL'} "
+                     f"(seen: {e['seen']})")
     o = report["observer"]
     force = ("n/a (the true force is not on the bus)" if o["load_force_error_N"] is None
              else f"{o['load_force_error_N']} N")
@@ -135,7 +201,9 @@ def format_table(report: dict[str, Any]) -> str:
     tm = report["timing"]
     lines.append(f"timing: {tm['simulated_s']} s simulated in {tm['wall_s']} s wall "
                  f"({tm['speed_x_real_time']}x real time)")
-    lines.append("PASSED" if report["passed"] else "FAILED: the requirement is not met")
+    lines.append("PASSED" if report["passed"] else
+                 f"FAILED: {report['failed_steps']} steps and {report['failed_expectations']} "
+                 f"expectations not met")
     return "\n".join(lines)
 
 
@@ -169,7 +237,7 @@ def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | st
     ax[2].step(t, trace["supply"] - trace["exhaust"], "C3-", lw=0.8, where="post",
                label="valves (+1 supply, -1 exhaust)")
     ax[2].step(t, trace["mode"], "C4-", lw=0.8, where="post", alpha=0.6,
-               label="mode (0 off, 1 hold, 2 w1, 3 w2)")
+               label="mode (0 off, 1 hold, 2 w1, 3 w2, 4 fault, 5 disarmed)")
     ax[2].set_ylabel("command / mode")
     ax[2].legend(loc="upper right", fontsize=8)
     ax[3].plot(t, trace["theta1_hat"], label="theta1 estimate")

@@ -18,9 +18,49 @@ A scenario file (every key but ``name``, ``duration_s`` and ``reference`` has a 
     initial_position_mm: 0.0            # the piston starts at rest here
     requirement: {settle_s: 0.1, band_mm: 0.2, area_mm: [3, 6],
                   relaxed_settle_s: 0.3, relaxed_band_mm: 0.5}
+    arm: auto                           # or manual (see below)
+    faults:                             # each from t_s for duration_s (default: to the end)
+      - {t_s: 0.95, duration_s: 0.02, kind: drop, message: ClutchPosition}
+    expect:                             # judged from the bus and the true position
+      - {t_s: 0.95, within_s: 0.005, valves: closed}
+      - {from_s: 1.0, to_s: 1.5, position_mm: [2.5, 6.5]}
 
 The plant and the ECU read the same parameter file (``--params``); ``plant`` changes only
 the emulated actuator (the ECU keeps the nominal model), ``ecu`` only the ECU.
+
+Reference points may carry ``enable: false`` (default true). Arming: with ``arm: auto`` the
+driver's first request (t = 0) carries Enable = 0 and every later one its reference point's
+``enable``, and when the ECU reports Disarmed (after a latched fault) while the reference
+asks for Enable = 1, the driver sends one request with Enable = 0 to re-arm it, as a
+transmission controller would; with ``arm: manual`` every request carries its reference
+point's ``enable`` from the first one on and nothing is re-armed.
+
+Fault kinds (``ecu.safety`` lists what the ECU detects; ``sim_bus.faults`` injects):
+
+======================  =====================================================================
+kind                    what happens in [t_s, t_s + duration_s)
+======================  =====================================================================
+drop                    frames of ``message`` are lost (each with ``probability``, seeded)
+delay                   frames of ``message`` reach the bus ``delay_s`` later
+corrupt                 frames of ``message`` carry a wrong CRC (a flipped data bit where
+                        the message has no CRC)
+repeat_counter          frames of ``message`` repeat the last alive counter sent before
+set                     ``signal`` of ``message`` carries ``value`` (physical units, even
+                        outside the DBC range), with a valid CRC and counter
+freeze                  ``signal`` of ``message`` is stuck at its last value before t_s
+stall                   ``node`` (ecu, actuator, driver) processes nothing; frames to it wait
+silence                 ``node`` sends nothing
+stuck_valve             the actuator's ``valve`` (supply, exhaust) is ``state`` (open,
+                        closed) whatever it is commanded
+======================  =====================================================================
+
+Expectations: ``{t_s, within_s, X}`` holds when at least one observation in
+[t_s, t_s + within_s] shows X; ``{from_s, to_s, X}`` when every observation in
+[from_s, to_s] does. X is one of ``valves: closed | open`` (ValveCommand frames on the bus;
+open: either valve), ``fault: NAME`` (a ClutchECUStatus frame with that flag),
+``mode: NAME`` (its Mode: Off, Hold, W1, W2, Fault, Disarmed), ``position_mm: [lo, hi]``
+(the true position, every 1 ms sample). A step requested with ``enable: false`` is not
+judged; steps overlapped by a fault are reported but judged only by the expectations.
 """
 
 from __future__ import annotations
@@ -36,6 +76,69 @@ from ecu.params import ParameterError, ParameterSet, build, load_parameters, rea
 class ReferencePoint:
     t_s: float = field(metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
     position_mm: float = field(metadata={"lo": 0.0, "hi": 100.0, "unit": "mm"})
+    enable: bool = True
+
+
+FAULT_KINDS = ("drop", "delay", "corrupt", "repeat_counter", "set", "freeze", "stall",
+               "silence", "stuck_valve")
+FAULT_NODES = ("ecu", "actuator", "driver")
+MODE_NAMES = ("Off", "Hold", "W1", "W2", "Fault", "Disarmed")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One injected fault (``sim_bus.faults``)."""
+
+    t_s: float = field(metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
+    kind: str = field(metadata={"choices": FAULT_KINDS})
+    duration_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
+    message: str | None = None
+    signal: str | None = None
+    value: float | None = field(default=None, metadata={"lo": -1e9, "hi": 1e9})
+    delay_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 10.0, "unit": "s"})
+    probability: float = field(default=1.0, metadata={"lo": 0.0, "hi": 1.0})
+    node: str | None = field(default=None, metadata={"choices": FAULT_NODES})
+    valve: str | None = field(default=None, metadata={"choices": ("supply", "exhaust")})
+    state: str | None = field(default=None, metadata={"choices": ("open", "closed")})
+
+    def end_s(self, duration_s: float) -> float:
+        return duration_s if self.duration_s is None else self.t_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class Expectation:
+    """One expectation, judged from the bus and the true position (``sim_bus.report``)."""
+
+    t_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
+    within_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
+    from_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
+    to_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
+    valves: str | None = field(default=None, metadata={"choices": ("closed", "open")})
+    fault: str | None = None
+    mode: str | None = field(default=None, metadata={"choices": MODE_NAMES})
+    position_mm: tuple[float, ...] | None = field(default=None, metadata={"lo": -100.0, "hi": 100.0})
+
+    @property
+    def window(self) -> tuple[float, float]:
+        """[start, end] of the observations judged."""
+        if self.t_s is not None:
+            return self.t_s, self.t_s + (self.within_s or 0.0)
+        assert self.from_s is not None and self.to_s is not None
+        return self.from_s, self.to_s
+
+    @property
+    def every(self) -> bool:
+        """True for the window form (every observation), False for the event form (any)."""
+        return self.t_s is None
+
+    def describe(self) -> str:
+        what = next(f"{k}: {v}" for k, v in (("valves", self.valves), ("fault", self.fault),
+                                              ("mode", self.mode),
+                                              ("position_mm", self.position_mm))
+                    if v is not None)
+        lo, hi = self.window
+        return (f"{what} throughout [{lo:g}, {hi:g}] s" if self.every
+                else f"{what} within [{lo:g}, {hi:g}] s")
 
 
 @dataclass(frozen=True)
@@ -72,17 +175,27 @@ class Scenario:
     noise: bool = True
     initial_position_mm: float = field(default=0.0, metadata={"lo": 0.0, "hi": 100.0})
     requirement: Requirement = field(default_factory=Requirement)
+    arm: str = field(default="auto", metadata={"choices": ("auto", "manual")})
+    faults: tuple[FaultSpec, ...] = ()
+    expect: tuple[Expectation, ...] = ()
     source: str = field(default="<scenario>", compare=False, metadata={"internal": True})
 
     def target_at(self, t_s: float) -> float:
         """The requested position [mm] at time t (each request held until the next)."""
-        target = self.initial_position_mm
+        return self.request_at(t_s)[0]
+
+    def request_at(self, t_s: float) -> tuple[float, bool]:
+        """(target [mm], enable) requested at time t (each request held until the next)."""
+        target, enable = self.initial_position_mm, True
         for point in self.reference:
             if point.t_s <= t_s + 1e-12:
-                target = point.position_mm
+                target, enable = point.position_mm, point.enable
             else:
                 break
-        return target
+        return target, enable
+
+    def fault_windows(self) -> list[tuple[float, float]]:
+        return [(f.t_s, f.end_s(self.duration_s)) for f in self.faults]
 
 
 def _check(s: Scenario) -> None:
@@ -102,6 +215,68 @@ def _check(s: Scenario) -> None:
         raise ParameterError(src, "requirement.area_mm", "must be [low, high] with low < high")
     if not 10_000 <= s.bitrate <= 1_000_000:
         raise ParameterError(src, "bitrate", f"{s.bitrate} bit/s is outside 10000..1000000")
+    for i, f in enumerate(s.faults):
+        _check_fault(src, f"faults[{i}]", f)
+    for i, e in enumerate(s.expect):
+        _check_expectation(src, f"expect[{i}]", e)
+
+
+def _check_fault(src: str, key: str, f: FaultSpec) -> None:
+    from ecu.contract import load_contract
+
+    needs_message = f.kind in ("drop", "delay", "corrupt", "repeat_counter", "set", "freeze")
+    if needs_message:
+        if f.message is None:
+            raise ParameterError(src, f"{key}.message", f"kind {f.kind} needs a message")
+        contract = load_contract()
+        if f.message not in contract.codecs:
+            raise ParameterError(src, f"{key}.message", f"{f.message!r} is not a message of "
+                                 f"the DBC (known: {', '.join(sorted(contract.codecs))})")
+        codec = contract[f.message]
+        if f.kind in ("set", "freeze"):
+            if f.signal is None:
+                raise ParameterError(src, f"{key}.signal", f"kind {f.kind} needs a signal")
+            if f.signal not in codec.signal_names or f.signal in ("CRC", "AliveCounter"):
+                raise ParameterError(src, f"{key}.signal", f"{f.signal!r} is not a data signal of "
+                                     f"{f.message} (known: {', '.join(codec.signal_names[2:])})")
+        if f.kind == "repeat_counter" and not codec.protected:
+            raise ParameterError(src, f"{key}.message", f"{f.message} has no alive counter")
+    if f.kind == "set" and f.value is None:
+        raise ParameterError(src, f"{key}.value", "kind set needs a value")
+    if f.kind == "delay" and f.delay_s is None:
+        raise ParameterError(src, f"{key}.delay_s", "kind delay needs delay_s")
+    if f.kind in ("stall", "silence") and f.node is None:
+        raise ParameterError(src, f"{key}.node", f"kind {f.kind} needs a node "
+                             f"({', '.join(FAULT_NODES)})")
+    if f.kind == "stuck_valve" and (f.valve is None or f.state is None):
+        raise ParameterError(src, f"{key}.valve" if f.valve is None else f"{key}.state",
+                             "kind stuck_valve needs a valve (supply, exhaust) and a state "
+                             "(open, closed)")
+    if f.kind == "stall" and f.duration_s is None:
+        raise ParameterError(src, f"{key}.duration_s", "a stall needs a duration")
+
+
+def _check_expectation(src: str, key: str, e: Expectation) -> None:
+    from ecu.safety import parse_fault
+
+    event, window = e.t_s is not None, e.from_s is not None or e.to_s is not None
+    if event == window:
+        raise ParameterError(src, key, "needs either t_s (with within_s) or from_s and to_s")
+    if event and e.within_s is None:
+        raise ParameterError(src, f"{key}.within_s", "t_s needs within_s")
+    if window and (e.from_s is None or e.to_s is None or e.to_s < e.from_s):
+        raise ParameterError(src, f"{key}.to_s", "needs from_s <= to_s")
+    given = [k for k in ("valves", "fault", "mode", "position_mm") if getattr(e, k) is not None]
+    if len(given) != 1:
+        raise ParameterError(src, key, "needs exactly one of valves, fault, mode, position_mm "
+                             f"(got {given or 'none'})")
+    if e.fault is not None:
+        try:
+            parse_fault(e.fault)
+        except ValueError as exc:
+            raise ParameterError(src, f"{key}.fault", str(exc)) from None
+    if e.position_mm is not None and (len(e.position_mm) != 2 or e.position_mm[0] > e.position_mm[1]):
+        raise ParameterError(src, f"{key}.position_mm", "must be [low, high]")
 
 
 def load_scenario(path: Path | str) -> Scenario:

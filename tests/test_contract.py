@@ -200,8 +200,8 @@ def test_bus_load_matches_a_hand_computation(contract: BusContract, bitrate: int
     rows = {r.name: r for r in contract.bus_load(bitrate)}
     # 1 ms: position (4 bytes, 120 bits) + valves (2 bytes, 100 bits) = 220 kbit/s
     fast = 220_000 / bitrate
-    # 10 ms: request (4 B, 120) + status (7 B, 150) + estimates (8 B, 160) = 43 kbit/s
-    slow = (120 + 150 + 160) * 100 / bitrate
+    # 10 ms: request (4 B, 120) + status (8 B, 160) + estimates (8 B, 160) = 44 kbit/s
+    slow = (120 + 160 + 160) * 100 / bitrate
     production = sum(r.load for r in rows.values() if r.use == "production")
     assert production == pytest.approx(fast + slow, rel=1e-12)
     assert rows["PressureSensor"].load == pytest.approx(120_000 / bitrate)

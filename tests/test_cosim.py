@@ -22,7 +22,7 @@ def run(name: str, **changes: object) -> tuple[dict, dict]:  # type: ignore[type
         scenario = replace(scenario, **changes)  # type: ignore[arg-type]
     plant, ecu = scenario_parameters(scenario)
     result = run_cosimulation(scenario, plant, ecu)
-    return build_report(scenario, result.trace, result.wall_s), result.trace
+    return build_report(scenario, result.trace, result.wall_s, result.driver.record), result.trace
 
 
 @pytest.mark.parametrize("name", ["fig3-nominal.yaml", "fig3-perturbed.yaml",

@@ -23,6 +23,8 @@ actuator:
   vent_cda_m2: 2.4e-6                  # [G] 0.8 * 3e-6, chamber B vent, both ways
   supply_delay_s: 0.002                # [P] average solenoid response
   exhaust_delay_s: 0.0035              # [P]
+  command_timeout_s: 0.003             # [G] the actuator's own watchdog: no valid ValveCommand
+                                       # for this long closes both valves
 
 # Clutch load F(y) = phi(y)^T theta [N], pushing towards y = 0 (engaged).
 # phi = [1000 (1 - exp(-500 y)), -4000 y] with theta* = [4, 5] reproduces Kluever's
@@ -60,6 +62,7 @@ observer:
   velocity_filter_alpha: 0.8           # alpha-beta filter: settles in ~3 samples after a
   velocity_filter_beta: 0.5            # valve pulse; velocity noise ~0.57 sigma_y / T
   transport_delay_s: 0.0005            # position frame + valve frame on the bus, rounded up
+  theta_bounds: [-20.0, 20.0]          # projection of each theta estimate (the DBC's range)
 
 # The dual-mode switched controller, eq. (11)-(14). Choices and reasons in ecu/controller.py.
 controller:
@@ -89,3 +92,22 @@ controller:
   precise_area_m: [0.003, 0.006]
   relaxed_hold_enter_m: 0.00025
   relaxed_hold_exit_m: 0.0004
+
+# The ECU's fault detection and reactions (ecu/safety.py). Every key has this default.
+safety:
+  watchdog_s: 0.003                    # no accepted position sample for 3 ms: valves closed
+  request_timeout_s: 0.1               # no accepted PositionRequest for 100 ms: REQUEST_TIMEOUT
+  request_timeout_action: close        # close (valves closed, disarmed) or keep (last target)
+  position_margin_m: 0.0005            # a sample more than 0.5 mm beyond the stroke: implausible
+  max_position_rate_m_s: 1.0           # 1 mm per 1 ms sample: no piston here moves that fast
+                                       # (full supply reaches ~0.2 m/s)
+  position_jump_margin_m: 0.0002       # noise allowance on top (150 sigma of the sensor)
+  max_position_jump_m: 0.003           # after a long gap, no jump above 3 mm is accepted
+  pressure_expiry_samples: 2           # a pressure reading is used for two sample periods
+  pressure_min_pa: 5.0e4               # plausible absolute chamber pressure
+  pressure_max_pa: 1.5e6
+  max_estimated_speed_m_s: 5.0         # beyond these an estimate has diverged
+  max_estimated_pressure_pa: 3.0e6
+  estimate_margin_m: 0.005
+  not_following_settle_s: 0.02         # valves closed 20 ms after their delays: at rest ...
+  not_following_speed_m_s: 0.02        # ... moving faster than 20 mm/s is not following

@@ -1,0 +1,257 @@
+"""The wall-clock runner: the one place that touches the bus and the clock.
+
+It serves any clock-free node (the ECU, the plant emulator, the scenario driver) the same
+way: wait for a frame or the node's next deadline, hand the frame (with its receive time)
+or the tick (with the time) to the node, send what comes back.
+
+* Deadlines are absolute, t0 + k·period. When a deadline is due, the frames already
+  received are handed over first (a stalled process finds them waiting, and their receive
+  times say when they came), then the tick; its lateness is recorded.
+* One stall policy: a runner more than a period behind skips the deadlines it missed (one
+  tick, never a burst) and counts them (``missed_deadlines``).
+* Receive time: the interface's timestamp (SocketCAN's kernel stamp, the hub's send stamp),
+  mapped onto this clock; the runner's own clock where the interface gives none.
+* Transmit: a failed send is retried (``tx_attempts``), counted, and reported to the node
+  (``transmit_failed``); a bus whose sends or receives fail without a pause for
+  ``bus_lost_s`` is lost: the node's last frames (the ECU's valves-closed) are tried and
+  the run ends with ``bus_error`` set. Error frames are counted, never handed to the node.
+* rx -> tx latency: from a frame's receive time to the end of sending the node's answer
+  (so the time a frame waited in the socket counts).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+import can
+
+from ecu.contract import Frame
+from ecu.realtime import LatencyRecorder, WallClock
+
+log = logging.getLogger("ecu.runner")
+
+
+class Node(Protocol):
+    """A clock-free node: time comes in with every call."""
+
+    period_s: float
+
+    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]: ...
+
+    def on_tick(self, t_s: float) -> list[Frame]: ...
+
+    def on_stop(self, t_s: float) -> list[Frame]: ...
+
+
+class BusLostError(RuntimeError):
+    """The bus failed without a pause for longer than the runner tolerates."""
+
+
+@dataclass(frozen=True)
+class RunnerSummary:
+    """What the runner measured, in microseconds where it is a time."""
+
+    ticks: int
+    missed_deadlines: int
+    frames_in: int
+    frames_out: int
+    error_frames: int
+    rx_errors: int
+    tx_failures: int
+    tx_dropped: int
+    bus_state: str
+    latency_p50_us: float
+    latency_p99_us: float
+    latency_max_us: float
+    lateness_p50_us: float
+    lateness_p99_us: float
+    lateness_p999_us: float
+    lateness_max_us: float
+    realtime: bool
+    bus_error: str | None
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+    def format_timing(self) -> str:
+        return (f"  rx -> tx latency: p50 {self.latency_p50_us:.0f} us, p99 "
+                f"{self.latency_p99_us:.0f} us, max {self.latency_max_us:.0f} us\n"
+                f"  tick lateness:    p50 {self.lateness_p50_us:.0f} us, p99 "
+                f"{self.lateness_p99_us:.0f} us, p99.9 {self.lateness_p999_us:.0f} us, max "
+                f"{self.lateness_max_us:.0f} us; {self.missed_deadlines} missed deadlines of "
+                f"{self.ticks + self.missed_deadlines} "
+                f"({'real-time priority' if self.realtime else 'ordinary scheduling'})\n"
+                f"  bus: {self.frames_in} frames in, {self.frames_out} out, {self.error_frames} "
+                f"error frames, {self.rx_errors} receive errors, {self.tx_failures} failed sends "
+                f"({self.tx_dropped} frames dropped), state {self.bus_state}")
+
+
+class WallClockRunner:
+    """Runs one ``Node`` on a python-can bus on the wall clock."""
+
+    def __init__(self, bus: can.BusABC, node: Node, clock: WallClock | None = None,
+                 realtime: bool = False, bus_lost_s: float = 1.0, tx_attempts: int = 3,
+                 drain_max: int = 256) -> None:
+        self.bus = bus
+        self.node = node
+        self.clock = clock or WallClock()
+        self.realtime = realtime
+        self.period_s = node.period_s
+        self.bus_lost_s = bus_lost_s
+        self.tx_attempts = tx_attempts
+        self.drain_max = drain_max
+        self.latency = LatencyRecorder()
+        self.lateness = LatencyRecorder()
+        self.ticks = 0
+        self.missed_deadlines = 0
+        self.frames_in = 0
+        self.frames_out = 0
+        self.error_frames = 0
+        self.rx_errors = 0
+        self.tx_failures = 0
+        self.tx_dropped = 0
+        self.stop_requested = False
+        self.bus_error: str | None = None
+        self._failing_since: float | None = None
+        self._epoch_offset = time.time() - self.clock.now()
+        self._transmit_failed: Callable[[int], None] | None = getattr(node, "transmit_failed", None)
+
+    # ----------------------------------------------------------------- the loop
+    def run(self, duration_s: float | None = None) -> RunnerSummary:
+        """Serve until stopped (or ``duration_s``); a lost bus ends the run with an error
+        logged and ``bus_error`` set, never with a traceback."""
+        try:
+            self._loop(duration_s)
+        except BusLostError as exc:
+            self.bus_error = str(exc)
+            log.error("the bus failed: %s; stopping", self.bus_error)
+        for frame in self.node.on_stop(self.clock.now()):
+            if not self._send(frame, raise_when_lost=False):
+                log.error("could not send the last frame 0x%08X", frame[0])
+        return self.summary()
+
+    def _loop(self, duration_s: float | None) -> None:
+        now = self.clock.now
+        period = self.period_s
+        t0 = now()
+        self._epoch_offset = time.time() - t0
+        k = 0
+        deadline = t0
+        end = math.inf if duration_s is None else t0 + duration_s
+        while not self.stop_requested:
+            t = now()
+            if t >= end:
+                break
+            if t >= deadline:
+                self._drain()
+                t = now()
+                self.lateness.add(t - deadline)
+                self.ticks += 1
+                self._send_all(self.node.on_tick(t))
+                k += 1
+                behind = math.floor((now() - t0) / period) + 1 - k
+                if behind > 0:  # more than a period behind: skip, never burst
+                    self.missed_deadlines += behind
+                    k += behind
+                deadline = t0 + k * period
+                continue
+            msg = self._recv(max(deadline - t - self.clock.spin_s, 0.0))
+            if msg is not None:
+                self._handle(msg)
+            elif self.clock.spin_s:
+                self.clock.sleep_until(min(deadline, now() + 50e-6))
+
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            msg = self.bus.recv(timeout=timeout)
+        except (can.CanError, OSError) as exc:
+            self.rx_errors += 1
+            self._trouble(exc)
+            time.sleep(min(self.period_s, 0.001))  # no busy loop on a failing bus
+            return None
+        self._failing_since = None
+        return msg
+
+    def _drain(self) -> None:
+        """Hand over the frames that are already waiting (bounded)."""
+        for _ in range(self.drain_max):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            self._handle(msg)
+
+    def _handle(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return
+        self.frames_in += 1
+        t_rx = self._receive_time(msg)
+        answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx)
+        if answers:
+            self._send_all(answers)
+            self.latency.add(self.clock.now() - t_rx)
+
+    def _receive_time(self, msg: can.Message) -> float:
+        """The interface's timestamp on this clock, or now when it has none we can trust."""
+        now = self.clock.now()
+        t = msg.timestamp - self._epoch_offset
+        return t if now - 1.0 <= t <= now else now
+
+    # ----------------------------------------------------------------- sending
+    def _send_all(self, frames: list[Frame]) -> None:
+        for frame in frames:
+            self._send(frame)
+
+    def _send(self, frame: Frame, raise_when_lost: bool = True) -> bool:
+        frame_id, data = frame
+        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=True)
+        error: Exception | None = None
+        for _ in range(self.tx_attempts):
+            try:
+                self.bus.send(msg, timeout=0.0005)
+            except (can.CanError, OSError) as exc:
+                error = exc
+                self.tx_failures += 1
+                continue
+            self.frames_out += 1
+            self._failing_since = None
+            return True
+        self.tx_dropped += 1
+        if self._transmit_failed is not None:
+            self._transmit_failed(frame_id)
+        assert error is not None
+        if raise_when_lost:
+            self._trouble(error)
+        return False
+
+    def _trouble(self, exc: Exception) -> None:
+        """A failed send or receive: the bus is lost once failures last ``bus_lost_s``."""
+        now = self.clock.now()
+        if self._failing_since is None:
+            self._failing_since = now
+            log.warning("bus error: %s: %s", type(exc).__name__, exc)
+        elif now - self._failing_since > self.bus_lost_s:
+            raise BusLostError(f"{type(exc).__name__}: {exc} (failing for "
+                               f"{now - self._failing_since:.1f} s)")
+
+    # ----------------------------------------------------------------- figures
+    def summary(self) -> RunnerSummary:
+        p50, p99 = self.latency.percentiles_us(50, 99)
+        l50, l99, l999 = self.lateness.percentiles_us(50, 99, 99.9)
+        try:
+            state = str(self.bus.state.name).lower()
+        except (AttributeError, NotImplementedError, can.CanError, OSError):
+            state = "unknown"
+        return RunnerSummary(
+            ticks=self.ticks, missed_deadlines=self.missed_deadlines, frames_in=self.frames_in,
+            frames_out=self.frames_out, error_frames=self.error_frames, rx_errors=self.rx_errors,
+            tx_failures=self.tx_failures, tx_dropped=self.tx_dropped, bus_state=state,
+            latency_p50_us=p50, latency_p99_us=p99, latency_max_us=self.latency.maximum * 1e6,
+            lateness_p50_us=l50, lateness_p99_us=l99, lateness_p999_us=l999,
+            lateness_max_us=self.lateness.maximum * 1e6, realtime=self.realtime,
+            bus_error=self.bus_error)

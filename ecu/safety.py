@@ -1,0 +1,147 @@
+"""The ECU's fault flags and the plausibility checks of its inputs: pure, clock-free rules.
+
+Each check takes values and times in and returns a verdict; ``ecu.node`` applies them to
+every frame and tick and owns the reactions. Like a vehicle's safety module, every input is
+checked for checksum and counter (``ecu.contract``), range and rate before it can move a
+valve, and any failure drops "control allowed".
+
+Fault flags (ClutchECUStatus.FaultFlags, 16 bits). A flag is set in a status frame while its
+condition lasts, and a flag raised in between is carried by at least the next status frame.
+*Latched* faults disarm the ECU: valves stay closed until a PositionRequest with Enable = 0
+and then one with Enable = 1 arrive (a rising edge); their flags stay set until then.
+
+======================  =====  ======================================================  =======
+flag                    bit    condition                                               latched
+======================  =====  ======================================================  =======
+POSITION_TIMEOUT        0      no accepted position sample for ``watchdog_s``         no
+POSITION_E2E            1      ClutchPosition with a bad CRC, length or counter        no
+REQUEST_TIMEOUT         2      no accepted PositionRequest for ``request_timeout_s``   yes [1]
+REQUEST_E2E             3      PositionRequest with a bad CRC, length or counter       no
+IMPLAUSIBLE_POSITION    4      position outside the stroke or faster than possible     no
+SENSOR_STATUS           5      position sensor reports a status other than OK          no
+ESTIMATE_DIVERGED       6      an estimate non-finite or beyond physical bounds        yes
+INTERNAL                7      an exception inside the ECU                             yes
+NOT_FOLLOWING           8      the piston moves with both valves closed and settled    yes
+REQUEST_INVALID         9      a PositionRequest signal outside its range              no
+PRESSURE_SENSOR         10     pressure reading bad, implausible or expired            no
+TRANSMIT                11     a frame could not be sent (counted by the runner)       no
+======================  =====  ======================================================  =======
+
+[1] with ``request_timeout_action: close`` (the default); with ``keep`` the last target is
+kept and the flag only reports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntFlag
+
+from ecu.params import SafetyParams
+
+
+class Fault(IntFlag):
+    POSITION_TIMEOUT = 1 << 0
+    POSITION_E2E = 1 << 1
+    REQUEST_TIMEOUT = 1 << 2
+    REQUEST_E2E = 1 << 3
+    IMPLAUSIBLE_POSITION = 1 << 4
+    SENSOR_STATUS = 1 << 5
+    ESTIMATE_DIVERGED = 1 << 6
+    INTERNAL = 1 << 7
+    NOT_FOLLOWING = 1 << 8
+    REQUEST_INVALID = 1 << 9
+    PRESSURE_SENSOR = 1 << 10
+    TRANSMIT = 1 << 11
+
+
+#: Faults that disarm the ECU (re-arming needs an Enable 0 -> 1 edge).
+LATCHING = Fault.ESTIMATE_DIVERGED | Fault.INTERNAL | Fault.NOT_FOLLOWING
+
+
+def fault_names(flags: int) -> list[str]:
+    """The names of the set bits, lowest first."""
+    return [f.name for f in Fault if flags & f and f.name]
+
+
+def parse_fault(name: str) -> Fault:
+    """A fault flag by name (``"POSITION_TIMEOUT"``); ValueError naming the known ones."""
+    try:
+        return Fault[name]
+    except KeyError:
+        known = ", ".join(f.name for f in Fault if f.name)
+        raise ValueError(f"unknown fault {name!r} (known: {known})") from None
+
+
+@dataclass
+class PositionPlausibility:
+    """Range and rate of the position samples.
+
+    A sample y is plausible when it lies in [-margin, stroke + margin] and within
+    ``max_position_rate_m_s · n·T + position_jump_margin_m`` (capped at
+    ``max_position_jump_m``) of the last accepted sample, n·T being the sample periods since
+    then (lost and rejected samples included). The first sample, and the first after
+    ``resync``, sets the reference.
+    """
+
+    limits: SafetyParams
+    stroke_m: float
+    period_s: float
+    reference_m: float | None = None
+    slots_since_reference: int = 0
+
+    def check(self, y_m: float, slots: int) -> str | None:
+        """Why ``y_m`` is implausible, or None (then it becomes the reference)."""
+        lim = self.limits
+        self.slots_since_reference += slots
+        if not -lim.position_margin_m <= y_m <= self.stroke_m + lim.position_margin_m:
+            return f"{y_m * 1e3:.3f} mm is outside the stroke [0, {self.stroke_m * 1e3:g}] mm"
+        if self.reference_m is not None:
+            allowed = min(lim.max_position_rate_m_s * self.slots_since_reference * self.period_s
+                          + lim.position_jump_margin_m, lim.max_position_jump_m)
+            jump = abs(y_m - self.reference_m)
+            if jump > allowed:
+                return (f"{y_m * 1e3:.3f} mm jumps {jump * 1e3:.3f} mm from the last accepted "
+                        f"sample ({allowed * 1e3:.3f} mm allowed)")
+        self.reference_m = y_m
+        self.slots_since_reference = 0
+        return None
+
+    def resync(self) -> None:
+        self.reference_m = None
+        self.slots_since_reference = 0
+
+
+@dataclass
+class NotFollowingMonitor:
+    """The piston must come to rest when both valves are closed.
+
+    ``closed_since_s`` is when the last open command stopped acting (its time plus the
+    longest valve delay and the bus latency); once the valves have been closed for
+    ``not_following_settle_s`` longer, a measured speed above ``not_following_speed_m_s``
+    on ``samples_needed`` consecutive samples means air is flowing that the ECU did not
+    command (a valve stuck open, a leak): the actuator is not following the commands.
+    """
+
+    limits: SafetyParams
+    act_delay_s: float
+    samples_needed: int = 3
+    closed_since_s: float | None = None
+    count: int = 0
+
+    def commanded(self, t_s: float, any_open: bool) -> None:
+        if any_open:
+            self.closed_since_s = None
+            self.count = 0
+        elif self.closed_since_s is None:
+            self.closed_since_s = t_s + self.act_delay_s
+
+    def check(self, t_s: float, speed_m_s: float) -> bool:
+        """True when the piston has not followed the closed valves."""
+        lim = self.limits
+        settled = (self.closed_since_s is not None
+                   and t_s - self.closed_since_s >= lim.not_following_settle_s)
+        if settled and abs(speed_m_s) > lim.not_following_speed_m_s:
+            self.count += 1
+        else:
+            self.count = 0
+        return self.count >= self.samples_needed

@@ -1,0 +1,225 @@
+"""The ECU node on the wall-clock runner over python-can's in-process virtual bus: the
+frames a truck would see.
+
+The test plays the actuator and the transmission controller with scripted frames and
+reads what the ECU sends back (no mocks). Nothing here asserts a wall-clock time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+
+import can
+import pytest
+
+from ecu.contract import AliveCounter, BusContract
+from ecu.core import EcuCore
+from ecu.node import EcuNode, Fault
+from ecu.params import ParameterSet
+from ecu.runner import RunnerSummary, WallClockRunner
+
+
+class Running:
+    def __init__(self, runner: WallClockRunner, node: EcuNode, tester: can.BusABC) -> None:
+        self.runner = runner
+        self.node = node
+        self.tester = tester
+        self.summary: RunnerSummary | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        self.summary = self.runner.run(duration_s=20.0)
+
+    def stop(self) -> RunnerSummary:
+        self.runner.stop_requested = True
+        self.thread.join(10)
+        assert self.summary is not None
+        return self.summary
+
+
+@pytest.fixture
+def ecu(params: ParameterSet, contract: BusContract) -> Iterator[Running]:
+    channel = f"test-{uuid.uuid4()}"
+    ecu_bus = can.Bus(interface="virtual", channel=channel)
+    tester = can.Bus(interface="virtual", channel=channel)
+    node = EcuNode(EcuCore(params), contract)
+    running = Running(WallClockRunner(ecu_bus, node), node, tester)
+    running.thread.start()
+    yield running
+    running.runner.stop_requested = True
+    running.thread.join(10)
+    ecu_bus.shutdown()
+    tester.shutdown()
+
+
+def arm(bus: can.BusABC, contract: BusContract, target_mm: float) -> None:
+    """Enable 0, then 1: the rising edge that arms the ECU."""
+    send(bus, contract, "PositionRequest", {"Enable": 0, "TargetPosition": target_mm}, 0)
+    send(bus, contract, "PositionRequest", {"Enable": 1, "TargetPosition": target_mm}, 1)
+
+
+def send(bus: can.BusABC, contract: BusContract, name: str, values: dict[str, float],
+         counter: int | None = None, corrupt: bool = False) -> None:
+    data = bytearray(contract.encode(name, values, counter))
+    if corrupt:
+        data[-1] ^= 0x01
+    bus.send(can.Message(arbitration_id=contract[name].frame_id, data=bytes(data),
+                         is_extended_id=True))
+
+
+def receive(bus: can.BusABC, contract: BusContract, name: str,
+            timeout: float = 2.0) -> dict[str, float] | None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.05)
+        if msg is not None and msg.arbitration_id == contract[name].frame_id:
+            return contract.decode(name, bytes(msg.data))
+    return None
+
+
+def test_each_position_frame_is_answered_with_valves(ecu: Running, contract: BusContract) -> None:
+    counter = AliveCounter()
+    arm(ecu.tester, contract, 5.0)
+    answers = []
+    for _ in range(5):
+        send(ecu.tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 0.0},
+             counter.next())
+        answers.append(receive(ecu.tester, contract, "ValveCommand"))
+        time.sleep(0.001)
+    assert all(a is not None for a in answers)
+    # 5 mm requested from 0 mm: the supply valve opens, the exhaust stays shut
+    assert answers[-1] is not None and answers[-1]["SupplyValve"] == 1
+    assert answers[-1]["ExhaustValve"] == 0
+    counters = [int(a["AliveCounter"]) for a in answers if a is not None]
+    assert [(b - a) % 16 for a, b in itertools.pairwise(counters)] == [1] * 4
+
+
+def test_bad_crc_is_not_acted_on_and_is_counted(ecu: Running, contract: BusContract) -> None:
+    arm(ecu.tester, contract, 5.0)
+    send(ecu.tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 1.0}, 0,
+         corrupt=True)
+    valves, status = [], []
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:
+        msg = ecu.tester.recv(timeout=0.05)
+        if msg is None:
+            continue
+        if msg.arbitration_id == contract["ValveCommand"].frame_id:
+            valves.append(contract.decode("ValveCommand", bytes(msg.data)))
+        elif msg.arbitration_id == contract["ClutchECUStatus"].frame_id:
+            status.append(contract.decode("ClutchECUStatus", bytes(msg.data)))
+    # the watchdog's frames only: never an open valve
+    assert valves and all((v["SupplyValve"], v["ExhaustValve"]) == (0, 0) for v in valves)
+    assert any(int(s["FaultFlags"]) & Fault.POSITION_E2E for s in status)
+    ecu.stop()
+    assert ecu.node.counters.bad_frames == {"ClutchPosition": 1}
+    assert ecu.node.counters.positions == 0
+
+
+def test_silence_trips_the_watchdog_and_status_shows_it(ecu: Running,
+                                                        contract: BusContract) -> None:
+    counter = AliveCounter()
+    arm(ecu.tester, contract, 5.0)
+    send(ecu.tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 0.0},
+         counter.next())
+    first = receive(ecu.tester, contract, "ValveCommand")
+    assert first is not None and first["SupplyValve"] == 1
+    # no more position frames: within a few ms the ECU closes the valves by itself
+    closed = receive(ecu.tester, contract, "ValveCommand", timeout=1.0)
+    assert closed is not None and closed["SupplyValve"] == 0 and closed["ExhaustValve"] == 0
+    status = receive(ecu.tester, contract, "ClutchECUStatus", timeout=1.0)
+    assert status is not None and int(status["FaultFlags"]) & Fault.POSITION_TIMEOUT
+    assert int(status["Mode"]) == 4  # Fault: the ECU holds the valves closed
+    ecu.stop()
+    assert ecu.node.counters.watchdog_trips == 1
+
+
+def test_stop_sends_a_final_valves_closed_frame(ecu: Running, contract: BusContract) -> None:
+    arm(ecu.tester, contract, 5.0)
+    send(ecu.tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 0.0}, 0)
+    assert receive(ecu.tester, contract, "ValveCommand") is not None
+    while ecu.tester.recv(timeout=0.0) is not None:
+        pass
+    ecu.stop()
+    frames = []
+    while (msg := ecu.tester.recv(timeout=0.1)) is not None:
+        if msg.arbitration_id == contract["ValveCommand"].frame_id:
+            frames.append(contract.decode("ValveCommand", bytes(msg.data)))
+    assert frames and frames[-1]["SupplyValve"] == 0 and frames[-1]["ExhaustValve"] == 0
+
+
+def test_a_faulty_sensor_sample_is_not_used(ecu: Running, contract: BusContract) -> None:
+    arm(ecu.tester, contract, 5.0)
+    send(ecu.tester, contract, "ClutchPosition", {"SensorStatus": 2, "PistonPosition": 0.0}, 0)
+    answer = receive(ecu.tester, contract, "ValveCommand")
+    assert answer is not None and answer["SupplyValve"] == 0 and answer["ExhaustValve"] == 0
+    status = receive(ecu.tester, contract, "ClutchECUStatus", timeout=1.0)
+    assert status is not None and int(status["FaultFlags"]) & Fault.SENSOR_STATUS
+    assert int(status["Mode"]) == 4
+
+
+class FailingBus(can.BusABC):
+    """A bus whose sends fail ``send_failures`` times (the first ones), and whose receives
+    fail for ever once ``lost``: a TX queue full for a moment, a hub gone."""
+
+    def __init__(self, send_failures: int = 0, lost: bool = False) -> None:
+        super().__init__(channel="failing")
+        self.send_failures = send_failures
+        self.lost = lost
+        self.sent: list[can.Message] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.lost:
+            raise ConnectionResetError(104, "Connection reset by peer")
+        if self.send_failures > 0:
+            self.send_failures -= 1
+            raise can.CanOperationError("Transmit buffer full")
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.lost:
+            raise can.CanOperationError("the socketcand server closed the connection")
+        time.sleep(timeout or 0.0)
+        return None, False
+
+
+def test_a_lost_bus_ends_the_run_after_trying_the_safe_frame(params: ParameterSet,
+                                                             contract: BusContract) -> None:
+    """The hub drops the ECU (a socket reset): after failing for bus_lost_s the run ends
+    with the error named, and the valves-closed frame was tried."""
+    node = EcuNode(EcuCore(params), contract)
+    bus = FailingBus(lost=True)
+    summary = WallClockRunner(bus, node, bus_lost_s=0.05).run(duration_s=5.0)
+    bus.shutdown()
+    assert summary.bus_error is not None and "failing for" in summary.bus_error
+    assert summary.rx_errors > 0 and summary.tx_dropped >= 1
+    assert node.counters.positions == 0
+
+
+def test_a_transient_transmit_failure_is_retried_not_a_lost_bus(params: ParameterSet,
+                                                                contract: BusContract) -> None:
+    bus = FailingBus(send_failures=2)
+    node = EcuNode(EcuCore(params), contract)
+    summary = WallClockRunner(bus, node, bus_lost_s=0.05).run(duration_s=0.2)
+    bus.shutdown()
+    assert summary.bus_error is None
+    assert summary.tx_failures == 2 and summary.tx_dropped == 0
+    status_id = contract["ClutchECUStatus"].frame_id
+    assert any(m.arbitration_id == status_id for m in bus.sent)  # the first status got through
+
+
+def test_a_frame_dropped_after_the_retries_is_flagged(params: ParameterSet,
+                                                      contract: BusContract) -> None:
+    bus = FailingBus(send_failures=3)  # the first frame fails all three attempts
+    node = EcuNode(EcuCore(params), contract)
+    summary = WallClockRunner(bus, node, bus_lost_s=10.0).run(duration_s=0.1)
+    bus.shutdown()
+    assert summary.bus_error is None and summary.tx_dropped == 1
+    assert node.counters.transmit_failures == 1
+    status = [contract.decode("ClutchECUStatus", bytes(m.data)) for m in bus.sent
+              if m.arbitration_id == contract["ClutchECUStatus"].frame_id]
+    assert any(int(s["FaultFlags"]) & Fault.TRANSMIT for s in status)

@@ -82,9 +82,11 @@ class EcuCore:
         self.controller.reset()
 
     def step(self, y_measured_m: float, tick: int, p_a_measured_pa: float | None = None,
-             slots: int = 1) -> ControllerOutput:
+             slots: int = 1, command_tick: int | None = None) -> ControllerOutput:
         """Take one position sample [m] received at integration tick ``tick``, ``slots``
-        sample periods after the previous one (and, in the pressure-sensor variant, p_A [Pa]).
+        sample periods after the previous one (and, in the pressure-sensor variant, p_A [Pa]);
+        the command goes out at ``command_tick`` (default ``tick``; later when the sample
+        waited before it was handled).
 
         The pressure-sensor variant falls back to the observer's estimates for a sample
         without a pressure reading (before the first one, or while the sensor is faulty).
@@ -114,7 +116,7 @@ class EcuCore:
             committed_exhaust_j=obs.committed_air_j(now, self._exhaust_horizon_ticks),
             supply_horizon_s=self._supply_horizon_s, exhaust_horizon_s=self._exhaust_horizon_s,
         ))
-        obs.command(tick, out.supply, out.exhaust)
+        obs.command(tick if command_tick is None else command_tick, out.supply, out.exhaust)
         self.last = out
         return out
 

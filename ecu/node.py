@@ -113,10 +113,14 @@ class EcuNode:
         self.plausibility = PositionPlausibility(self.safety, self.stroke_m, self.period_s)
         self.not_following = NotFollowingMonitor(
             self.safety, max(a.supply_delay_s, a.exhaust_delay_s) + params.observer.transport_delay_s)
+        self.actuator_timeout_s = a.command_timeout_s
         self.counters = NodeCounters()
         # time
         self.t_origin: float | None = None
-        self._tick = 0
+        self._sample_tick = 0
+        self._command_tick = 0
+        self._last_valve_t: float | None = None
+        self.not_following_now = False
         self._next_status = 0
         self._next_estimates = 0
         self.status_period_s = self.status_codec.cycle_s
@@ -143,23 +147,48 @@ class EcuNode:
         if self.t_origin is None:
             self.t_origin = t_s
 
-    def tick_of(self, t_s: float) -> int:
-        """The integration tick of ``t_s`` (whole 0.1 ms since the node's first event), never
-        before the last one used: the observer's valve delay line only moves forward."""
+    def _ticks(self, t_s: float) -> int:
         assert self.t_origin is not None
-        self._tick = max(self._tick, round((t_s - self.t_origin) / self.h))
-        return self._tick
+        return round((t_s - self.t_origin) / self.h)
+
+    def sample_tick(self, t_s: float) -> int:
+        """The integration tick (whole 0.1 ms since the node's first event) of a sample
+        received at ``t_s``, never before the previous sample's."""
+        self._sample_tick = max(self._sample_tick, self._ticks(t_s))
+        return self._sample_tick
+
+    def command_tick(self, t_s: float) -> int:
+        """The integration tick of a valve state put on the bus at ``t_s``, never before the
+        previous one's: the observer's valve delay line only moves forward."""
+        self._command_tick = max(self._command_tick, self._ticks(t_s))
+        return self._command_tick
+
+    def _before_valves(self, now_s: float) -> None:
+        """Before a valve state goes out at ``now_s``: if the last one went out longer ago
+        than the actuator's command timeout (this node was stalled), the actuator has closed
+        its valves at that timeout; the observer's delay line hears that too."""
+        last = self._last_valve_t
+        if (last is not None and now_s - last > self.actuator_timeout_s
+                and (self.supply or self.exhaust)):
+            t_close = last + self.actuator_timeout_s
+            self.core.observer.command(self.command_tick(t_close), False, False)
+            self.not_following.commanded(t_close, False, False)
+            self.supply = self.exhaust = False
+        self._last_valve_t = now_s
 
     # ----------------------------------------------------------------- frames in
-    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
-        """Handle one frame received at ``t_s`` [s]; return the frames to send in answer."""
+    def on_frame(self, frame_id: int, data: bytes, t_s: float,
+                 now_s: float | None = None) -> list[Frame]:
+        """Handle one frame received at ``t_s`` [s] and handled at ``now_s`` (when the answer
+        goes out; default ``t_s``); return the frames to send in answer."""
         self._start(t_s)
+        now = t_s if now_s is None else max(now_s, t_s)
         try:
-            return self._on_frame(frame_id, data, t_s)
+            return self._on_frame(frame_id, data, t_s, now)
         except Exception as exc:  # nothing inside ends the ECU: FAULT, valves closed, serve on
-            return self._internal_error(exc, t_s)
+            return self._internal_error(exc, now)
 
-    def _on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
+    def _on_frame(self, frame_id: int, data: bytes, t_s: float, now: float) -> list[Frame]:
         codec = self.contract.by_frame_id(frame_id)
         if codec is None:
             self.counters.unknown_frames += 1
@@ -190,9 +219,10 @@ class EcuNode:
             return []
         if step > 0:
             self.counters.lost_frames[codec.name] += step
-        return handler(values, t_s, step + 1)
+        return handler(values, t_s, step + 1, now)
 
-    def _on_request(self, values: dict[str, float], t_s: float, _slots: int) -> list[Frame]:
+    def _on_request(self, values: dict[str, float], t_s: float, _slots: int,
+                    _now: float) -> list[Frame]:
         target_m = values["TargetPosition"] * 1e-3
         if not 0.0 <= target_m <= self.stroke_m:
             self.counters.bad_frames[self.request_codec.name] += 1
@@ -217,7 +247,8 @@ class EcuNode:
             log.info("armed (Enable 0 -> 1)")
         return []
 
-    def _on_pressure(self, values: dict[str, float], t_s: float, _slots: int) -> list[Frame]:
+    def _on_pressure(self, values: dict[str, float], t_s: float, _slots: int,
+                     _now: float) -> list[Frame]:
         p_pa = values["PressureA"] * 1e3
         lim = self.safety
         if values["SensorStatus"] != 0 or not lim.pressure_min_pa <= p_pa <= lim.pressure_max_pa:
@@ -238,9 +269,10 @@ class EcuNode:
             return None
         return p_pa
 
-    def _on_position(self, values: dict[str, float], t_s: float, slots: int) -> list[Frame]:
+    def _on_position(self, values: dict[str, float], t_s: float, slots: int,
+                     now: float) -> list[Frame]:
         self.counters.positions += 1
-        tick = self.tick_of(t_s)
+        tick = self.sample_tick(t_s)
         y_m = values["PistonPosition"] * 1e-3
         self._pending_slots += slots
         reason = Fault(0)
@@ -252,7 +284,7 @@ class EcuNode:
             self.sample_rejected = reason
             self.events |= reason
             self.counters.rejected_samples[reason.name or "?"] += 1
-            return [self._closed(tick, Mode.FAULT, t_s)]
+            return [self._closed(now, Mode.FAULT)]
         self.sample_rejected = Fault(0)
         self.counters.accepted_samples += 1
         self.last_position_t = t_s
@@ -262,21 +294,24 @@ class EcuNode:
             self.reset_pending = False
         p_a = self._pressure_now(t_s)
         self.core.set_request(self.target_m, self.armed and self.request_enable)
-        out = self.core.step(y_m, tick, p_a, self._pending_slots)
+        self._before_valves(now)
+        out = self.core.step(y_m, tick, p_a, self._pending_slots, self.command_tick(now))
         self._pending_slots = 0
         why = self.core.diverged(self.safety)
         if why is not None:
             self.counters.divergences += 1
             log.error("estimate diverged (%s): valves closed, observer reset, disarmed", why)
             self._latch(Fault.ESTIMATE_DIVERGED)
-            return [self._closed(tick, Mode.FAULT, t_s)]
-        if self.not_following.check(t_s, self.core.observer.ydot_m_s):
-            self.counters.not_following += 1
-            log.error("the piston moves at %.3f m/s with both valves closed: not following",
-                      self.core.observer.ydot_m_s)
+            return [self._closed(now, Mode.FAULT)]
+        self.not_following_now = self.not_following.check(t_s, self.core.observer.ydot_m_s)
+        if self.not_following_now:
+            if not self.latched & Fault.NOT_FOLLOWING:
+                self.counters.not_following += 1
+                log.error("the piston moves at %.3f m/s where no commanded air can push it: "
+                          "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
-            return [self._closed(tick, Mode.FAULT, t_s)]
-        return [self.valve_frame(out.supply, out.exhaust, t_s)]
+            return [self._closed(now, Mode.FAULT)]
+        return [self._valve_frame(out.supply, out.exhaust, now)]
 
     # ----------------------------------------------------------------- ticks
     def on_tick(self, t_s: float) -> list[Frame]:
@@ -300,7 +335,7 @@ class EcuNode:
                     self.counters.watchdog_trips += 1
                     log.warning("no accepted position sample for %.1f ms: valves closed",
                                 (t_s - since) * 1e3)
-            out.append(self._closed(self.tick_of(t_s), Mode.FAULT, t_s))
+            out.append(self._closed(t_s, Mode.FAULT))
         since = self.last_request_t if self.last_request_t is not None else self.t_origin
         if t_s - since > lim.request_timeout_s and not self.request_timed_out:
             self.request_timed_out = True
@@ -312,7 +347,7 @@ class EcuNode:
                 self._latch(Fault.REQUEST_TIMEOUT, reset=False)
                 self.request_enable = False
                 if not out:
-                    out.append(self._closed(self.tick_of(t_s), Mode.FAULT, t_s))
+                    out.append(self._closed(t_s, Mode.FAULT))
         elapsed = t_s - self.t_origin + 1e-9
         if elapsed >= self._next_status * self.status_period_s:
             out.append(self.status_frame())
@@ -330,16 +365,17 @@ class EcuNode:
     def on_stop(self, t_s: float) -> list[Frame]:
         """The last word: both valves closed."""
         self._start(t_s)
-        return [self._closed(self.tick_of(t_s), Mode.OFF, t_s)]
+        return [self._closed(t_s, Mode.OFF)]
 
     # ----------------------------------------------------------------- faults
     def _latch(self, fault: Fault, reset: bool = True) -> None:
         """A latched fault: disarm (re-arming needs an Enable 0 -> 1 edge), flag it until then."""
+        if not self.latched & fault:
+            self.counters.latched_faults += 1
         self.latched |= fault
         self.events |= fault
         self.armed = False
         self.arm_ready = False
-        self.counters.latched_faults += 1
         if reset:
             self.reset_pending = True
 
@@ -350,7 +386,7 @@ class EcuNode:
                       self.counters.internal_errors, exc_info=exc)
         self._latch(Fault.INTERNAL)
         try:
-            return [self._closed(self.tick_of(t_s), Mode.FAULT, t_s)]
+            return [self._closed(t_s, Mode.FAULT)]
         except Exception:  # the delay line itself failed: still send the safe frame
             return [self._encode_valves(False, False)]
 
@@ -358,6 +394,7 @@ class EcuNode:
     def forcing(self) -> bool:
         """The valves are held closed by a fault condition that is present now."""
         return bool(self.blind or self.sample_rejected or self.reset_pending
+                    or self.not_following_now
                     or (self.request_timed_out and self.latched & Fault.REQUEST_TIMEOUT))
 
     def mode(self) -> Mode:
@@ -386,16 +423,17 @@ class EcuNode:
                                        self._valve_counter.next())
         return self.valve_codec.frame_id, data
 
-    def valve_frame(self, supply: bool, exhaust: bool, t_s: float) -> Frame:
-        """A ValveCommand as the controller decided it (already in the delay line)."""
+    def _valve_frame(self, supply: bool, exhaust: bool, now_s: float) -> Frame:
+        """A ValveCommand going out at ``now_s`` (already in the observer's delay line)."""
         self.supply, self.exhaust = supply, exhaust
-        self.not_following.commanded(t_s, supply or exhaust)
+        self.not_following.commanded(now_s, supply, exhaust)
         return self._encode_valves(supply, exhaust)
 
-    def _closed(self, tick: int, mode: Mode, t_s: float) -> Frame:
-        """Both valves closed, put into the observer's delay line."""
-        self.core.command_closed(tick, mode)
-        return self.valve_frame(False, False, t_s)
+    def _closed(self, now_s: float, mode: Mode) -> Frame:
+        """Both valves closed, going out at ``now_s``, put into the observer's delay line."""
+        self._before_valves(now_s)
+        self.core.command_closed(self.command_tick(now_s), mode)
+        return self._valve_frame(False, False, now_s)
 
     def status_frame(self) -> Frame:
         """ClutchECUStatus: mode, fault flags (then cleared of the raised events), estimates."""

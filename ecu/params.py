@@ -209,7 +209,7 @@ class SafetyParams:
         0.0, 1e8, "Pa", True, "an estimated pressure beyond this (or not positive) has diverged"))
     estimate_margin_m: float = field(default=0.005, metadata=_num(
         0.0, 1.0, "m", True, "a position estimate beyond the stroke by more than this has diverged"))
-    not_following_settle_s: float = field(default=0.02, metadata=_num(
+    not_following_settle_s: float = field(default=0.05, metadata=_num(
         0.0, 10.0, "s", True, "valves closed this long (after their delays): the piston must be "
         "at rest"))
     not_following_speed_m_s: float = field(default=0.02, metadata=_num(

@@ -37,11 +37,17 @@ log = logging.getLogger("ecu.runner")
 
 
 class Node(Protocol):
-    """A clock-free node: time comes in with every call."""
+    """A clock-free node: time comes in with every call.
+
+    ``on_frame`` gets the frame's receive time ``t_s`` (when it reached the interface) and
+    ``now_s``, when the node handles it and its answer goes out (later than ``t_s`` when the
+    frame waited, for example in a stalled process; None: the same).
+    """
 
     period_s: float
 
-    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]: ...
+    def on_frame(self, frame_id: int, data: bytes, t_s: float,
+                 now_s: float | None = None) -> list[Frame]: ...
 
     def on_tick(self, t_s: float) -> list[Frame]: ...
 
@@ -190,15 +196,15 @@ class WallClockRunner:
             self.error_frames += 1
             return
         self.frames_in += 1
-        t_rx = self._receive_time(msg)
-        answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx)
+        now = self.clock.now()
+        t_rx = self._receive_time(msg, now)
+        answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx, now)
         if answers:
             self._send_all(answers)
             self.latency.add(self.clock.now() - t_rx)
 
-    def _receive_time(self, msg: can.Message) -> float:
+    def _receive_time(self, msg: can.Message, now: float) -> float:
         """The interface's timestamp on this clock, or now when it has none we can trust."""
-        now = self.clock.now()
         t = msg.timestamp - self._epoch_offset
         return t if now - 1.0 <= t <= now else now
 

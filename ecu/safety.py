@@ -21,7 +21,8 @@ IMPLAUSIBLE_POSITION    4      position outside the stroke or faster than possib
 SENSOR_STATUS           5      position sensor reports a status other than OK          no
 ESTIMATE_DIVERGED       6      an estimate non-finite or beyond physical bounds        yes
 INTERNAL                7      an exception inside the ECU                             yes
-NOT_FOLLOWING           8      the piston moves with both valves closed and settled    yes
+NOT_FOLLOWING           8      the piston rises with the supply off, or falls with     yes
+                               the exhaust off (after their delays and settling)
 REQUEST_INVALID         9      a PositionRequest signal outside its range              no
 PRESSURE_SENSOR         10     pressure reading bad, implausible or expired            no
 TRANSMIT                11     a frame could not be sent (counted by the runner)       no
@@ -113,35 +114,41 @@ class PositionPlausibility:
 
 @dataclass
 class NotFollowingMonitor:
-    """The piston must come to rest when both valves are closed.
+    """The piston must not move where no commanded air can push it.
 
-    ``closed_since_s`` is when the last open command stopped acting (its time plus the
-    longest valve delay and the bus latency); once the valves have been closed for
-    ``not_following_settle_s`` longer, a measured speed above ``not_following_speed_m_s``
-    on ``samples_needed`` consecutive samples means air is flowing that the ECU did not
-    command (a valve stuck open, a leak): the actuator is not following the commands.
+    For each valve, ``*_off_since_s`` is when its last open command stopped acting (the
+    command's time plus the longest valve delay and the bus latency). Once the supply has
+    been off for ``not_following_settle_s`` longer, the piston must not rise faster than
+    ``not_following_speed_m_s``; once the exhaust has, it must not fall faster. A speed
+    beyond that on ``samples_needed`` consecutive samples means air is flowing that the
+    ECU did not command (a valve stuck open, a burst line): the actuator is not following.
     """
 
     limits: SafetyParams
     act_delay_s: float
     samples_needed: int = 3
-    closed_since_s: float | None = None
+    supply_off_since_s: float | None = None
+    exhaust_off_since_s: float | None = None
     count: int = 0
 
-    def commanded(self, t_s: float, any_open: bool) -> None:
-        if any_open:
-            self.closed_since_s = None
-            self.count = 0
-        elif self.closed_since_s is None:
-            self.closed_since_s = t_s + self.act_delay_s
+    def commanded(self, t_s: float, supply: bool, exhaust: bool) -> None:
+        off_at = t_s + self.act_delay_s
+        if supply:
+            self.supply_off_since_s = None
+        elif self.supply_off_since_s is None:
+            self.supply_off_since_s = off_at
+        if exhaust:
+            self.exhaust_off_since_s = None
+        elif self.exhaust_off_since_s is None:
+            self.exhaust_off_since_s = off_at
+
+    def _settled(self, off_since_s: float | None, t_s: float) -> bool:
+        return off_since_s is not None and t_s - off_since_s >= self.limits.not_following_settle_s
 
     def check(self, t_s: float, speed_m_s: float) -> bool:
-        """True when the piston has not followed the closed valves."""
-        lim = self.limits
-        settled = (self.closed_since_s is not None
-                   and t_s - self.closed_since_s >= lim.not_following_settle_s)
-        if settled and abs(speed_m_s) > lim.not_following_speed_m_s:
-            self.count += 1
-        else:
-            self.count = 0
+        """True while the piston has not followed the commands (after ``samples_needed``)."""
+        limit = self.limits.not_following_speed_m_s
+        rising = speed_m_s > limit and self._settled(self.supply_off_since_s, t_s)
+        falling = speed_m_s < -limit and self._settled(self.exhaust_off_since_s, t_s)
+        self.count = self.count + 1 if rising or falling else 0
         return self.count >= self.samples_needed

@@ -68,6 +68,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from sim_bus.report import build_report, format_table, write_plot, write_report
     from sim_bus.scenario import load_scenario, scenario_parameters
 
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="%(name)s %(levelname)s: %(message)s")
+
     scenario = load_scenario(args.scenario)
     if args.seed is not None:
         scenario = dataclasses.replace(scenario, seed=args.seed)

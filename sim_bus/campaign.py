@@ -79,9 +79,13 @@ def run_one(args: tuple[int, str | None]) -> dict[str, Any]:
         return {"seed": seed, "error": str(exc)}
     result = run_cosimulation(scenario, plant, ecu)
     steps = judge_steps(scenario, result.trace["t_s"], result.trace["y_m"])
+    c = result.ecu_node.counters
     return {"seed": seed, "overrides": scenario.plant,
             "perturbed_start": scenario.observer_initial is not None,
-            "steps": [dataclasses.asdict(s) for s in steps], "wall_s": result.wall_s}
+            "steps": [dataclasses.asdict(s) for s in steps], "wall_s": result.wall_s,
+            "ecu_faults": {"latched": c.latched_faults, "not_following": c.not_following,
+                           "diverged": c.divergences, "watchdog_trips": c.watchdog_trips,
+                           "rejected_samples": sum(c.rejected_samples.values())}}
 
 
 def run_campaign(runs: int, seed: int, jobs: int | None,
@@ -106,6 +110,8 @@ def run_campaign(runs: int, seed: int, jobs: int | None,
         "strict_settle_median_s": settles[len(settles) // 2] if settles else None,
         "strict_settle_max_s": settles[-1] if settles else None,
         "errors": [r for r in results if "error" in r],
+        "runs_with_ecu_faults": [{"seed": r["seed"], **r["ecu_faults"]} for r in results
+                                 if any(r.get("ecu_faults", {}).values())],
         "failures": [{"seed": r["seed"], "overrides": r["overrides"],
                       "perturbed_start": r["perturbed_start"], **s} for r, s in failed],
     }
@@ -125,6 +131,8 @@ def format_campaign(c: dict[str, Any]) -> str:
                      f"{', perturbed start' if f['perturbed_start'] else ''}")
     for e in c["errors"]:
         lines.append(f"  seed {e['seed']}: {e['error']}")
+    for f in c["runs_with_ecu_faults"]:
+        lines.append(f"  seed {f['seed']}: ECU faults in a fault-free run: {f}")
     return "\n".join(lines)
 
 

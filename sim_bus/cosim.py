@@ -193,7 +193,7 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
                 next_tick[name] = max(round(stall_end * NS), t + 1)
                 continue
             for t_rx, frame_id, data in held[name]:
-                send(name, node.on_frame(frame_id, data, t_rx / NS), t)
+                send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
             held[name].clear()
             send(name, node.on_tick(t / NS), t)
             if name == ACTUATOR:

@@ -79,7 +79,8 @@ class ScenarioDriver:
             data = out[1]
         return [(self.request_codec.frame_id, data)]
 
-    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
+    def on_frame(self, frame_id: int, data: bytes, t_s: float,
+                 now_s: float | None = None) -> list[Frame]:
         codec = self._codecs.get(frame_id)
         if codec is None or (frame_id in self._trace_only and not self.record_trace):
             return []

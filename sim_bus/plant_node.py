@@ -91,8 +91,10 @@ class PlantNode:
         self.samples += 1
         return frames
 
-    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
-        """Apply a valve command frame received at ``t_s``; nothing is sent in answer.
+    def on_frame(self, frame_id: int, data: bytes, t_s: float,
+                 now_s: float | None = None) -> list[Frame]:
+        """Apply a valve command frame received at ``t_s`` (handled at ``now_s``: the valves
+        move from then); nothing is sent in answer.
 
         A frame with a bad CRC or length is dropped (the valves keep their last command
         until the command timeout); a repeated alive counter is dropped as stale.
@@ -107,7 +109,7 @@ class PlantNode:
         if self._valve_monitor.update(int(values["AliveCounter"]), t_s, self.period_s) < 0:
             self.stale_frames += 1
             return []
-        self.advance_to(t_s)
+        self.advance_to(t_s if now_s is None else now_s)
         self.plant.set_inputs(bool(values["SupplyValve"]), bool(values["ExhaustValve"]))
         self.valve_frames += 1
         self.last_command_t = t_s

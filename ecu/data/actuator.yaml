@@ -109,5 +109,6 @@ safety:
   max_estimated_speed_m_s: 5.0         # beyond these an estimate has diverged
   max_estimated_pressure_pa: 3.0e6
   estimate_margin_m: 0.005
-  not_following_settle_s: 0.02         # valves closed 20 ms after their delays: at rest ...
-  not_following_speed_m_s: 0.02        # ... moving faster than 20 mm/s is not following
+  not_following_settle_s: 0.05         # a valve off 50 ms after its delay: its air has settled ...
+  not_following_speed_m_s: 0.02        # ... rising (supply off) or falling (exhaust off) faster
+                                       # than 20 mm/s is not following

@@ -1,0 +1,17 @@
+name: drop-position
+description: "Every ClutchPosition frame lost for 20 ms while holding 4.5 mm: the watchdog closes the valves within 5 ms and reports it; control resumes with the samples."
+duration_s: 1.0
+seed: 3
+observer_initial: {theta: [5.0, 9.0], D: 4500.0}
+reference:
+  - {t_s: 0.0, position_mm: 0.0}
+  - {t_s: 0.1, position_mm: 4.5}
+  - {t_s: 0.6, position_mm: 3.5}
+faults:
+  - {t_s: 0.3, duration_s: 0.02, kind: drop, message: ClutchPosition}
+expect:
+  - {t_s: 0.3, within_s: 0.005, valves: closed}
+  - {t_s: 0.3, within_s: 0.015, fault: POSITION_TIMEOUT}
+  - {t_s: 0.3, within_s: 0.015, mode: Fault}
+  - {from_s: 0.304, to_s: 0.32, valves: closed}
+  - {from_s: 0.3, to_s: 0.6, position_mm: [4.2, 4.8]}

@@ -1,0 +1,325 @@
+"""The ECU node's safety rules, one test each, driven frame by frame with explicit times.
+
+Each test states the rule and would catch its violation: frames go in with their receive
+times, ticks with theirs, and what comes out is decoded through the DBC.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from ecu.contract import BusContract, Frame
+from ecu.controller import Mode
+from ecu.core import EcuCore, Feedback
+from ecu.node import EcuNode
+from ecu.params import ParameterSet
+from ecu.safety import Fault
+
+T = 0.001  # the sample period
+
+
+class Bench:
+    """An ECU node with a scripted actuator and transmission controller."""
+
+    def __init__(self, params: ParameterSet, contract: BusContract,
+                 feedback: Feedback = Feedback.OBSERVER, **safety: object) -> None:
+        sp = dataclasses.replace(params.safety, **safety)  # type: ignore[arg-type]
+        self.contract = contract
+        self.node = EcuNode(EcuCore(params, feedback=feedback), contract, sp)
+        self.counters = {"ClutchPosition": 0, "PositionRequest": 0, "PressureSensor": 0}
+        self.valves: list[tuple[float, int, int]] = []
+        self.status: list[tuple[float, int, int]] = []
+
+    def _counter(self, name: str) -> int:
+        c = self.counters[name]
+        self.counters[name] += 1
+        return c % 16
+
+    def _take(self, frames: list[Frame], t: float) -> list[Frame]:
+        for frame_id, data in frames:
+            if frame_id == self.contract["ValveCommand"].frame_id:
+                v = self.contract.decode("ValveCommand", data)
+                self.valves.append((t, int(v["SupplyValve"]), int(v["ExhaustValve"])))
+            elif frame_id == self.contract["ClutchECUStatus"].frame_id:
+                v = self.contract.decode("ClutchECUStatus", data)
+                self.status.append((t, int(v["Mode"]), int(v["FaultFlags"])))
+        return frames
+
+    def position(self, y_mm: float, t: float, status: int = 0, counter: int | None = None,
+                 corrupt: bool = False) -> list[Frame]:
+        codec = self.contract["ClutchPosition"]
+        data = bytearray(codec.encode({"SensorStatus": status, "PistonPosition": y_mm},
+                                      self._counter("ClutchPosition") if counter is None else counter))
+        if corrupt:
+            data[0] ^= 0xFF
+        return self._take(self.node.on_frame(codec.frame_id, bytes(data), t), t)
+
+    def request(self, target_mm: float, enable: bool, t: float, corrupt: bool = False,
+                check_range: bool = True) -> list[Frame]:
+        codec = self.contract["PositionRequest"]
+        data = bytearray(codec.encode({"Enable": int(enable), "TargetPosition": target_mm},
+                                      self._counter("PositionRequest"), check_range=check_range))
+        if corrupt:
+            data[0] ^= 0xFF
+        return self._take(self.node.on_frame(codec.frame_id, bytes(data), t), t)
+
+    def pressure(self, p_kpa: float, t: float, status: int = 0) -> list[Frame]:
+        codec = self.contract["PressureSensor"]
+        data = codec.encode({"SensorStatus": status, "PressureA": p_kpa},
+                            self._counter("PressureSensor"))
+        return self._take(self.node.on_frame(codec.frame_id, data, t), t)
+
+    def tick(self, t: float) -> list[Frame]:
+        return self._take(self.node.on_tick(t), t)
+
+    def arm(self, target_mm: float, t: float) -> None:
+        self.request(target_mm, False, t)
+        self.request(target_mm, True, t + 0.0001)
+
+    def run(self, y_mm: float, t0: float, t1: float, request: tuple[float, bool] | None = None
+            ) -> float:
+        """Position samples (and ticks, and requests every 10 ms) from t0 to t1."""
+        t = t0
+        k = 0
+        while t < t1 - 1e-12:
+            self.tick(t)
+            if request is not None and k % 10 == 0:
+                self.request(request[0], request[1], t + 0.0001)
+            self.position(y_mm, t + 0.0002)
+            k += 1
+            t = t0 + k * T
+        return t
+
+    def last_valves(self) -> tuple[int, int]:
+        return self.valves[-1][1:]
+
+    def opened_since(self, t: float) -> bool:
+        return any(s or e for tv, s, e in self.valves if tv >= t)
+
+
+@pytest.fixture
+def bench(params: ParameterSet, contract: BusContract) -> Bench:
+    return Bench(params, contract)
+
+
+def test_no_valve_opens_before_an_arming_edge(bench: Bench) -> None:
+    """Enable = 1 alone (no 0 before it) arms nothing: valves closed, Mode Disarmed."""
+    bench.run(0.0, 0.0, 0.05, request=(10.0, True))
+    assert not bench.opened_since(0.0)
+    assert bench.status and bench.status[-1][1] == Mode.DISARMED
+    # the edge: Enable 0, then 1 -> the supply opens towards 10 mm
+    bench.request(10.0, False, 0.0501)
+    bench.run(0.0, 0.051, 0.06, request=(10.0, True))
+    assert bench.opened_since(0.051) and bench.last_valves() == (1, 0)
+
+
+def test_enable_zero_closes_the_valves_and_reports_off(bench: Bench) -> None:
+    bench.arm(10.0, 0.0)
+    bench.run(0.0, 0.0, 0.01, request=(10.0, True))
+    assert bench.last_valves() == (1, 0)
+    bench.run(0.0, 0.01, 0.03, request=(10.0, False))
+    assert bench.last_valves() == (0, 0) and bench.status[-1][1] == Mode.OFF
+
+
+def test_a_non_finite_estimate_is_a_latched_fault_not_a_crash(bench: Bench) -> None:
+    """NaN in the observer: valves closed at once, ESTIMATE_DIVERGED, the observer reset at
+    the next good sample, disarmed until a new edge; the node keeps serving."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(0.0, 0.0, 0.01, request=(10.0, True))
+    bench.node.core.observer.state.x[1] = math.nan  # v̂
+    out = bench.position(0.0, t)
+    assert out and bench.last_valves() == (0, 0)
+    t = bench.run(0.0, t + T, t + 0.05, request=(10.0, True))
+    flags = [f for _, _, f in bench.status]
+    assert any(f & Fault.ESTIMATE_DIVERGED for f in flags)
+    assert not bench.opened_since(0.0101)  # nothing opens again without an edge
+    assert bench.status[-1][1] == Mode.DISARMED
+    assert np.isfinite(bench.node.core.observer.state.x).all()  # reset
+    bench.request(10.0, False, t)
+    bench.run(0.0, t + 0.001, t + 0.01, request=(10.0, True))
+    assert bench.last_valves() == (1, 0)
+
+
+def test_an_exception_inside_puts_the_ecu_in_fault_and_it_keeps_serving(
+        bench: Bench, monkeypatch: pytest.MonkeyPatch) -> None:
+    bench.arm(10.0, 0.0)
+    t = bench.run(0.0, 0.0, 0.01, request=(10.0, True))
+
+    def broken(*_args: object, **_kw: object) -> None:
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(bench.node.core, "step", broken)
+    out = bench.position(0.0, t)
+    assert len(out) == 1 and bench.last_valves() == (0, 0)
+    assert bench.node.counters.internal_errors == 1
+    monkeypatch.undo()
+    bench.run(0.0, t + T, t + 0.03, request=(10.0, True))
+    assert any(f & Fault.INTERNAL for _, _, f in bench.status)
+    assert not bench.opened_since(t)
+
+
+def test_a_crc_valid_request_beyond_the_dbc_range_is_not_acted_on(bench: Bench) -> None:
+    """A 60 mm request at 20 mm (the review's R3): rejected, flagged, the target kept."""
+    bench.arm(20.0, 0.0)
+    t = bench.run(20.0, 0.0, 0.05, request=(20.0, True))
+    bench.request(60.0, True, t, check_range=False)
+    assert bench.node.target_m == pytest.approx(0.020)
+    bench.run(20.0, t + 0.0005, t + 0.03)
+    assert not any(s for tv, s, _ in bench.valves if tv > t)  # no supply towards 60 mm
+    assert any(f & Fault.REQUEST_INVALID for _, _, f in bench.status)
+
+
+def test_bad_crc_requests_do_not_refresh_the_request_timeout(bench: Bench) -> None:
+    """Only corrupt requests for 150 ms (R4): REQUEST_TIMEOUT fires after 100 ms, the
+    valves close and the ECU disarms."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(0.0, 0.0, 0.01, request=(10.0, True))
+    assert bench.last_valves() == (1, 0)
+    k = 0
+    while k < 150:
+        tk = t + k * T
+        bench.tick(tk)
+        if k % 10 == 0:
+            bench.request(10.0, True, tk + 0.0001, corrupt=True)
+        bench.position(0.0, tk + 0.0002)
+        k += 1
+    timeout_at = [tv for tv, _, f in bench.status if f & Fault.REQUEST_TIMEOUT]
+    assert timeout_at and timeout_at[0] <= t + 0.11 + 0.011
+    assert not bench.opened_since(timeout_at[0])
+    assert bench.node.counters.bad_frames["PositionRequest"] == 15
+
+
+def test_on_request_timeout_keep_holds_the_last_target(params: ParameterSet,
+                                                       contract: BusContract) -> None:
+    bench = Bench(params, contract, request_timeout_action="keep")
+    bench.arm(4.0, 0.0)
+    bench.run(4.0, 0.0, 0.01, request=(4.0, True))
+    bench.run(4.0, 0.01, 0.2)  # no requests at all
+    assert any(f & Fault.REQUEST_TIMEOUT for _, _, f in bench.status)
+    # still armed and holding the last target, not in FAULT
+    assert bench.node.armed and bench.node.core.enabled
+    assert bench.node.core.target_m == pytest.approx(0.004)
+    assert bench.node.mode() == Mode.HOLD
+
+
+def test_the_watchdog_closes_the_valves_and_the_observer_hears_it(bench: Bench) -> None:
+    """No samples for more than 3 ms: valves-closed frames, Mode Fault, POSITION_TIMEOUT;
+    the observer's delay line has the closed command (R2), so it integrates no air."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(0.0, 0.0, 0.02, request=(10.0, True))
+    assert bench.last_valves() == (1, 0)
+    last_sample = t - T + 0.0002
+    for k in range(20):
+        bench.tick(t + k * T)
+    closed_at = [tv for tv, s, e in bench.valves if tv > last_sample and not s and not e]
+    assert closed_at and closed_at[0] - last_sample <= 0.003 + T + 1e-9
+    queue = bench.node.core.observer.valves.supply_queue
+    assert queue and queue[-1][1] is False
+    assert bench.status[-1][1] == Mode.FAULT and bench.status[-1][2] & Fault.POSITION_TIMEOUT
+
+
+@pytest.mark.parametrize("jump_mm", [5.0, 20.0])
+def test_an_impossible_jump_is_rejected_answered_closed_and_still_advances_the_clock(
+        bench: Bench, jump_mm: float) -> None:
+    bench.arm(10.0, 0.0)
+    t = bench.run(4.0, 0.0, 0.02, request=(10.0, True))
+    assert bench.last_valves() == (1, 0)
+    bench.tick(t)
+    bench.position(4.0 + jump_mm, t + 0.0002)
+    assert bench.last_valves() == (0, 0)
+    assert bench.node.counters.rejected_samples["IMPLAUSIBLE_POSITION"] == 1
+    assert bench.node.mode() == Mode.FAULT
+    # the next plausible sample: the observer integrated over the rejected one's time too
+    bench.tick(t + T)
+    bench.position(4.0, t + T + 0.0002)
+    obs = bench.node.core.observer
+    assert obs.tick == bench.node.sample_tick(t + T + 0.0002) + obs.sample_ticks
+    assert bench.last_valves() == (1, 0)
+
+
+def test_a_plausible_move_is_accepted(bench: Bench) -> None:
+    """0.5 mm in one sample is fast but possible (1 m/s allowed): accepted."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(4.0, 0.0, 0.01, request=(10.0, True))
+    bench.position(4.5, t)
+    assert bench.node.counters.rejected_samples == {}
+
+
+def test_a_bad_sensor_status_is_rejected_and_reported(bench: Bench) -> None:
+    bench.arm(10.0, 0.0)
+    t = bench.run(0.0, 0.0, 0.01, request=(10.0, True))
+    bench.tick(t)
+    bench.position(0.0, t + 0.0002, status=2)
+    bench.tick(t + T)
+    assert bench.last_valves() == (0, 0)
+    assert bench.node.mode() == Mode.FAULT and bench.node.fault_flags() & Fault.SENSOR_STATUS
+
+
+def test_a_gap_of_sixteen_frames_is_not_taken_for_a_repeat(bench: Bench) -> None:
+    """Counter 3 at t, counter 3 again 16 ms later (16 frames lost, R8): accepted, 15 lost."""
+    bench.arm(10.0, 0.0)
+    bench.position(4.0, 0.0, counter=2)
+    bench.position(4.0, 0.001, counter=3)
+    bench.position(4.0, 0.017, counter=3)
+    c = bench.node.counters
+    assert c.stale_frames == {} and c.lost_frames["ClutchPosition"] == 15
+    assert c.accepted_samples == 3
+    # the same counter 1 ms later is a repeat: dropped as stale
+    bench.position(4.0, 0.018, counter=3)
+    assert c.stale_frames["ClutchPosition"] == 1 and c.accepted_samples == 3
+
+
+def test_a_fault_flag_is_carried_by_at_least_one_status_frame(bench: Bench) -> None:
+    bench.arm(4.0, 0.0)
+    t = bench.run(4.0, 0.0, 0.02, request=(4.0, True))
+    bench.position(4.0, t, corrupt=True)  # one bad CRC between two status frames
+    bench.run(4.0, t + 0.0005, t + 0.03, request=(4.0, True))
+    carried = [f & Fault.POSITION_E2E for tv, _, f in bench.status if tv > t]
+    assert carried[0] and not any(carried[1:])  # once, then cleared
+
+
+def test_a_pressure_reading_expires_after_two_sample_periods(params: ParameterSet,
+                                                             contract: BusContract) -> None:
+    bench = Bench(params, contract, feedback=Feedback.PRESSURE_SENSOR)
+    bench.pressure(300.0, 0.0)
+    assert bench.node._pressure_now(0.0015) == pytest.approx(300e3)
+    assert bench.node._pressure_now(0.0021) is None
+    assert bench.node.fault_flags() & Fault.PRESSURE_SENSOR
+
+
+@pytest.mark.parametrize("p_kpa,status", [(0.0, 0), (20.0, 0), (300.0, 2)])
+def test_an_implausible_or_faulty_pressure_reading_is_not_used(
+        params: ParameterSet, contract: BusContract, p_kpa: float, status: int) -> None:
+    bench = Bench(params, contract, feedback=Feedback.PRESSURE_SENSOR)
+    bench.pressure(p_kpa, 0.0, status=status)
+    assert bench.node._pressure_now(0.0005) is None
+    assert bench.node.fault_flags() & Fault.PRESSURE_SENSOR
+
+
+def test_the_observer_integrates_over_the_real_time_between_samples(bench: Bench) -> None:
+    """A sample 5 ms after the previous one: the state is integrated to 5 ms + T, not to
+    one sample period after the previous one."""
+    bench.position(4.0, 0.0)
+    obs = bench.node.core.observer
+    assert obs.tick == obs.sample_ticks
+    bench.position(4.0, 0.005)
+    assert obs.tick == 50 + obs.sample_ticks
+
+
+def test_a_stalled_ecu_knows_the_actuator_closed_its_valves(bench: Bench) -> None:
+    """The ECU handles frames 20 ms late (a stall): the actuator's own command timeout
+    (3 ms) closed the valves meanwhile, and the observer's delay line says so."""
+    bench.arm(10.0, 0.0)
+    bench.run(0.0, 0.0, 0.01, request=(10.0, True))
+    assert bench.last_valves() == (1, 0)
+    codec = bench.contract["ClutchPosition"]
+    data = codec.encode({"SensorStatus": 0, "PistonPosition": 0.0}, bench._counter("ClutchPosition"))
+    bench.node.on_frame(codec.frame_id, data, 0.0102, now_s=0.030)
+    supply = [(due, v) for due, v in bench.node.core.observer.valves.supply_queue]
+    delay = bench.node.core.observer.valves.supply_delay_ticks
+    closed_at = round((0.0092 + 0.003) / 1e-4) + delay  # last send 9.2 ms + timeout
+    assert (closed_at, False) in supply

@@ -1,0 +1,242 @@
+"""Fault injection in virtual time: the injector does what each kind says, every shipped
+fault scenario meets its expectations (over several seeds), and the judges of steps and
+expectations work on synthetic traces."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ecu.contract import BusContract, CrcError
+from sim_bus.cosim import run_cosimulation
+from sim_bus.driver import BusRecord
+from sim_bus.faults import FaultInjector
+from sim_bus.report import build_report, judge_expectations, judge_steps
+from sim_bus.scenario import (
+    FAULT_KINDS,
+    Expectation,
+    FaultSpec,
+    ParameterError,
+    ReferencePoint,
+    Scenario,
+    load_scenario,
+    scenario_parameters,
+)
+
+FAULT_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "faults"
+FAULT_FILES = sorted(FAULT_DIR.glob("*.yaml"))
+
+
+def position_frame(contract: BusContract, y_mm: float, counter: int) -> bytes:
+    return contract.encode("ClutchPosition", {"SensorStatus": 0, "PistonPosition": y_mm}, counter)
+
+
+def injector(contract: BusContract, **spec: object) -> FaultInjector:
+    return FaultInjector([FaultSpec(**spec)], contract, 1.0, seed=7)  # type: ignore[arg-type]
+
+
+def test_drop_loses_every_frame_in_its_window_only(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.1, duration_s=0.01, kind="drop", message="ClutchPosition")
+    fid = contract["ClutchPosition"].frame_id
+    kept = [inj.outgoing("actuator", fid, position_frame(contract, 1.0, k), k * 1e-3) is not None
+            for k in range(200)]
+    assert kept.count(False) == 10 and not any(kept[100:110])
+
+
+def test_seeded_drop_is_reproducible_and_near_its_probability(contract: BusContract) -> None:
+    fid = contract["ClutchPosition"].frame_id
+
+    def lost(seed: int) -> list[int]:
+        inj = FaultInjector([FaultSpec(t_s=0.0, kind="drop", message="ClutchPosition",
+                                       probability=0.1)], contract, 10.0, seed)
+        return [k for k in range(5000)
+                if inj.outgoing("actuator", fid, position_frame(contract, 1.0, k), k * 1e-3) is None]
+
+    assert lost(1) == lost(1) and lost(1) != lost(2)
+    assert 400 < len(lost(1)) < 600  # 10 % of 5000, well inside 4 sigma (21)
+
+
+def test_corrupt_gives_a_frame_whose_crc_fails(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.0, kind="corrupt", message="ClutchPosition")
+    codec = contract["ClutchPosition"]
+    out = inj.outgoing("actuator", codec.frame_id, position_frame(contract, 1.0, 3), 0.0)
+    assert out is not None
+    with pytest.raises(CrcError):
+        codec.decode(out[1])
+
+
+def test_repeat_counter_repeats_the_last_counter_before_the_fault(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.005, kind="repeat_counter", message="ClutchPosition")
+    codec = contract["ClutchPosition"]
+    counters = []
+    for k in range(10):
+        out = inj.outgoing("actuator", codec.frame_id, position_frame(contract, 1.0, k), k * 1e-3)
+        assert out is not None
+        counters.append(int(codec.decode(out[1])["AliveCounter"]))  # CRC still valid
+    assert counters == [0, 1, 2, 3, 4, 4, 4, 4, 4, 4]
+
+
+def test_set_writes_a_value_outside_the_dbc_range_with_a_valid_crc(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.0, kind="set", message="PositionRequest",
+                   signal="TargetPosition", value=60.0)
+    codec = contract["PositionRequest"]
+    data = codec.encode({"Enable": 1, "TargetPosition": 4.0}, 5)
+    out = inj.outgoing("driver", codec.frame_id, data, 0.0)
+    assert out is not None
+    values = codec.decode(out[1])  # CRC and counter valid
+    assert values["TargetPosition"] == pytest.approx(60.0) and values["AliveCounter"] == 5
+
+
+def test_freeze_holds_the_last_value_before_the_fault(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.003, duration_s=0.003, kind="freeze", message="ClutchPosition",
+                   signal="PistonPosition")
+    codec = contract["ClutchPosition"]
+    seen = []
+    for k in range(8):
+        out = inj.outgoing("actuator", codec.frame_id, position_frame(contract, float(k), k), k * 1e-3)
+        assert out is not None
+        seen.append(codec.decode(out[1])["PistonPosition"])
+    assert seen == [0.0, 1.0, 2.0, 2.0, 2.0, 2.0, 6.0, 7.0]
+
+
+def test_delay_holds_a_frame_back(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.0, duration_s=0.1, kind="delay", message="ValveCommand",
+                   delay_s=0.002)
+    codec = contract["ValveCommand"]
+    out = inj.outgoing("ecu", codec.frame_id, codec.encode({"SupplyValve": 1, "ExhaustValve": 0}, 0),
+                       0.05)
+    assert out is not None and out[0] == pytest.approx(0.052)
+
+
+def test_silence_and_stall_are_per_node(contract: BusContract) -> None:
+    inj = FaultInjector([FaultSpec(t_s=0.1, kind="silence", node="driver"),
+                         FaultSpec(t_s=0.2, duration_s=0.02, kind="stall", node="ecu")],
+                        contract, 1.0, 0)
+    fid = contract["PositionRequest"].frame_id
+    data = contract.encode("PositionRequest", {"Enable": 1, "TargetPosition": 4.0}, 0)
+    assert inj.outgoing("driver", fid, data, 0.05) is not None
+    assert inj.outgoing("driver", fid, data, 0.5) is None
+    assert inj.stall_end("ecu", 0.21) == pytest.approx(0.22)
+    assert inj.stall_end("ecu", 0.23) is None and inj.stall_end("actuator", 0.21) is None
+
+
+def test_the_shipped_fault_scenarios_cover_every_kind() -> None:
+    kinds = {f.kind for path in FAULT_FILES for f in load_scenario(path).faults}
+    assert kinds == set(FAULT_KINDS)
+
+
+@pytest.mark.parametrize("path", FAULT_FILES, ids=[p.stem for p in FAULT_FILES])
+@pytest.mark.parametrize("seed", [None, 11, 12])
+def test_a_fault_scenario_meets_its_expectations(path: Path, seed: int | None) -> None:
+    scenario = load_scenario(path)
+    if seed is not None:
+        scenario = dataclasses.replace(scenario, seed=seed)
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    report = build_report(scenario, result.trace, result.wall_s, result.driver.record)
+    assert report["expectations"], "a fault scenario without expectations judges nothing"
+    failed = [e for e in report["expectations"] if not e["passed"]]
+    assert not failed, failed
+    assert report["passed"], [s for s in report["steps"] if s["judged"] and not s["passed"]]
+
+
+def test_a_stalled_ecu_is_cut_off_by_the_actuator_command_timeout() -> None:
+    scenario = load_scenario(FAULT_DIR / "stall-ecu.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    assert result.plant_node.command_timeouts >= 1
+
+
+def test_a_stuck_supply_is_detected_in_virtual_time_only_when_stuck() -> None:
+    scenario = load_scenario(FAULT_DIR / "stuck-supply.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    stuck = run_cosimulation(scenario, plant, ecu)
+    assert stuck.ecu_node.counters.not_following >= 1
+    healthy = run_cosimulation(dataclasses.replace(scenario, faults=()), plant, ecu)
+    assert healthy.ecu_node.counters.not_following == 0
+
+
+# --------------------------------------------------------------------- judges
+def scenario_with(**kw: object) -> Scenario:
+    base = {"name": "synthetic", "duration_s": 1.0,
+            "reference": (ReferencePoint(0.0, 0.0), ReferencePoint(0.2, 4.0),
+                          ReferencePoint(0.6, 5.0))}
+    return Scenario(**{**base, **kw})  # type: ignore[arg-type]
+
+
+def trace_of(t: np.ndarray, y_mm: np.ndarray) -> dict[str, np.ndarray]:
+    return {"t_s": t, "y_m": y_mm * 1e-3}
+
+
+def test_judge_steps_on_a_synthetic_trace() -> None:
+    t = np.arange(0, 1.0, 1e-3)
+    y = np.where(t < 0.25, 0.0, 4.0)            # 0 -> 4 mm: enters the band at 0.25 s
+    y = np.where(t >= 0.6, np.where(t < 0.75, 4.5, 5.1), y)  # 4 -> 5: in the band from 0.75
+    y[(t > 0.9) & (t < 0.905)] = 5.5            # but leaves it again at 0.9: not settled
+    steps = judge_steps(scenario_with(), t, y * 1e-3)
+    assert steps[1].settle_s == pytest.approx(0.05) and steps[1].passed  # relaxed, 300 ms
+    assert steps[2].in_area and steps[2].settle_s == pytest.approx(0.305)
+    assert not steps[2].passed
+
+
+def test_a_step_overlapped_by_a_fault_or_disabled_is_not_judged() -> None:
+    s = scenario_with(faults=(FaultSpec(t_s=0.3, duration_s=0.01, kind="drop",
+                                        message="ClutchPosition"),),
+                      reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.2, 4.0),
+                                 ReferencePoint(0.6, 5.0, enable=False)))
+    t = np.arange(0, 1.0, 1e-3)
+    steps = judge_steps(s, t, np.zeros_like(t))
+    assert [x.judged for x in steps] == [True, False, False]
+
+
+def test_judge_expectations_event_and_window_forms() -> None:
+    record = BusRecord(valves=[(0.100, True, False), (0.101, False, False), (0.102, False, False)],
+                       status=[(0.105, 4, 1), (0.115, 2, 0)])
+    t = np.arange(0, 0.2, 1e-3)
+    trace = trace_of(t, np.full_like(t, 4.0))
+    s = scenario_with(expect=(
+        Expectation(t_s=0.1, within_s=0.005, valves="closed"),        # 0.101: yes
+        Expectation(from_s=0.1, to_s=0.102, valves="closed"),         # 0.100 open: no
+        Expectation(t_s=0.1, within_s=0.01, fault="POSITION_TIMEOUT"),  # yes
+        Expectation(from_s=0.1, to_s=0.12, mode="Fault"),             # 0.115 W1: no
+        Expectation(from_s=0.0, to_s=0.2, position_mm=(3.9, 4.1)),    # yes
+        Expectation(t_s=0.5, within_s=0.01, valves="closed"),         # nothing seen: no
+    ))
+    results = judge_expectations(s, record, trace)
+    assert [r["passed"] for r in results] == [True, False, True, False, True, False]
+
+
+@pytest.mark.parametrize("edit,key", [
+    ({"kind": "drop"}, "faults[0].message"),
+    ({"kind": "drop", "message": "NoSuchFrame"}, "faults[0].message"),
+    ({"kind": "set", "message": "ClutchPosition", "signal": "Nope", "value": 1}, "faults[0].signal"),
+    ({"kind": "stall", "node": "ecu"}, "faults[0].duration_s"),
+    ({"kind": "stuck_valve", "valve": "supply"}, "faults[0].state"),
+    ({"kind": "explode"}, "faults[0].kind"),
+])
+def test_a_bad_fault_names_its_key(tmp_path: Path, edit: dict[str, object], key: str) -> None:
+    import yaml
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({"name": "x", "duration_s": 1.0,
+                                    "reference": [{"t_s": 0.0, "position_mm": 0.0}],
+                                    "faults": [{"t_s": 0.1, **edit}]}))
+    with pytest.raises(ParameterError) as exc:
+        load_scenario(path)
+    assert exc.value.key == key and str(path) in str(exc.value)
+
+
+def test_a_bad_expectation_names_its_key(tmp_path: Path) -> None:
+    import yaml
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({"name": "x", "duration_s": 1.0,
+                                    "reference": [{"t_s": 0.0, "position_mm": 0.0}],
+                                    "expect": [{"t_s": 0.1, "within_s": 0.01,
+                                                "fault": "NO_SUCH_FLAG"}]}))
+    with pytest.raises(ParameterError) as exc:
+        load_scenario(path)
+    assert exc.value.key == "expect[0].fault" and "POSITION_TIMEOUT" in str(exc.value)

@@ -1,6 +1,7 @@
 # make demo   -- the main job (sets itself up)
 # make test   -- the whole test suite (sets itself up)
 # make bench  -- benchmarks that print figures
+# make fuzz   -- 1,000,000 random frames into the ECU node
 # make lint   -- ruff and mypy
 
 PYTHON ?= python3
@@ -8,7 +9,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean setup
+.PHONY: demo test bench fuzz lint clean setup
 
 setup: $(STAMP)
 
@@ -29,6 +30,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/run_all.py
+
+fuzz: $(STAMP)
+	$(PY) -m sim_bus fuzz --frames 1000000 --seed 7
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check ecu sim_bus dbc tests bench

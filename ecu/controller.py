@@ -50,7 +50,8 @@ Choices the paper leaves open, and why:
   air counts as 0 ("0 if ξ3 = 0" in (12)), otherwise the valves would chatter every cycle.
 * The commands in flight: a supply command acts 2 ms (+ bus latency) later, an exhaust
   command 3.5 ms later. x3 and x1 are predicted to the moment the new command can act, with
-  the air the commands already sent will still move (a Smith-predictor correction).
+  the air the commands already sent will still move (a Smith-predictor correction); the
+  predicted x1 is kept within the end stops.
 * A valve that would move the piston away from the target is opened only when the piston's
   coasting position x1 + ẏ·anticipation_s is already beyond the band (an overshoot to
   anticipate); otherwise such a command comes from the load model's error (θ̂ far off
@@ -219,8 +220,10 @@ class SwitchedController:
         pulse_out = ph.rt * ph.exhaust(u.p_a_pa, a.ambient_pressure_pa) * self.pulse_s
         x3_s = u.x3_j + u.committed_supply_j
         x3_e = u.x3_j + u.committed_exhaust_j
-        x1_s = u.x1_m + u.x2_m_s * u.supply_horizon_s
-        x1_e = u.x1_m + u.x2_m_s * u.exhaust_horizon_s
+        # the predicted positions stay within the end stops (a piston cannot pass them)
+        stroke = a.stroke_m
+        x1_s = min(max(u.x1_m + u.x2_m_s * u.supply_horizon_s, 0.0), stroke)
+        x1_e = min(max(u.x1_m + u.x2_m_s * u.exhaust_horizon_s, 0.0), stroke)
         in_omega1 = (abs(u.x1_m - u.target_m) < c.omega1_position_m
                      and abs(u.x2_m_s) < c.omega1_velocity_m_s)
         if in_omega1:

@@ -173,6 +173,16 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 0 if result["failed"] == 0 and not result["errors"] else 1
 
 
+def cmd_fuzz(args: argparse.Namespace) -> int:
+    from sim_bus.fuzz import fuzz_ecu
+
+    logging.basicConfig(level=logging.CRITICAL)  # the node logs every fault it sees
+    params = _load_params(args)
+    result = fuzz_ecu(args.frames, args.seed, params, valid_fraction=args.valid_fraction)
+    print(result.format())
+    return 0 if result.passed else 1
+
+
 def cmd_hub(args: argparse.Namespace) -> int:
     from sim_bus.hub import run_hub
 
@@ -262,6 +272,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", metavar="FILE", help="the parameter file the draws vary")
     p.add_argument("--report", metavar="OUT.json")
     p.set_defaults(func=cmd_campaign)
+
+    p = sub.add_parser("fuzz", help="feed the ECU node random and random-valued valid frames; "
+                       "report exceptions, unsafe valve openings and memory")
+    p.add_argument("--frames", type=int, default=100_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--valid-fraction", type=float, default=0.7,
+                   help="share of frames that are valid E2E frames with random values")
+    _add_param_options(p)
+    p.set_defaults(func=cmd_fuzz)
 
     sub.add_parser("demo", help="hub, plant and ECU as processes, a scenario in real time "
                    "(python -m sim_bus demo --help)", add_help=False)

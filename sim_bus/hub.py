@@ -16,9 +16,9 @@ Robustness: a line that is not a command, too long, or an invalid frame is answe
 whose unsent data exceeds ``max_buffer_bytes`` (a reader too slow to keep up; the kernel's
 send buffer per client is capped at ``socket_buffer_bytes`` too) is dropped so that memory
 stays bounded and nobody else waits; at most ``max_clients`` clients at once.
-Frames reach a newly raw-mode client only ``join_grace_s`` after its ``< ok >`` (the stock
-client reads the ``< ok >`` with one exact-match recv; a frame in the same read would fail
-its handshake).
+Frames for a newly raw-mode client are held back for ``join_grace_s`` after its ``< ok >``
+(the stock client reads the ``< ok >`` with one exact-match recv; a frame in the same read
+would fail its handshake) and then sent in order: buffered, never dropped.
 
 Pacing (``bitrate``): frames then leave the hub one at a time, each after the worst-case
 bit-stuffed time it would occupy a CAN wire at that bitrate, the lowest identifier first
@@ -119,6 +119,8 @@ class Client(asyncio.Protocol):
         self.buffer = bytearray()
         self.channel: Channel | None = None
         self.raw_since: float | None = None
+        self.held: list[bytes] | None = None  # frames during the join grace
+        self.held_bytes = 0
         self.errors = 0
         self.dropped = False
 
@@ -184,6 +186,8 @@ class Client(asyncio.Protocol):
         elif verb == "rawmode" and self.channel is not None and self.raw_since is None:
             self._write(b"< ok >")
             self.raw_since = time.monotonic()
+            self.held = []
+            asyncio.get_running_loop().call_later(self.hub.join_grace_s, self._release)
             self.channel.clients.add(self)
         elif verb == "echo":
             self._write(b"< echo >")
@@ -206,12 +210,23 @@ class Client(asyncio.Protocol):
             return
         self.channel.submit(self, can_id, extended, data)
 
+    def _release(self) -> None:
+        """The join grace is over: send the frames held meanwhile, in order."""
+        held, self.held = self.held, None
+        if held and self.transport is not None and not self.dropped:
+            self.transport.write(b"".join(held))
+
     def deliver(self, line: bytes) -> None:
         if self.raw_since is None or self.transport is None or self.dropped:
             return
-        if time.monotonic() - self.raw_since < self.hub.join_grace_s:
-            return
-        if self.transport.get_write_buffer_size() > self.hub.max_buffer_bytes:
+        if self.held is not None:
+            self.held.append(line)
+            self.held_bytes += len(line)
+            if self.held_bytes <= self.hub.max_buffer_bytes:
+                return
+            self.held = None  # a flood during the grace: treated like a slow reader below
+        if (self.transport.get_write_buffer_size() > self.hub.max_buffer_bytes
+                or self.held_bytes > self.hub.max_buffer_bytes):
             self.dropped = True
             log.warning("dropping %s: %d bytes unsent (a reader too slow to keep up)",
                         self.peer, self.transport.get_write_buffer_size())

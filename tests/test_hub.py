@@ -234,3 +234,93 @@ def test_pacing_serialises_by_priority_and_takes_the_bit_time() -> None:
         tx.close()
         rx.shutdown()
         h.close()
+
+
+def test_frames_during_a_new_clients_join_grace_are_held_not_dropped() -> None:
+    """Frames sent to a client during its first join_grace_s arrive after it, in order."""
+    h = HubThread(join_grace_s=0.05)
+    sender = raw(h.port)
+    joiner = raw(h.port)
+    try:
+        for s in (sender, joiner):
+            s.sendall(b"< open ch >")
+            expect(s, b"< ok >")
+        sender.sendall(b"< rawmode >")
+        expect(sender, b"< ok >")
+        joiner.sendall(b"< rawmode >")
+        expect(joiner, b"< ok >")  # the handshake reply alone: nothing in the same read
+        for k in range(5):
+            sender.sendall(f"< send 1{k}0 1 0{k} >".encode())
+        got = b""
+        deadline = time.monotonic() + 2
+        while got.count(b"< frame") < 5 and time.monotonic() < deadline:
+            got += joiner.recv(4096)
+        ids = [line.split()[2] for line in got.split(b">") if line.strip().startswith(b"< frame")]
+        assert ids == [b"100", b"110", b"120", b"130", b"140"]
+    finally:
+        sender.close()
+        joiner.close()
+        h.close()
+
+
+def test_fuzzing_clients_lose_no_frame_between_two_stock_clients() -> None:
+    """Three raw clients send random bytes and random protocol lines (bounded: 300 writes
+    each) while two stock python-can clients exchange 1000 frames each: every one arrives,
+    in order, and the hub keeps serving."""
+    import random
+
+    h = HubThread()  # the default join grace (20 ms): stock clients must still get everything
+    a, b = client(h.port), client(h.port)
+    stop = threading.Event()
+    words = [b"open", b"rawmode", b"send", b"echo", b"frame", b"ch", b"1FFFFFFF", b"8", b"zz",
+             b"<", b">", b"\x00", b"\xff", b"123", b"-1", b"08FF1021"]
+
+    def fuzzer(seed: int) -> None:
+        rng = random.Random(seed)
+        s = socket.create_connection(("127.0.0.1", h.port), timeout=2)
+        try:
+            for i in range(300):
+                if stop.is_set():
+                    break
+                if i == 5 + seed:  # part of the time in raw mode on the same channel
+                    s.sendall(b"< open ch >< rawmode >")
+                if rng.random() < 0.5:
+                    s.sendall(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 200))))
+                else:
+                    s.sendall(b"< " + b" ".join(rng.choice(words) for _ in range(rng.randrange(6)))
+                              + b" >")
+                time.sleep(0.001)
+        except OSError:
+            pass  # the hub may close a client that floods it with garbage; that is its right
+        finally:
+            s.close()
+
+    threads = [threading.Thread(target=fuzzer, args=(seed,)) for seed in range(3)]
+    try:
+        time.sleep(0.05)
+        for t in threads:
+            t.start()
+        n = 1000
+        got_a: list[can.Message] = []
+        got_b: list[can.Message] = []
+        for k in range(n):
+            a.send(can.Message(arbitration_id=0x08FF1021, data=k.to_bytes(2, "little"),
+                               is_extended_id=True))
+            b.send(can.Message(arbitration_id=0x08FF1120, data=k.to_bytes(2, "little"),
+                               is_extended_id=True))
+            while (m := a.recv(timeout=0.0)) is not None:
+                got_a.append(m)
+            while (m := b.recv(timeout=0.0)) is not None:
+                got_b.append(m)
+        got_a += frames_received(a, n - len([m for m in got_a if m.arbitration_id == 0x08FF1120]))
+        got_b += frames_received(b, n - len([m for m in got_b if m.arbitration_id == 0x08FF1021]))
+        seq_a = [int.from_bytes(m.data, "little") for m in got_a if m.arbitration_id == 0x08FF1120]
+        seq_b = [int.from_bytes(m.data, "little") for m in got_b if m.arbitration_id == 0x08FF1021]
+        assert seq_a == list(range(n)) and seq_b == list(range(n))
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(10)
+        a.shutdown()
+        b.shutdown()
+        h.close()

@@ -45,6 +45,8 @@ from ecu.params import SafetyParams
 from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, fault_names
 
 log = logging.getLogger("ecu.node")
+LOG_BURST = 5        # log lines of one kind ...
+LOG_PERIOD_S = 10.0  # ... per this much of the node's time
 
 __all__ = ["EcuNode", "Fault", "Frame", "NodeCounters"]
 
@@ -141,6 +143,7 @@ class EcuNode:
         self.p_a_reading: tuple[float, float] | None = None  # (Pa, receive time)
         self._pending_slots = 0         # sample periods since the last accepted sample
         self.supply = self.exhaust = False  # the valve state last put on the bus
+        self._log_state: dict[str, tuple[float, int, int]] = {}
 
     # ----------------------------------------------------------------- time
     def _start(self, t_s: float) -> None:
@@ -244,7 +247,7 @@ class EcuNode:
             self.counters.armings += 1
             if self.sample_rejected & Fault.IMPLAUSIBLE_POSITION:
                 self.plausibility.resync()  # an operator's explicit edge re-synchronises
-            log.info("armed (Enable 0 -> 1)")
+            self._log(t_s, "armed", logging.INFO, "armed (Enable 0 -> 1)")
         return []
 
     def _on_pressure(self, values: dict[str, float], t_s: float, _slots: int,
@@ -300,14 +303,16 @@ class EcuNode:
         why = self.core.diverged(self.safety)
         if why is not None:
             self.counters.divergences += 1
-            log.error("estimate diverged (%s): valves closed, observer reset, disarmed", why)
+            self._log(t_s, "diverged", logging.ERROR,
+                      "estimate diverged (%s): valves closed, observer reset, disarmed", why)
             self._latch(Fault.ESTIMATE_DIVERGED)
             return [self._closed(now, Mode.FAULT)]
         self.not_following_now = self.not_following.check(t_s, self.core.observer.ydot_m_s)
         if self.not_following_now:
             if not self.latched & Fault.NOT_FOLLOWING:
                 self.counters.not_following += 1
-                log.error("the piston moves at %.3f m/s where no commanded air can push it: "
+                self._log(t_s, "not_following", logging.ERROR,
+                          "the piston moves at %.3f m/s where no commanded air can push it: "
                           "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
             return [self._closed(now, Mode.FAULT)]
@@ -333,8 +338,9 @@ class EcuNode:
                 self.blind = True
                 if self.last_position_t is not None:  # not the wait for the first sample
                     self.counters.watchdog_trips += 1
-                    log.warning("no accepted position sample for %.1f ms: valves closed",
-                                (t_s - since) * 1e3)
+                    self._log(t_s, "watchdog", logging.WARNING,
+                              "no accepted position sample for %.1f ms: valves closed",
+                              (t_s - since) * 1e3)
             out.append(self._closed(t_s, Mode.FAULT))
         since = self.last_request_t if self.last_request_t is not None else self.t_origin
         if t_s - since > lim.request_timeout_s and not self.request_timed_out:
@@ -342,8 +348,9 @@ class EcuNode:
             self.counters.request_timeouts += 1
             self.events |= Fault.REQUEST_TIMEOUT
             if lim.request_timeout_action == "close" and (self.armed or self.request_enable):
-                log.warning("no accepted PositionRequest for %.0f ms: valves closed, disarmed",
-                            (t_s - since) * 1e3)
+                self._log(t_s, "request_timeout", logging.WARNING,
+                          "no accepted PositionRequest for %.0f ms: valves closed, disarmed",
+                          (t_s - since) * 1e3)
                 self._latch(Fault.REQUEST_TIMEOUT, reset=False)
                 self.request_enable = False
                 if not out:
@@ -368,6 +375,22 @@ class EcuNode:
         return [self._closed(t_s, Mode.OFF)]
 
     # ----------------------------------------------------------------- faults
+    def _log(self, t_s: float, kind: str, level: int, msg: str, *args: object,
+             exc_info: BaseException | None = None) -> None:
+        """Log, at most ``LOG_BURST`` lines of a kind per ``LOG_PERIOD_S`` of the node's time
+        (a fault storm must not flood the log, nor block on it); the next line says how
+        many were left out."""
+        window_start, count, suppressed = self._log_state.get(kind, (t_s, 0, 0))
+        if t_s - window_start >= LOG_PERIOD_S:
+            window_start, count = t_s, 0
+        if count >= LOG_BURST:
+            self._log_state[kind] = (window_start, count, suppressed + 1)
+            return
+        if suppressed:
+            msg += f" ({suppressed} more like this not logged)"
+        log.log(level, msg, *args, exc_info=exc_info)
+        self._log_state[kind] = (window_start, count + 1, 0)
+
     def _latch(self, fault: Fault, reset: bool = True) -> None:
         """A latched fault: disarm (re-arming needs an Enable 0 -> 1 edge), flag it until then."""
         if not self.latched & fault:
@@ -381,9 +404,9 @@ class EcuNode:
 
     def _internal_error(self, exc: Exception, t_s: float) -> list[Frame]:
         self.counters.internal_errors += 1
-        if self.counters.internal_errors <= 10 or self.counters.internal_errors % 1000 == 0:
-            log.error("internal error #%d: valves closed, observer reset, disarmed",
-                      self.counters.internal_errors, exc_info=exc)
+        self._log(t_s, "internal", logging.ERROR,
+                  "internal error #%d: valves closed, observer reset, disarmed",
+                  self.counters.internal_errors, exc_info=exc)
         self._latch(Fault.INTERNAL)
         try:
             return [self._closed(t_s, Mode.FAULT)]

@@ -109,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"{summary.format_timing()}", flush=True)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(
-            {"runner": summary.as_dict(), "node": dataclasses.asdict(node.counters)},
+            {"runner": summary.as_dict(), "node": node.counters.as_dict()},
             indent=2) + "\n")
     if summary.bus_error:
         print(f"error: the bus failed: {summary.bus_error}", file=sys.stderr)

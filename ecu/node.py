@@ -36,7 +36,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from ecu.contract import AliveCounter, AliveCounterMonitor, BusContract, Frame, FrameError, RangeError
 from ecu.controller import Mode
@@ -72,6 +72,11 @@ class NodeCounters:
     armings: int = 0
     latched_faults: int = 0
     transmit_failures: int = 0
+
+    def as_dict(self) -> dict[str, object]:
+        """Plain JSON-ready values (``dataclasses.asdict`` would mangle the Counters)."""
+        return {f.name: dict(v) if isinstance(v := getattr(self, f.name), Counter) else v
+                for f in fields(self)}
 
     def format(self) -> str:
         rejected = sum(self.rejected_samples.values())

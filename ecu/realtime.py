@@ -72,6 +72,34 @@ class WallClock:
             pass
 
 
+def measure_timer_jitter(duration_s: float = 1.0, period_s: float = 0.001,
+                         priority: int = 30) -> dict[str, float]:
+    """Lateness of a plain sleep loop on absolute deadlines t0 + k·period for
+    ``duration_s``, in a child thread of this process at SCHED_FIFO ``priority`` where
+    permitted: what this machine's scheduler and timers give a real-time loop [µs]."""
+    import threading
+
+    rec = LatencyRecorder(int(duration_s / period_s) + 1)
+    result: dict[str, float] = {}
+
+    def loop() -> None:
+        warnings = enter_realtime(priority, lock_memory=False)
+        clock = WallClock()
+        t0 = clock.now()
+        for k in range(1, int(duration_s / period_s) + 1):
+            deadline = t0 + k * period_s
+            clock.sleep_until(deadline)
+            rec.add(clock.now() - deadline)
+        result["realtime"] = float(not any("SCHED_FIFO" in w for w in warnings))
+
+    thread = threading.Thread(target=loop)
+    thread.start()
+    thread.join()
+    p50, p99, p999 = rec.percentiles_us(50, 99, 99.9)
+    return {"p50_us": p50, "p99_us": p99, "p999_us": p999, "max_us": rec.maximum * 1e6,
+            "samples": float(rec.count), **result}
+
+
 class LatencyRecorder:
     """A preallocated ring of samples [s]; percentiles over the last ``capacity``."""
 

@@ -85,8 +85,11 @@ class RunnerSummary:
         return asdict(self)
 
     def format_timing(self) -> str:
-        return (f"  rx -> tx latency: p50 {self.latency_p50_us:.0f} us, p99 "
-                f"{self.latency_p99_us:.0f} us, max {self.latency_max_us:.0f} us\n"
+        latency = ("  rx -> tx latency: none (this node answers no frame)\n"
+                   if math.isnan(self.latency_p50_us) else
+                   f"  rx -> tx latency: p50 {self.latency_p50_us:.0f} us, p99 "
+                   f"{self.latency_p99_us:.0f} us, max {self.latency_max_us:.0f} us\n")
+        return (f"{latency}"
                 f"  tick lateness:    p50 {self.lateness_p50_us:.0f} us, p99 "
                 f"{self.lateness_p99_us:.0f} us, p99.9 {self.lateness_p999_us:.0f} us, max "
                 f"{self.lateness_max_us:.0f} us; {self.missed_deadlines} missed deadlines of "
@@ -125,6 +128,7 @@ class WallClockRunner:
         self.bus_error: str | None = None
         self._failing_since: float | None = None
         self._epoch_offset = time.time() - self.clock.now()
+        self._t0 = self.clock.now()
         self._transmit_failed: Callable[[int], None] | None = getattr(node, "transmit_failed", None)
 
     # ----------------------------------------------------------------- the loop
@@ -145,6 +149,7 @@ class WallClockRunner:
         now = self.clock.now
         period = self.period_s
         t0 = now()
+        self._t0 = t0
         self._epoch_offset = time.time() - t0
         k = 0
         deadline = t0
@@ -201,7 +206,8 @@ class WallClockRunner:
         answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx, now)
         if answers:
             self._send_all(answers)
-            self.latency.add(self.clock.now() - t_rx)
+            if t_rx >= self._t0:  # not the frames that waited for the runner to start
+                self.latency.add(self.clock.now() - t_rx)
 
     def _receive_time(self, msg: can.Message, now: float) -> float:
         """The interface's timestamp on this clock, or now when it has none we can trust."""

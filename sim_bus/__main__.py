@@ -8,6 +8,7 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import can
 
@@ -159,6 +160,12 @@ def cmd_plant(args: argparse.Namespace) -> int:
           f"skipped), {node.valve_frames} valve frames applied, {node.bad_frames} bad and "
           f"{node.stale_frames} stale frames, {node.command_timeouts} command timeouts "
           f"(valves closed by the actuator)\n{summary.format_timing()}", flush=True)
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps({"runner": summary.as_dict(), "node": {
+            "samples": node.samples, "skipped_samples": node.skipped_samples,
+            "valve_frames": node.valve_frames, "bad_frames": node.bad_frames,
+            "stale_frames": node.stale_frames, "command_timeouts": node.command_timeouts}},
+            indent=2) + "\n")
     return 1 if summary.bus_error else 0
 
 
@@ -261,6 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also send the optional PressureSensor frame")
     p.add_argument("--from-mm", type=float, default=0.0, help="start at rest here")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     _add_realtime_options(p, 40)
     p.set_defaults(func=cmd_plant)
 

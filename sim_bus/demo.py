@@ -1,6 +1,12 @@
 """``make demo``: the hub, the plant emulator and the ECU as separate processes, a clutch
 sequence played on the wall clock, the per-step table, the ECU's latency summary, a plot.
 
+It first measures this machine's timer jitter (a 1 kHz sleep loop at real-time priority
+for about a second) and prints it, so the figures after it can be read against the
+machine. The control verdict (each step judged on the true position the plant emulator
+reports in PlantTruth) and the timing figures (what the ECU and the plant measured) are
+separate lines; the exit code is the control verdict's.
+
 Every process is stopped when the demo ends, also when it is interrupted or fails.
 """
 
@@ -17,7 +23,7 @@ from typing import Any
 from ecu.busconfig import free_port, open_bus, wait_for_port
 from ecu.contract import load_contract
 from ecu.params import flatten_overrides
-from ecu.realtime import enter_realtime
+from ecu.realtime import enter_realtime, measure_timer_jitter
 from sim_bus.realtime_run import run_realtime
 from sim_bus.report import build_report, format_table, write_plot, write_report
 from sim_bus.scenario import Scenario, load_scenario
@@ -78,9 +84,28 @@ class Processes:
                 proc.kill()
 
 
+def format_jitter(j: dict[str, float]) -> str:
+    return (f"machine: a 1 kHz sleep loop for {j['samples'] / 1000:.1f} s "
+            f"({'SCHED_FIFO' if j.get('realtime') else 'ordinary scheduling'}) wakes late by "
+            f"p50 {j['p50_us']:.0f} us, p99 {j['p99_us']:.0f} us, p99.9 {j['p999_us']:.0f} us, "
+            f"max {j['max_us']:.0f} us")
+
+
+def format_timing(ecu: dict[str, Any], plant: dict[str, Any]) -> str:
+    er, en, pr, pn = ecu["runner"], ecu["node"], plant["runner"], plant["node"]
+    return (f"timing: ECU rx -> tx p50 {er['latency_p50_us']:.0f} us, p99 "
+            f"{er['latency_p99_us']:.0f} us; ECU ticks late p99.9 {er['lateness_p999_us']:.0f} us, "
+            f"{er['missed_deadlines']} missed deadlines, {en['watchdog_trips']} watchdog trips, "
+            f"{sum(en['lost_frames'].values())} position frames lost; plant "
+            f"{pn['skipped_samples']} sample slots skipped, {pn['command_timeouts']} command "
+            f"timeouts")
+
+
 def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True) -> int:
     scenario = load_scenario(scenario_path)
     out_dir.mkdir(parents=True, exist_ok=True)
+    jitter = measure_timer_jitter(1.0, priority=30 if realtime_priority else 0)
+    print(format_jitter(jitter), flush=True)
     port = free_port()
     bus_args = ["-i", "socketcand", "-c", CHANNEL, "--bus-arg", f"port={port}"]
     rt = [] if realtime_priority else ["--no-realtime"]
@@ -90,11 +115,14 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
               f"scenario {scenario.name}", flush=True)
         procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port), *rt], capture=True)
         wait_for_port("127.0.0.1", port, 10.0)
+        ecu_json, plant_json = out_dir / "demo-ecu.json", out_dir / "demo-plant.json"
         procs.start("plant", ["-m", "sim_bus", "plant", *bus_args, "--seed", str(scenario.seed),
+                              "--summary-json", str(plant_json),
                               "--from-mm", str(scenario.initial_position_mm), *rt,
                               *(["--pressure-sensor"] if scenario.feedback == "pressure_sensor"
                                 else []), *set_args(scenario.plant)], capture=True)
-        procs.start("ecu", ["-m", "ecu", *bus_args, *rt, *ecu_args(scenario)], capture=True)
+        procs.start("ecu", ["-m", "ecu", *bus_args, *rt, *ecu_args(scenario),
+                            "--summary-json", str(ecu_json)], capture=True)
         if realtime_priority:
             for warning in enter_realtime(30, True, None):
                 print(f"demo: {warning}", file=sys.stderr)
@@ -105,17 +133,26 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
             result = run_realtime(scenario, bus, load_contract(), wait_s=20.0)
         finally:
             bus.shutdown()
-        report = build_report(scenario, result.trace, result.wall_s, result.record,
-                              {"mode": "realtime", "driver": result.runner.as_dict()})
-        print(format_table(report))
-        write_report(report, out_dir / "demo.json")
-        write_plot(scenario, result.trace, out_dir / "demo.png")
         ecu_out = procs.stop("ecu")
         plant_out = procs.stop("plant")
         hub_out = procs.stop("hub", signal.SIGINT)
         for text in (ecu_out, plant_out, hub_out):
             if text.strip():
                 print(text.strip())
+        timing = {"machine_jitter": jitter, "ecu": json.loads(ecu_json.read_text()),
+                  "plant": json.loads(plant_json.read_text())}
+        report = build_report(scenario, result.trace, result.wall_s, result.record,
+                              {"mode": "realtime", "driver": result.runner.as_dict(),
+                               "processes": timing})
+        print(format_table(report))
+        judged = [s for s in report["steps"] if s["judged"]]
+        print(f"control: {'PASSED' if report['passed'] else 'FAILED'} "
+              f"({sum(s['passed'] for s in judged)} of {len(judged)} steps met the requirement, "
+              f"judged on the true position)")
+        print(format_timing(timing["ecu"], timing["plant"]))
+        print(format_jitter(jitter))
+        write_report(report, out_dir / "demo.json")
+        write_plot(scenario, result.trace, out_dir / "demo.png")
         print(f"report: {out_dir / 'demo.json'}, plot: {out_dir / 'demo.png'}")
         return 0 if report["passed"] else 1
     except KeyboardInterrupt:

@@ -240,3 +240,27 @@ def test_a_bad_expectation_names_its_key(tmp_path: Path) -> None:
     with pytest.raises(ParameterError) as exc:
         load_scenario(path)
     assert exc.value.key == "expect[0].fault" and "POSITION_TIMEOUT" in str(exc.value)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_fig3_steps_hold_through_the_stalls_of_a_noisy_machine(seed: int) -> None:
+    """A VM's scheduling, deterministically: the ECU and the actuator emulator each stall
+    30 times for 1-8 ms and once for 17 ms (a p99.9 like the one measured on the CI
+    machine's sleep loop) at seeded random times; every Fig. 3 step still meets the
+    requirement (judged as if no fault were injected)."""
+    rng = np.random.default_rng(seed)
+    base = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml")
+    stalls = []
+    for node in ("ecu", "actuator"):
+        starts = np.sort(rng.uniform(0.05, base.duration_s - 0.05, 31))
+        lengths = [*rng.uniform(0.001, 0.008, 30), 0.017]
+        rng.shuffle(lengths)
+        stalls += [FaultSpec(t_s=round(float(t), 4), duration_s=round(float(d), 4), kind="stall",
+                             node=node) for t, d in zip(starts, lengths, strict=True)]
+    scenario = dataclasses.replace(base, faults=tuple(stalls), seed=seed)
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    steps = judge_steps(dataclasses.replace(scenario, faults=()), result.trace["t_s"],
+                        result.trace["y_m"])
+    assert all(s.passed for s in steps), [s for s in steps if not s.passed]
+    assert result.ecu_node.counters.latched_faults == 0

@@ -142,6 +142,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     plant.do_step(0.0, 1e-3)  # warm up (JIT-compiled kernels load now)
     plant.set_state(ClutchPlant(params, seed=args.seed, noise=args.noise,
                                 y0_m=args.from_mm * 1e-3).get_state())
+    if args.faults:
+        node.stuck_schedule = _stuck_schedule(args.faults, args.faults_epoch_file)
     runner = WallClockRunner(bus, node)
     runner.realtime = _enter_realtime(args, "sim_bus.plant")
     freeze_garbage_collector()
@@ -169,6 +171,30 @@ def cmd_plant(args: argparse.Namespace) -> int:
     return 1 if summary.bus_error else 0
 
 
+def _stuck_schedule(scenario_file: str, epoch_file: str | None):  # type: ignore[no-untyped-def]
+    """The stuck valves of a fault scenario on the wall clock, from the t = 0 in epoch_file."""
+    import time
+
+    from sim_bus.faults import FaultInjector, read_epoch
+    from sim_bus.scenario import load_scenario
+
+    if epoch_file is None:
+        raise ParameterError("--faults", scenario_file, "needs --faults-epoch-file")
+    scenario = load_scenario(scenario_file)
+    injector = FaultInjector(scenario.faults, load_contract(), scenario.duration_s, scenario.seed)
+    offset = time.time() - time.perf_counter()  # the runner's clock is perf_counter
+    epoch: list[float | None] = [None]
+
+    def stuck(t_s: float) -> dict[str, bool | None]:
+        if epoch[0] is None:
+            epoch[0] = read_epoch(epoch_file)
+            if epoch[0] is None:
+                return {"supply": None, "exhaust": None}
+        return injector.stuck_valves(t_s + offset - epoch[0])
+
+    return stuck
+
+
 def cmd_campaign(args: argparse.Namespace) -> int:
     from sim_bus.campaign import format_campaign, run_campaign, write_campaign
 
@@ -194,8 +220,28 @@ def cmd_hub(args: argparse.Namespace) -> int:
     from sim_bus.hub import run_hub
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s hub %(levelname)s %(message)s")
+    faults = None
+    if args.faults:
+        from sim_bus.faults import FaultInjector
+        from sim_bus.hub import HubFaults
+        from sim_bus.scenario import load_scenario
+
+        if args.faults_epoch_file is None:
+            raise ParameterError("--faults", args.faults, "needs --faults-epoch-file")
+        scenario = load_scenario(args.faults)
+        message_faults = [f for f in scenario.faults if f.kind not in ("stall", "stuck_valve")]
+        faults = HubFaults(FaultInjector(message_faults, load_contract(), scenario.duration_s,
+                                         scenario.seed), load_contract(), args.faults_epoch_file)
     _enter_realtime(args, "sim_bus.hub")
-    return run_hub(args.host, args.port, args.bitrate, args.stats_interval, args.max_clients)
+    return run_hub(args.host, args.port, args.bitrate, args.stats_interval, args.max_clients,
+                   faults)
+
+
+def _add_fault_options(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--faults", metavar="SCENARIO.yaml",
+                   help=f"inject this fault scenario's {what} (as make demo does)")
+    p.add_argument("--faults-epoch-file", metavar="FILE", help="where the scenario's t = 0 "
+                   "(time.time()) appears once every process is up; written by the demo")
 
 
 def _add_realtime_options(p: argparse.ArgumentParser, priority: int) -> None:
@@ -269,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from-mm", type=float, default=0.0, help="start at rest here")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
+    _add_fault_options(p, "stuck valves")
     _add_realtime_options(p, 40)
     p.set_defaults(func=cmd_plant)
 
@@ -301,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stats-interval", type=float, default=0.0, metavar="S",
                    help="log per-channel statistics every S seconds")
     p.add_argument("--max-clients", type=int, default=64)
+    _add_fault_options(p, "message faults (drop, delay, corrupt, repeat_counter, set, "
+                       "freeze, silence)")
     _add_realtime_options(p, 45)
     p.set_defaults(func=cmd_hub)
     return parser

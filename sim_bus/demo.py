@@ -17,6 +17,8 @@ import json
 import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +62,9 @@ class Processes:
         self.children.append((name, proc))
         return proc
 
+    def get(self, name: str) -> subprocess.Popen[str]:
+        return next(proc for n, proc in self.children if n == name)
+
     def stop(self, name: str, sig: int = signal.SIGTERM, timeout: float = 10.0) -> str:
         for n, proc in self.children:
             if n == name:
@@ -76,6 +81,7 @@ class Processes:
     def stop_all(self) -> None:
         for _, proc in reversed(self.children):
             if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)  # a process stalled by a fault scenario
                 proc.terminate()
         for _, proc in reversed(self.children):
             try:
@@ -96,9 +102,9 @@ def format_timing(ecu: dict[str, Any], plant: dict[str, Any]) -> str:
     return (f"timing: ECU rx -> tx p50 {er['latency_p50_us']:.0f} us, p99 "
             f"{er['latency_p99_us']:.0f} us; ECU ticks late p99.9 {er['lateness_p999_us']:.0f} us, "
             f"{er['missed_deadlines']} missed deadlines, {en['watchdog_trips']} watchdog trips, "
-            f"{sum(en['lost_frames'].values())} position frames lost; plant "
-            f"{pn['skipped_samples']} sample slots skipped, {pn['command_timeouts']} command "
-            f"timeouts")
+            f"{sum(en['lost_frames'].values())} position frames lost; plant ticks late p99.9 "
+            f"{pr['lateness_p999_us']:.0f} us, {pn['skipped_samples']} sample slots skipped, "
+            f"{pn['command_timeouts']} command timeouts")
 
 
 def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True) -> int:
@@ -109,15 +115,20 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
     port = free_port()
     bus_args = ["-i", "socketcand", "-c", CHANNEL, "--bus-arg", f"port={port}"]
     rt = [] if realtime_priority else ["--no-realtime"]
+    ecu_json, plant_json = out_dir / "demo-ecu.json", out_dir / "demo-plant.json"
+    epoch_file = out_dir / "demo-epoch"
+    epoch_file.unlink(missing_ok=True)
+    faults = (["--faults", str(scenario_path), "--faults-epoch-file", str(epoch_file)]
+              if scenario.faults else [])
     procs = Processes()
     try:
         print(f"demo: hub on 127.0.0.1:{port}, plant and ECU as separate processes, "
               f"scenario {scenario.name}", flush=True)
-        procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port), *rt], capture=True)
+        procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port), *rt, *faults],
+                    capture=True)
         wait_for_port("127.0.0.1", port, 10.0)
-        ecu_json, plant_json = out_dir / "demo-ecu.json", out_dir / "demo-plant.json"
         procs.start("plant", ["-m", "sim_bus", "plant", *bus_args, "--seed", str(scenario.seed),
-                              "--summary-json", str(plant_json),
+                              "--summary-json", str(plant_json), *faults,
                               "--from-mm", str(scenario.initial_position_mm), *rt,
                               *(["--pressure-sensor"] if scenario.feedback == "pressure_sensor"
                                 else []), *set_args(scenario.plant)], capture=True)
@@ -129,10 +140,32 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
         ns = argparse.Namespace(interface="socketcand", channel=CHANNEL, bitrate=None,
                                 context=None, bus_arg=[f"port={port}"], connect_timeout=10.0)
         bus = open_bus(ns)
+        stalls: list[threading.Timer] = []
+
+        def start() -> float:
+            """t = 0 of the scenario: written for the hub and the plant (which inject the
+            message faults and the stuck valves); stalls are SIGSTOP / SIGCONT."""
+            epoch = time.time() + 0.3
+            epoch_file.write_text(f"{epoch!r}\n")
+            for f in scenario.faults:
+                if f.kind == "stall" and f.node in ("ecu", "actuator"):
+                    proc = procs.get("ecu" if f.node == "ecu" else "plant")
+                    at = epoch + f.t_s - time.time()
+                    assert f.duration_s is not None
+                    stalls.append(threading.Timer(at, proc.send_signal, (signal.SIGSTOP,)))
+                    stalls.append(threading.Timer(at + f.duration_s, proc.send_signal,
+                                                  (signal.SIGCONT,)))
+            for timer in stalls:
+                timer.start()
+            return epoch
+
         try:
-            result = run_realtime(scenario, bus, load_contract(), wait_s=20.0)
+            result = run_realtime(scenario, bus, load_contract(), wait_s=20.0,
+                                  start=start if scenario.faults else None)
         finally:
             bus.shutdown()
+            for timer in stalls:
+                timer.cancel()
         ecu_out = procs.stop("ecu")
         plant_out = procs.stop("plant")
         hub_out = procs.stop("hub", signal.SIGINT)
@@ -146,9 +179,12 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
                                "processes": timing})
         print(format_table(report))
         judged = [s for s in report["steps"] if s["judged"]]
+        expectations = report["expectations"]
+        met = (f"; {sum(e['passed'] for e in expectations)} of {len(expectations)} "
+               f"expectations met" if expectations else "")
         print(f"control: {'PASSED' if report['passed'] else 'FAILED'} "
-              f"({sum(s['passed'] for s in judged)} of {len(judged)} steps met the requirement, "
-              f"judged on the true position)")
+              f"({sum(s['passed'] for s in judged)} of {len(judged)} judged steps met the "
+              f"requirement, judged on the true position{met})")
         print(format_timing(timing["ecu"], timing["plant"]))
         print(format_jitter(jitter))
         write_report(report, out_dir / "demo.json")

@@ -21,6 +21,27 @@ from sim_bus.scenario import FaultSpec
 
 MESSAGE_KINDS = ("drop", "delay", "corrupt", "repeat_counter", "set", "freeze")
 
+#: The fault scenarios' node names of the DBC's senders.
+SENDER_NODES = {"ClutchECU": "ecu", "ClutchActuator": "actuator", "TransmissionCtrl": "driver"}
+
+
+def sender_of(contract: BusContract, frame_id: int) -> str | None:
+    """The scenario node name (ecu, actuator, driver) of the DBC sender of ``frame_id``."""
+    codec = contract.by_frame_id(frame_id)
+    if codec is None or not codec.message.senders:
+        return None
+    return SENDER_NODES.get(codec.message.senders[0])
+
+
+def read_epoch(path: str) -> float | None:
+    """The wall-clock time (time.time()) of a real-time scenario's t = 0, once the demo has
+    written it to ``path``; None before that."""
+    try:
+        with open(path) as f:
+            return float(f.read().strip())
+    except (OSError, ValueError):
+        return None
+
 
 @dataclass
 class _Active:

@@ -20,6 +20,11 @@ Frames for a newly raw-mode client are held back for ``join_grace_s`` after its 
 (the stock client reads the ``< ok >`` with one exact-match recv; a frame in the same read
 would fail its handshake) and then sent in order: buffered, never dropped.
 
+Fault injection (``faults``, from a scenario file, for ``make demo`` with a fault
+scenario): the scenario's message faults are applied to every frame a client sends, the
+sender taken from the DBC, from the scenario's t = 0 (a wall-clock time the demo writes
+to ``epoch_file`` once every process is up).
+
 Pacing (``bitrate``): frames then leave the hub one at a time, each after the worst-case
 bit-stuffed time it would occupy a CAN wire at that bitrate, the lowest identifier first
 among those waiting: the hub behaves like a loaded bus.
@@ -36,7 +41,8 @@ import socket
 import time
 from dataclasses import dataclass, field
 
-from ecu.contract import frame_bits_worst_case, frame_time_s
+from ecu.contract import BusContract, frame_bits_worst_case, frame_time_s
+from sim_bus.faults import FaultInjector, read_epoch, sender_of
 
 log = logging.getLogger("sim_bus.hub")
 
@@ -51,6 +57,7 @@ class ChannelStats:
     bytes: int = 0
     bits: int = 0
     dropped_clients: int = 0
+    injected: int = 0  # frames dropped, changed or delayed by fault injection
     started: float = field(default_factory=time.monotonic)
 
     def load(self, bitrate: float) -> float:
@@ -70,6 +77,24 @@ class Channel:
         self._timer: asyncio.TimerHandle | None = None
 
     def submit(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:
+        faults = self.hub.faults
+        if faults is not None and extended and faults.epoch is not None:
+            out = faults.injector.outgoing(sender_of(faults.contract, can_id) or "?", can_id,
+                                           data, time.time() - faults.epoch)
+            if out is None:
+                self.stats.injected += 1
+                return
+            delay = out[0] - (time.time() - faults.epoch)
+            if out[1] != data or delay > 0:
+                self.stats.injected += 1
+            if delay > 0:
+                asyncio.get_running_loop().call_later(
+                    delay, self._submit_now, sender, can_id, extended, out[1])
+                return
+            data = out[1]
+        self._submit_now(sender, can_id, extended, data)
+
+    def _submit_now(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:
         if self.hub.bitrate is None:
             self._forward(sender, can_id, extended, data)
             return
@@ -249,13 +274,24 @@ class Client(asyncio.Protocol):
         self._write(f"< error {reason} >".encode("ascii", "replace"))
 
 
+@dataclass
+class HubFaults:
+    """A fault scenario's message faults, applied by the hub to every frame it is sent
+    (the sender known from the DBC), from the scenario's t = 0 at wall time ``epoch``."""
+
+    injector: FaultInjector
+    contract: BusContract
+    epoch_file: str
+    epoch: float | None = None
+
+
 class Hub:
     """The server: channels by name, clients, limits."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  bitrate: float | None = None, max_clients: int = 64,
                  max_buffer_bytes: int = 1 << 20, join_grace_s: float = 0.02,
-                 socket_buffer_bytes: int = 256 << 10) -> None:
+                 socket_buffer_bytes: int = 256 << 10, faults: HubFaults | None = None) -> None:
         self.host = host
         self.port = port
         self.bitrate = bitrate
@@ -263,6 +299,7 @@ class Hub:
         self.max_buffer_bytes = max_buffer_bytes
         self.join_grace_s = join_grace_s
         self.socket_buffer_bytes = socket_buffer_bytes
+        self.faults = faults
         self.channels: dict[str, Channel] = {}
         self.clients: set[Client] = set()
         self.server: asyncio.Server | None = None
@@ -283,9 +320,10 @@ class Hub:
         lines = []
         for name, ch in sorted(self.channels.items()):
             load = f", load {100 * ch.stats.load(self.bitrate):.1f} %" if self.bitrate else ""
+            injected = f", {ch.stats.injected} frames faulted" if self.faults else ""
             lines.append(f"channel {name}: {ch.stats.frames} frames, {ch.stats.bytes} data bytes"
                          f"{load}, {len(ch.clients)} clients, "
-                         f"{ch.stats.dropped_clients} dropped")
+                         f"{ch.stats.dropped_clients} dropped{injected}")
         return "\n".join(lines) or "no channel was opened"
 
     async def serve(self, stop: asyncio.Event, stats_interval_s: float = 0.0) -> None:
@@ -298,6 +336,10 @@ class Hub:
     async def serve_started(self, stop: asyncio.Event, stats_interval_s: float = 0.0) -> None:
         """Serve (``start`` already called) until ``stop`` is set, then close everything."""
         try:
+            while self.faults is not None and self.faults.epoch is None and not stop.is_set():
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), 0.05)
+                self.faults.epoch = read_epoch(self.faults.epoch_file)
             while not stop.is_set():
                 if stats_interval_s > 0:
                     with contextlib.suppress(TimeoutError):
@@ -315,11 +357,12 @@ class Hub:
 
 
 def run_hub(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, bitrate: float | None = None,
-            stats_interval_s: float = 0.0, max_clients: int = 64) -> int:
+            stats_interval_s: float = 0.0, max_clients: int = 64,
+            faults: HubFaults | None = None) -> int:
     """Serve until SIGINT / SIGTERM; print the channel statistics at the end."""
 
     async def main() -> Hub:
-        hub = Hub(host, port, bitrate, max_clients=max_clients)
+        hub = Hub(host, port, bitrate, max_clients=max_clients, faults=faults)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):

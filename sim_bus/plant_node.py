@@ -17,6 +17,7 @@ those times, so a valve command acts from the moment it reached the actuator.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 from ecu.contract import AliveCounterMonitor, BusContract, Frame, FrameError
 from sim_bus.plant import ClutchPlant
@@ -49,6 +50,8 @@ class PlantNode:
         self.last_command_t: float | None = None
         self._timed_out = False
         self._last_slot = -1
+        #: fault injection: t_s -> the valves stuck at t_s (``ClutchPlant.stuck``), or None
+        self.stuck_schedule: Callable[[float], dict[str, bool | None]] | None = None
 
     def advance_to(self, t_s: float) -> None:
         """Integrate the plant to the integration tick at or after ``t_s``."""
@@ -61,6 +64,8 @@ class PlantNode:
     def on_tick(self, t_s: float) -> list[Frame]:
         """The sample at ``t_s``: command timeout first, then the sensor frames."""
         self.advance_to(t_s)
+        if self.stuck_schedule is not None:
+            self.plant.stuck = self.stuck_schedule(t_s)
         assert self.t_origin is not None
         since = self.last_command_t if self.last_command_t is not None else self.t_origin
         if not self._timed_out and t_s - since > self.command_timeout_s:

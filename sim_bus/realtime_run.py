@@ -14,6 +14,7 @@ the processes or the bus and are listed in ``unreachable_faults``.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import can
@@ -62,13 +63,29 @@ def wait_for_nodes(bus: can.BusABC, contract: BusContract, timeout_s: float) -> 
 
 
 def run_realtime(scenario: Scenario, bus: can.BusABC, contract: BusContract,
-                 wait_s: float = 15.0, realtime: bool = False) -> RealTimeResult:
-    """Play the scenario on ``bus``; return the trace, the bus record and the figures."""
+                 wait_s: float = 15.0, realtime: bool = False,
+                 start: Callable[[], float] | None = None) -> RealTimeResult:
+    """Play the scenario on ``bus``; return the trace, the bus record and the figures.
+
+    Without ``start`` the driver injects the faults it can produce itself. With it (the
+    demo, whose hub, plant and signals inject every fault), ``start()`` is called once the
+    nodes are up and returns the wall-clock time (time.time()) of the scenario's t = 0,
+    which the driver waits for; it injects nothing itself.
+    """
     wait_for_nodes(bus, contract, wait_s)
-    reachable = [f for f in scenario.faults if driver_can_inject(f)]
-    unreachable = [f"{f.kind} {f.message or f.node or f.valve} at {f.t_s} s"
-                   for f in scenario.faults if not driver_can_inject(f)]
-    injector = FaultInjector(reachable, contract, scenario.duration_s, scenario.seed)
+    if start is None:
+        reachable = [f for f in scenario.faults if driver_can_inject(f)]
+        unreachable = [f"{f.kind} {f.message or f.node or f.valve} at {f.t_s} s"
+                       for f in scenario.faults if not driver_can_inject(f)]
+        injector: FaultInjector | None = FaultInjector(reachable, contract,
+                                                       scenario.duration_s, scenario.seed)
+    else:
+        injector, unreachable = None, []
+        epoch = start()
+        while (rest := epoch - time.time()) > 0:
+            time.sleep(min(rest, 0.05))
+            while bus.recv(timeout=0.0) is not None:
+                pass  # what came before t = 0 is not the scenario's
     driver = ScenarioDriver(scenario, contract, record_trace=True, injector=injector)
     runner = WallClockRunner(bus, driver, realtime=realtime)
     t0 = time.perf_counter()

@@ -8,6 +8,7 @@ runs over SocketCAN on vcan0 where the kernel has CAN, and skips with the reason
 from __future__ import annotations
 
 import json
+import re
 import signal
 import socket
 import subprocess
@@ -23,6 +24,7 @@ import pytest
 from dbc import DBC_PATH
 from ecu.busconfig import free_port, wait_for_port
 from ecu.contract import FrameError, load_contract
+from ecu.params import yaml_load
 
 pytestmark = pytest.mark.realtime
 
@@ -249,3 +251,22 @@ def test_an_ecu_process_arms_only_on_an_edge_closes_when_blind_and_survives_rand
         stop(ecu)
         ecu_log.close()
         stop(hub, signal.SIGINT)
+
+
+@pytest.mark.parametrize("name", ["drop-position", "stuck-supply"])
+def test_a_fault_scenario_runs_on_the_processes(tmp_path: Path, name: str) -> None:
+    """``demo`` with a fault scenario: the hub (message faults) and the plant (stuck
+    valves) inject the faults on the wall clock, and the ECU process sees them. Function
+    only: whether each expectation's window is met on a shared machine is a figure of the
+    closing notes, not of this test."""
+    scenario = Path(__file__).resolve().parent.parent / "scenarios" / "faults" / f"{name}.yaml"
+    run = subprocess.run([sys.executable, "-m", "sim_bus", "demo", str(scenario), "--out",
+                          str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert run.returncode in (0, 1), run.stdout[-2000:] + run.stderr[-2000:]
+    report = json.loads((tmp_path / "demo.json").read_text())
+    assert len(report["expectations"]) == len(yaml_load(scenario.read_text())["expect"])
+    if name == "drop-position":  # 20 ms of position frames dropped by the hub
+        faulted = re.search(r"(\d+) frames faulted", run.stdout)
+        assert faulted and int(faulted.group(1)) >= 15, run.stdout[-1500:]
+    else:  # the plant's supply valve stuck open: the ECU saw the piston not following
+        assert report["processes"]["ecu"]["node"]["not_following"] >= 1

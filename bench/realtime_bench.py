@@ -244,6 +244,13 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     p.add_argument("--ecu-seconds", type=float, default=10.0)
     p.add_argument("--hop-frames", type=int, default=5000)
     args = p.parse_args(argv)
+    from ecu.realtime import measure_timer_jitter
+
+    jitter = [measure_timer_jitter(1.0) for _ in range(3)]
+    print("machine: a 1 kHz sleep loop at SCHED_FIFO for 1 s, 3 times (lateness p50 / p99 / "
+          "p99.9 / max [us]): " + "; ".join(
+              f"{j['p50_us']:.0f} / {j['p99_us']:.0f} / {j['p999_us']:.0f} / {j['max_us']:.0f}"
+              for j in jitter))
     print("hub (socketcand raw mode over loopback):")
     lat = hub_latency(args.hop_frames)
     print(f"  one hop at 1 kHz, 4 clients (1 sender, 3 receivers, separate processes): "
@@ -276,8 +283,11 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     for label, key in rows:
         print(f"  {label:<30}" + "".join(f"{results[name][key]:>25.0f}" for name in configs))
     print(f"  (real-time priority granted: {bool(results['real-time priority']['realtime'])}; "
-          f"targets: latency p99 < 300 us, lateness p99.9 < 200 us with real-time priority)")
-    return {"hub_latency": lat, "hub_latency_2_clients": lat2, "tcp_floor": floor,
+          f"rx -> tx runs from the hub's send stamp of the position frame to the end of the "
+          f"ECU's send of its answer; targets: latency p99 < 300 us, lateness p99.9 < 200 us "
+          f"with real-time priority)")
+    return {"machine_jitter": jitter, "hub_latency": lat, "hub_latency_2_clients": lat2,
+            "tcp_floor": floor,
             "hub_throughput": thr,
             "ecu": results}
 

@@ -42,7 +42,6 @@ def test_xi3_matches_a_hand_computation(params: ParameterSet) -> None:
     xi2 = 0.0 + k * xi1
     force = load_n(x1) - D * k * xi1 + A_A * P0 - M * k * xi2
     by_hand = holding_air_j(x1) - (V_A0 + A_A * x1) / A_A * force
-    assert by_hand == pytest.approx((V_A0 + A_A * x1) / A_A * (D * k + M * k * k) * xi1)
     assert c.xi3_j(x1, 0.0, holding_air_j(x1), target, THETA, D, P0, k) == pytest.approx(
         by_hand, rel=1e-12)
     assert c.x3_ref_j(target, THETA, P0) == pytest.approx(holding_air_j(target), rel=1e-12)

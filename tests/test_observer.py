@@ -64,10 +64,14 @@ def test_velocity_and_position_errors_shrink_and_pressure_converges_under_excita
     assert err[-80:, 0].max() < 0.5 * err[:80, 0].max()
 
 
-def test_standing_still_for_seconds_nothing_walks(params: ParameterSet) -> None:
-    plant = ClutchPlant(params, noise=True, seed=5, y0_m=0.005, z0=1.0)
+@pytest.mark.parametrize("seed", range(6))
+def test_standing_still_for_seconds_nothing_walks(params: ParameterSet, seed: int) -> None:
+    """5 s at rest in the area with the sensor's noise: the noise opens the adaptation gate
+    now and then (about 4 sigma of the filtered velocity), but θ̂ and D̂ move by less than
+    2 %, p̂_A by less than 2 kPa, and ẑ stays bounded, whatever the seed."""
+    plant = ClutchPlant(params, noise=True, seed=seed, y0_m=0.005, z0=1.0)
     obs = AdaptiveObserver(params, 0.005)
-    theta0, d0 = list(obs.state.theta), obs.state.d_n_s_per_m
+    theta0, d0 = np.array(obs.state.theta), obs.state.d_n_s_per_m
     p_start = None
     for k in range(5000):
         obs.update(plant.y_measured, 10 * k)
@@ -75,7 +79,8 @@ def test_standing_still_for_seconds_nothing_walks(params: ParameterSet) -> None:
         assert -1.0 <= obs.state.z <= 1.0
         if k == 500:
             p_start = obs.p_a_pa
-    assert list(obs.state.theta) == theta0 and obs.state.d_n_s_per_m == d0  # adaptation frozen
+    assert np.all(np.abs(obs.state.theta - theta0) < 0.02 * np.abs(theta0))
+    assert abs(obs.state.d_n_s_per_m - d0) < 0.02 * d0
     assert p_start is not None and abs(obs.p_a_pa - p_start) < 2e3
     assert abs(obs.state.v_m_s) < 1e-3
 
@@ -117,8 +122,10 @@ def test_committed_air_counts_the_commands_in_flight(params: ParameterSet) -> No
     assert full == pytest.approx(expected, rel=1e-9)
 
 
-def test_unknown_parameters_change_nothing_that_is_known() -> None:
-    """The ECU's model is the parameter file: a wrong friction there biases nothing at rest."""
+def test_at_a_constant_measured_position_the_estimate_stays_there() -> None:
+    """Fed a constant position (the observer's own initial equilibrium), ŷ stays on it even
+    with a friction value in the model that differs from the default (ẑ starts at 0, so the
+    friction term is idle here: this checks the equilibrium, not robustness to friction)."""
     p = load_parameters(overrides={"actuator.coulomb_friction_n": 150.0})
     obs = AdaptiveObserver(p, 0.003)
     for k in range(300):

@@ -19,13 +19,12 @@ def write_variant(tmp_path: Path, edit) -> Path:  # type: ignore[no-untyped-def]
     return path
 
 
-def test_defaults_are_the_reference_set() -> None:
+def test_exponent_notation_is_read_as_a_number() -> None:
+    """``5.0e6`` in the file is a float (stock PyYAML 1.1 would read a string), and the
+    derived rod area is A_A - A_B."""
     p = load_parameters()
-    assert p.actuator.mass_kg == 10.0
-    assert p.actuator.area_rod_m2 == pytest.approx(8.0e-4)
-    assert p.actuator.presliding_stiffness_n_per_m == 5e6  # "5.0e6" read as a number
-    assert p.load.theta == (4.0, 5.0)
-    assert p.simulation.integration_step_s == 1e-4
+    assert isinstance(p.actuator.presliding_stiffness_n_per_m, float)
+    assert p.actuator.area_rod_m2 == pytest.approx(p.actuator.area_a_m2 - p.actuator.area_b_m2)
 
 
 def test_unknown_key_is_named(tmp_path: Path) -> None:

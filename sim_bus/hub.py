@@ -25,9 +25,11 @@ scenario): the scenario's message faults are applied to every frame a client sen
 sender taken from the DBC, from the scenario's t = 0 (a wall-clock time the demo writes
 to ``epoch_file`` once every process is up).
 
-Pacing (``bitrate``): frames then leave the hub one at a time, each after the worst-case
-bit-stuffed time it would occupy a CAN wire at that bitrate, the lowest identifier first
-among those waiting: the hub behaves like a loaded bus.
+Pacing (``bitrate``): frames then leave the hub one at a time, each at the end of the
+worst-case bit-stuffed time it occupies a CAN wire at that bitrate, the lowest identifier
+first among those waiting: the hub behaves like a loaded bus. At most
+``max_pending_frames`` wait (a sender faster than the bus finds the queue full, as on a
+CAN controller; refused frames are counted).
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ class ChannelStats:
     bits: int = 0
     dropped_clients: int = 0
     injected: int = 0  # frames dropped, changed or delayed by fault injection
+    overflow: int = 0  # frames refused by a paced channel whose queue was full
     started: float = field(default_factory=time.monotonic)
 
     def load(self, bitrate: float) -> float:
@@ -74,7 +77,7 @@ class Channel:
         self._pending: list[tuple[tuple[int, int, int], int, Client, int, bool, bytes]] = []
         self._seq = 0
         self._busy_until = 0.0
-        self._timer: asyncio.TimerHandle | None = None
+        self._in_flight: tuple[Client, int, bool, bytes] | None = None
 
     def submit(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:
         faults = self.hub.faults
@@ -101,24 +104,30 @@ class Channel:
         # arbitration: the 11 base bits first; a standard frame beats an extended frame with
         # the same base identifier; then the 18 extension bits
         key = (can_id >> 18, 1, can_id & 0x3FFFF) if extended else (can_id, 0, 0)
+        if len(self._pending) >= self.hub.max_pending_frames:  # a full controller queue
+            self.stats.overflow += 1
+            return
         heapq.heappush(self._pending, (key, self._seq, sender, can_id, extended, data))
         self._seq += 1
         self._pump()
 
     def _pump(self) -> None:
+        """The wire: when it is free, the lowest waiting identifier starts; the receivers
+        get the frame at its end (a CAN receiver sees a frame at its end of frame)."""
+        if self._in_flight is not None or not self._pending:
+            return
         loop = asyncio.get_running_loop()
-        now = loop.time()
-        while self._pending and now >= self._busy_until:
-            _, _, sender, can_id, extended, data = heapq.heappop(self._pending)
-            assert self.hub.bitrate is not None
-            self._busy_until = max(now, self._busy_until) + frame_time_s(
-                len(data), self.hub.bitrate, extended)
-            self._forward(sender, can_id, extended, data)
-        if self._pending and self._timer is None:
-            self._timer = loop.call_at(self._busy_until, self._timer_fired)
+        _, _, sender, can_id, extended, data = heapq.heappop(self._pending)
+        assert self.hub.bitrate is not None
+        start = max(loop.time(), self._busy_until)
+        self._busy_until = start + frame_time_s(len(data), self.hub.bitrate, extended)
+        self._in_flight = (sender, can_id, extended, data)
+        loop.call_at(self._busy_until, self._end_of_frame)
 
-    def _timer_fired(self) -> None:
-        self._timer = None
+    def _end_of_frame(self) -> None:
+        assert self._in_flight is not None
+        frame, self._in_flight = self._in_flight, None
+        self._forward(*frame)
         self._pump()
 
     def _forward(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:
@@ -291,7 +300,8 @@ class Hub:
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  bitrate: float | None = None, max_clients: int = 64,
                  max_buffer_bytes: int = 1 << 20, join_grace_s: float = 0.02,
-                 socket_buffer_bytes: int = 256 << 10, faults: HubFaults | None = None) -> None:
+                 socket_buffer_bytes: int = 256 << 10, faults: HubFaults | None = None,
+                 max_pending_frames: int = 1024) -> None:
         self.host = host
         self.port = port
         self.bitrate = bitrate
@@ -299,6 +309,7 @@ class Hub:
         self.max_buffer_bytes = max_buffer_bytes
         self.join_grace_s = join_grace_s
         self.socket_buffer_bytes = socket_buffer_bytes
+        self.max_pending_frames = max_pending_frames
         self.faults = faults
         self.channels: dict[str, Channel] = {}
         self.clients: set[Client] = set()
@@ -321,6 +332,8 @@ class Hub:
         for name, ch in sorted(self.channels.items()):
             load = f", load {100 * ch.stats.load(self.bitrate):.1f} %" if self.bitrate else ""
             injected = f", {ch.stats.injected} frames faulted" if self.faults else ""
+            if ch.stats.overflow:
+                injected += f", {ch.stats.overflow} frames refused (paced queue full)"
             lines.append(f"channel {name}: {ch.stats.frames} frames, {ch.stats.bytes} data bytes"
                          f"{load}, {len(ch.clients)} clients, "
                          f"{ch.stats.dropped_clients} dropped{injected}")

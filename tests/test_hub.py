@@ -226,10 +226,11 @@ def test_pacing_serialises_by_priority_and_takes_the_bit_time() -> None:
         tx.sendall(b"".join(f"< send {i:03X} 8 0 0 0 0 0 0 0 0 >".encode() for i in ids))
         got = frames_received(rx, len(ids))
         elapsed = time.monotonic() - t0
-        # the first starts at once; the rest wait and leave lowest identifier first
+        # the first takes the wire at once; the rest wait and leave lowest identifier first
         assert [m.arbitration_id for m in got] == [0x700, 0x100, 0x200, 0x300, 0x500, 0x600]
-        # a lower bound only (it is what pacing guarantees): 5 frames had to wait their turn
-        assert elapsed >= 5 * frame_time_s(8, bitrate, extended=False)
+        # a lower bound (what pacing guarantees, not a timing of this machine): each of the
+        # 6 frames is delivered at the end of its wire time
+        assert elapsed >= 6 * frame_time_s(8, bitrate, extended=False)
     finally:
         tx.close()
         rx.shutdown()
@@ -323,4 +324,31 @@ def test_fuzzing_clients_lose_no_frame_between_two_stock_clients() -> None:
             t.join(10)
         a.shutdown()
         b.shutdown()
+        h.close()
+
+
+def test_a_paced_channel_refuses_frames_beyond_its_queue_and_counts_them() -> None:
+    """A sender far faster than a 10 kbit/s bus: the waiting queue stays bounded (as a CAN
+    controller's), the refused frames are counted, the hub keeps serving."""
+    h = HubThread(join_grace_s=0.0, bitrate=10_000, max_pending_frames=50)
+    tx = raw(h.port)
+    try:
+        tx.sendall(b"< open ch >")
+        expect(tx, b"< ok >")
+        tx.sendall(b"< rawmode >")
+        expect(tx, b"< ok >")
+        tx.sendall(b"< send 123 8 0 0 0 0 0 0 0 0 >" * 400)
+        deadline = time.monotonic() + 2
+        stats = None
+        while time.monotonic() < deadline:
+            stats = h.hub.channels["ch"].stats
+            if stats.overflow:
+                break
+            time.sleep(0.01)
+        assert stats is not None and stats.overflow >= 300
+        assert len(h.hub.channels["ch"]._pending) <= 50
+        tx.sendall(b"< echo >")
+        expect(tx, b"< echo >")
+    finally:
+        tx.close()
         h.close()

@@ -50,6 +50,7 @@ log = logging.getLogger("sim_bus.hub")
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 29536
+TIMER_RESOLUTION_S = 0.0005  # half of the event loop's timer resolution (epoll: 1 ms)
 MAX_LINE = 128  # "< send 1FFFFFFF 8 ff ff ff ff ff ff ff ff >" is 43 characters
 
 
@@ -77,7 +78,10 @@ class Channel:
         self._pending: list[tuple[tuple[int, int, int], int, Client, int, bool, bytes]] = []
         self._seq = 0
         self._busy_until = 0.0
+        self._idle = True  # the wire is free (nothing in flight since the last frame ended)
         self._in_flight: tuple[Client, int, bool, bytes] | None = None
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_at = 0.0
 
     def submit(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:
         faults = self.hub.faults
@@ -112,22 +116,38 @@ class Channel:
         self._pump()
 
     def _pump(self) -> None:
-        """The wire: when it is free, the lowest waiting identifier starts; the receivers
-        get the frame at its end (a CAN receiver sees a frame at its end of frame)."""
-        if self._in_flight is not None or not self._pending:
-            return
+        """The wire, on the event loop's clock: the lowest waiting identifier takes it when
+        it is free, and its receivers get it at its end of frame (as a CAN receiver does).
+        The loop's timers have a resolution of 1 ms (epoll), so every frame whose end has
+        passed, or is less than ``TIMER_RESOLUTION_S`` away, is delivered now (early by less
+        than its own wire time rather than up to 1 ms late), and the next starts where the
+        last ended, not when the timer fired: the wire keeps its bit rate."""
         loop = asyncio.get_running_loop()
-        _, _, sender, can_id, extended, data = heapq.heappop(self._pending)
+        now = loop.time()
         assert self.hub.bitrate is not None
-        start = max(loop.time(), self._busy_until)
-        self._busy_until = start + frame_time_s(len(data), self.hub.bitrate, extended)
-        self._in_flight = (sender, can_id, extended, data)
-        loop.call_at(self._busy_until, self._end_of_frame)
+        while True:
+            if self._in_flight is not None:
+                if self._busy_until > now + TIMER_RESOLUTION_S:
+                    break
+                frame, self._in_flight = self._in_flight, None
+                self._forward(*frame)
+            if not self._pending:
+                break
+            _, _, sender, can_id, extended, data = heapq.heappop(self._pending)
+            start = max(now if self._idle else self._busy_until, self._busy_until)
+            self._busy_until = start + frame_time_s(len(data), self.hub.bitrate, extended)
+            self._in_flight = (sender, can_id, extended, data)
+            self._idle = False
+        if self._in_flight is None:
+            self._idle = True
+        elif self._timer is None or self._timer_at != self._busy_until:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer_at = self._busy_until
+            self._timer = loop.call_at(self._busy_until, self._timer_fired)
 
-    def _end_of_frame(self) -> None:
-        assert self._in_flight is not None
-        frame, self._in_flight = self._in_flight, None
-        self._forward(*frame)
+    def _timer_fired(self) -> None:
+        self._timer = None
         self._pump()
 
     def _forward(self, sender: Client, can_id: int, extended: bool, data: bytes) -> None:

@@ -107,6 +107,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         from sim_bus.cosim import run_cosimulation
 
+        if args.bitrate is not None:  # the simulated bus's bit rate, instead of the scenario's
+            scenario = dataclasses.replace(scenario, bitrate=args.bitrate)
         sim = run_cosimulation(scenario, plant_params, ecu_params)
         trace = sim.trace
         report = build_report(scenario, trace, sim.wall_s, sim.driver.record, {
@@ -362,8 +364,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return demo_main(argv[1:])
     args = build_parser().parse_args(argv)
+    from sim_bus.plant import PlantDivergedError
+
     try:
         return int(args.func(args))
+    except PlantDivergedError as exc:  # the run failed, not the input
+        print(f"error: the plant emulator diverged: {exc}", file=sys.stderr)
+        return 3
     except (ParameterError, ContractError, ValueError, ConnectionError, RuntimeError,
             OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -17,9 +17,11 @@ Expectations (``sim_bus.scenario``) are judged from the bus record of the scenar
 trace; each gets ``passed`` and what was seen. The run passes when every judged step and
 every expectation passes.
 
-Observer figures: ``pA_rms_error_kPa``, the RMS of p̂_A - p_A from the second step's request
-on (after the first step has excited the observer); ``load_force_error_N``, the error of
-the estimated load + damping + friction force φ(y)ᵀθ̂ + D̂·v̂ + F·ẑ at the end.
+Observer figures: ``pA_rms_error_kPa``, the RMS of p̂_A - p_A from the second step that
+moves the piston (the first has excited the observer) to the last request;
+``load_force_rms_error_in_area_N``, the RMS error of the estimated load + damping + friction
+force φ(y)ᵀθ̂ + D̂·v̂ + F·ẑ over the samples inside the area in that window (where θ̂
+matters); ``load_force_error_N``, that error at the end.
 """
 
 from __future__ import annotations
@@ -132,14 +134,27 @@ def _summary(seen: list[Any]) -> Any:
 
 
 def observer_figures(scenario: Scenario, trace: dict[str, np.ndarray]) -> dict[str, Any]:
+    """p̂_A error from the second step that moves the piston (the first has excited the
+    observer) to the last request (the final rest is left out); the load + friction force
+    error over the samples inside the area in that window, and at the end."""
     t = trace["t_s"]
-    points = scenario.reference
-    t_from = points[2].t_s if len(points) > 2 else points[-1].t_s
-    after = t >= t_from
-    err = (trace["p_a_hat_pa"][after] - trace["p_a_pa"][after]) * 1e-3
+    moving = [p.t_s for i, p in enumerate(scenario.reference)
+              if p.position_mm != (scenario.reference[i - 1].position_mm if i
+                                   else scenario.initial_position_mm)]
+    t_from = moving[1] if len(moving) > 1 else (moving[0] if moving else 0.0)
+    t_to = scenario.reference[-1].t_s if scenario.reference[-1].t_s > t_from else t[-1] + 1
+    window = (t >= t_from) & (t < t_to)
+    err = (trace["p_a_hat_pa"][window] - trace["p_a_pa"][window]) * 1e-3
+    err = err[np.isfinite(err)]
+    lo, hi = scenario.requirement.area_mm
+    y_mm = trace["y_m"] * 1e3
+    in_area = window & (y_mm >= lo) & (y_mm <= hi)
+    force_err = trace["load_force_hat_n"][in_area] - trace["load_force_n"][in_area]
     return {
-        "pA_rms_error_kPa": round(float(np.sqrt(np.mean(err**2))), 3) if len(err) else float("nan"),
-        "pA_max_error_kPa": round(float(np.max(np.abs(err))), 3) if len(err) else float("nan"),
+        "pA_rms_error_kPa": round(float(np.sqrt(np.mean(err**2))), 3) if len(err) else None,
+        "pA_max_error_kPa": round(float(np.max(np.abs(err))), 3) if len(err) else None,
+        "load_force_rms_error_in_area_N": _finite_or_none(
+            float(np.sqrt(np.mean(force_err**2))) if len(force_err) else float("nan"), 2),
         "load_force_error_N": _finite_or_none(
             float(trace["load_force_hat_n"][-1] - trace["load_force_n"][-1]), 2),
         "theta_final": [round(float(trace["theta1_hat"][-1]), 4),
@@ -193,11 +208,12 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append(f"expect {e['expect']}: {'pass' if e['passed'] else 'FAIL'} "
                      f"(seen: {e['seen']})")
     o = report["observer"]
-    force = ("n/a (the true force is not on the bus)" if o["load_force_error_N"] is None
-             else f"{o['load_force_error_N']} N")
+    force = ("n/a (the true force is not on the bus)"
+             if o["load_force_rms_error_in_area_N"] is None
+             else f"{o['load_force_rms_error_in_area_N']} N RMS in the area")
     lines.append(f"observer: p_A RMS error {o['pA_rms_error_kPa']} kPa (max "
                  f"{o['pA_max_error_kPa']} kPa) after the first step; load+friction force "
-                 f"error at the end {force}; theta {o['theta_final']}, D {o['D_final']}")
+                 f"error {force}; theta {o['theta_final']}, D {o['D_final']}")
     tm = report["timing"]
     lines.append(f"timing: {tm['simulated_s']} s simulated in {tm['wall_s']} s wall "
                  f"({tm['speed_x_real_time']}x real time)")

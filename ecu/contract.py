@@ -301,8 +301,9 @@ class AliveCounterMonitor:
     With the receive time ``t_s`` and the sender's ``period_s`` the gap is judged on the
     clock too, so that a gap of 16 frames or more is not taken for a repeat (nor 17 lost
     frames for 1): of the frame counts that the counter step allows (step, step + 16, ...),
-    the one closest to the time elapsed in periods is taken; a step of 0 is a repeat only
-    when less than half a counter cycle (8 periods) has passed.
+    the one closest to the time elapsed in periods since the last frame received (stale
+    ones included) is taken; a step of 0 is a repeat when less than half a counter cycle
+    (8 periods) has passed since that frame.
     """
 
     def __init__(self) -> None:
@@ -322,10 +323,11 @@ class AliveCounterMonitor:
             return 0
         step = (counter - last) % COUNTER_MODULO
         if t_s is not None and last_t is not None and period_s:
+            # elapsed since the last frame received, repeats included: a sender stuck on one
+            # counter stays a repeat however long it repeats
             elapsed = (t_s - last_t) / period_s
             if step == 0 and elapsed < COUNTER_MODULO / 2:
                 self.repeated += 1
-                self.last_t = last_t  # a repeat does not move the time of the last frame
                 return -1
             cycles = max(round((elapsed - step) / COUNTER_MODULO), 1 if step == 0 else 0)
             step += COUNTER_MODULO * cycles

@@ -141,6 +141,9 @@ class EcuCore:
         stroke = self.params.actuator.stroke_m
         if not -limits.estimate_margin_m <= s.y_m <= stroke + limits.estimate_margin_m:
             return f"y_hat = {s.y_m * 1e3:.2f} mm is beyond the stroke"
+        if abs(s.y_m - obs.y_measured_m) > limits.max_position_error_m:
+            return (f"y_hat = {s.y_m * 1e3:.2f} mm is {abs(s.y_m - obs.y_measured_m) * 1e3:.2f} "
+                    f"mm from the measured position")
         if abs(s.v_m_s) > limits.max_estimated_speed_m_s:
             return f"v_hat = {s.v_m_s:.2f} m/s"
         for name, p in (("p_a_hat", obs.p_a_pa), ("p_b_hat", obs.p_b_pa)):

@@ -42,7 +42,7 @@ from ecu.contract import AliveCounter, AliveCounterMonitor, BusContract, Frame, 
 from ecu.controller import Mode
 from ecu.core import EcuCore
 from ecu.params import SafetyParams
-from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, fault_names
+from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, Verdict, fault_names
 
 log = logging.getLogger("ecu.node")
 LOG_BURST = 5        # log lines of one kind ...
@@ -149,6 +149,7 @@ class EcuNode:
         self._pending_slots = 0         # sample periods since the last accepted sample
         self.supply = self.exhaust = False  # the valve state last put on the bus
         self._log_state: dict[str, tuple[float, int, int]] = {}
+        self._last_status_events = Fault(0)
 
     # ----------------------------------------------------------------- time
     def _start(self, t_s: float) -> None:
@@ -286,8 +287,15 @@ class EcuNode:
         reason = Fault(0)
         if values["SensorStatus"] != 0:
             reason = Fault.SENSOR_STATUS
-        elif self.plausibility.check(y_m, slots) is not None:
-            reason = Fault.IMPLAUSIBLE_POSITION
+        else:
+            verdict = self.plausibility.check(y_m, slots)
+            if verdict is Verdict.REJECT:
+                reason = Fault.IMPLAUSIBLE_POSITION
+            elif verdict is Verdict.RESYNC:  # a steady new track: take it, but disarm
+                self._log(t_s, "resync", logging.ERROR, "position re-synchronised after "
+                          "%.0f ms of implausible samples (%s): observer reset, disarmed",
+                          self.safety.position_resync_s * 1e3, self.plausibility.why)
+                self._latch(Fault.IMPLAUSIBLE_POSITION)
         if reason:
             self.sample_rejected = reason
             self.events |= reason
@@ -296,6 +304,8 @@ class EcuNode:
         self.sample_rejected = Fault(0)
         self.counters.accepted_samples += 1
         self.last_position_t = t_s
+        if self.blind or self._pending_slots > 1:
+            self.not_following.gap()
         self.blind = False
         if self.reset_pending:
             self.core.reset()
@@ -370,14 +380,21 @@ class EcuNode:
         return out
 
     def transmit_failed(self, frame_id: int) -> None:
-        """The runner could not send a frame (after its retries): flag and count it."""
+        """The runner could not send a frame (after its retries): flag and count it; the
+        events a lost status frame carried go into the next one."""
         self.events |= Fault.TRANSMIT
+        if frame_id == self.status_codec.frame_id:
+            self.events |= self._last_status_events
         self.counters.transmit_failures += 1
 
     def on_stop(self, t_s: float) -> list[Frame]:
-        """The last word: both valves closed."""
+        """The last word: both valves closed (encoded directly should the observer fail)."""
         self._start(t_s)
-        return [self._closed(t_s, Mode.OFF)]
+        try:
+            return [self._closed(t_s, Mode.OFF)]
+        except Exception as exc:
+            self._log(t_s, "internal", logging.ERROR, "internal error at stop", exc_info=exc)
+            return [self._encode_valves(False, False)]
 
     # ----------------------------------------------------------------- faults
     def _log(self, t_s: float, kind: str, level: int, msg: str, *args: object,
@@ -471,7 +488,7 @@ class EcuNode:
             "Mode": int(self.mode()), "FaultFlags": int(flags),
             "EstimatedPosition": _finite(est.y_m * 1e3), "EstimatedVelocity": _finite(est.v_m_s),
         }, self._status_counter.next(), saturate=True)
-        self.events = Fault(0)
+        self._last_status_events, self.events = self.events, Fault(0)
         return self.status_codec.frame_id, data
 
     def estimates_frame(self) -> Frame:

@@ -197,6 +197,9 @@ class SafetyParams:
     max_position_jump_m: float = field(default=0.003, metadata=_num(
         0.0, 0.1, "m", True, "cap of the rate-limit allowance after a long gap (a bigger jump "
         "from the last accepted sample is never accepted; re-arming re-synchronises)"))
+    position_resync_s: float = field(default=0.1, metadata=_num(
+        0.0, 10.0, "s", True, "rejected samples steady among themselves this long re-synchronise "
+        "the rate limit to them (a latched IMPLAUSIBLE_POSITION)"))
     pressure_expiry_samples: int = field(default=2, metadata={
         "doc": "a pressure-sensor reading is used for this many position sample periods"})
     pressure_min_pa: float = field(default=5.0e4, metadata=_num(
@@ -207,6 +210,8 @@ class SafetyParams:
         0.0, 1e3, "m/s", True, "an estimate beyond this speed has diverged"))
     max_estimated_pressure_pa: float = field(default=3.0e6, metadata=_num(
         0.0, 1e8, "Pa", True, "an estimated pressure beyond this (or not positive) has diverged"))
+    max_position_error_m: float = field(default=0.003, metadata=_num(
+        0.0, 1.0, "m", True, "a position estimate this far from the measured position has diverged"))
     estimate_margin_m: float = field(default=0.005, metadata=_num(
         0.0, 1.0, "m", True, "a position estimate beyond the stroke by more than this has diverged"))
     not_following_settle_s: float = field(default=0.05, metadata=_num(

@@ -17,7 +17,7 @@ POSITION_TIMEOUT        0      no accepted position sample for ``watchdog_s``   
 POSITION_E2E            1      ClutchPosition with a bad CRC, length or counter        no
 REQUEST_TIMEOUT         2      no accepted PositionRequest for ``request_timeout_s``   yes [1]
 REQUEST_E2E             3      PositionRequest with a bad CRC, length or counter       no
-IMPLAUSIBLE_POSITION    4      position outside the stroke or faster than possible     no
+IMPLAUSIBLE_POSITION    4      position outside the stroke or faster than possible     no [2]
 SENSOR_STATUS           5      position sensor reports a status other than OK          no
 ESTIMATE_DIVERGED       6      an estimate non-finite or beyond physical bounds        yes
 INTERNAL                7      an exception inside the ECU                             yes
@@ -30,12 +30,13 @@ TRANSMIT                11     a frame could not be sent (counted by the runner)
 
 [1] with ``request_timeout_action: close`` (the default); with ``keep`` the last target is
 kept and the flag only reports.
+[2] latched when the ECU re-synchronises to a new steady track (``position_resync_s``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import IntFlag
+from enum import Enum, IntFlag
 
 from ecu.params import SafetyParams
 
@@ -55,10 +56,6 @@ class Fault(IntFlag):
     TRANSMIT = 1 << 11
 
 
-#: Faults that disarm the ECU (re-arming needs an Enable 0 -> 1 edge).
-LATCHING = Fault.ESTIMATE_DIVERGED | Fault.INTERNAL | Fault.NOT_FOLLOWING
-
-
 def fault_names(flags: int) -> list[str]:
     """The names of the set bits, lowest first."""
     return [f.name for f in Fault if flags & f and f.name]
@@ -73,6 +70,14 @@ def parse_fault(name: str) -> Fault:
         raise ValueError(f"unknown fault {name!r} (known: {known})") from None
 
 
+class Verdict(Enum):
+    """What ``PositionPlausibility.check`` says of a sample."""
+
+    ACCEPT = "accept"
+    REJECT = "reject"
+    RESYNC = "resync"  # implausible against the old reference, but a steady new track
+
+
 @dataclass
 class PositionPlausibility:
     """Range and rate of the position samples.
@@ -81,7 +86,10 @@ class PositionPlausibility:
     ``max_position_rate_m_s · n·T + position_jump_margin_m`` (capped at
     ``max_position_jump_m``) of the last accepted sample, n·T being the sample periods since
     then (lost and rejected samples included). The first sample, and the first after
-    ``resync``, sets the reference.
+    ``resync``, sets the reference. Rejected samples that keep to the rate limit among
+    themselves for ``position_resync_s`` (the piston moved during a sensor fault or a gap
+    and is now read steadily elsewhere) re-synchronise the reference: ``RESYNC``, which the
+    node treats as a latched fault.
     """
 
     limits: SafetyParams
@@ -89,27 +97,50 @@ class PositionPlausibility:
     period_s: float
     reference_m: float | None = None
     slots_since_reference: int = 0
+    why: str = ""
+    _track_m: float | None = None
+    _track_slots: int = 0
 
-    def check(self, y_m: float, slots: int) -> str | None:
-        """Why ``y_m`` is implausible, or None (then it becomes the reference)."""
+    def _allowed(self, slots: int) -> float:
+        lim = self.limits
+        return min(lim.max_position_rate_m_s * slots * self.period_s
+                   + lim.position_jump_margin_m, lim.max_position_jump_m)
+
+    def check(self, y_m: float, slots: int) -> Verdict:
+        """The verdict on ``y_m`` (``why`` says what was wrong)."""
         lim = self.limits
         self.slots_since_reference += slots
         if not -lim.position_margin_m <= y_m <= self.stroke_m + lim.position_margin_m:
-            return f"{y_m * 1e3:.3f} mm is outside the stroke [0, {self.stroke_m * 1e3:g}] mm"
+            self.why = f"{y_m * 1e3:.3f} mm is outside the stroke [0, {self.stroke_m * 1e3:g}] mm"
+            self._track_m = None
+            return Verdict.REJECT
         if self.reference_m is not None:
-            allowed = min(lim.max_position_rate_m_s * self.slots_since_reference * self.period_s
-                          + lim.position_jump_margin_m, lim.max_position_jump_m)
             jump = abs(y_m - self.reference_m)
+            allowed = self._allowed(self.slots_since_reference)
             if jump > allowed:
-                return (f"{y_m * 1e3:.3f} mm jumps {jump * 1e3:.3f} mm from the last accepted "
-                        f"sample ({allowed * 1e3:.3f} mm allowed)")
+                self.why = (f"{y_m * 1e3:.3f} mm jumps {jump * 1e3:.3f} mm from the last "
+                            f"accepted sample ({allowed * 1e3:.3f} mm allowed)")
+                steady = (self._track_m is not None
+                          and abs(y_m - self._track_m) <= self._allowed(slots))
+                self._track_slots = self._track_slots + slots if steady else slots
+                self._track_m = y_m
+                if self._track_slots * self.period_s < lim.position_resync_s:
+                    return Verdict.REJECT
+                self._accept(y_m)
+                return Verdict.RESYNC
+        self._accept(y_m)
+        return Verdict.ACCEPT
+
+    def _accept(self, y_m: float) -> None:
         self.reference_m = y_m
         self.slots_since_reference = 0
-        return None
+        self._track_m = None
+        self._track_slots = 0
 
     def resync(self) -> None:
         self.reference_m = None
         self.slots_since_reference = 0
+        self._track_m = None
 
 
 @dataclass
@@ -127,9 +158,17 @@ class NotFollowingMonitor:
     limits: SafetyParams
     act_delay_s: float
     samples_needed: int = 3
+    holdoff_samples: int = 10
     supply_off_since_s: float | None = None
     exhaust_off_since_s: float | None = None
     count: int = 0
+    holdoff: int = 0
+
+    def gap(self) -> None:
+        """Samples were lost (or none came for a while): the velocity filter needs a few
+        samples to settle again, so the check waits ``holdoff_samples``."""
+        self.count = 0
+        self.holdoff = self.holdoff_samples
 
     def commanded(self, t_s: float, supply: bool, exhaust: bool) -> None:
         off_at = t_s + self.act_delay_s
@@ -147,6 +186,9 @@ class NotFollowingMonitor:
 
     def check(self, t_s: float, speed_m_s: float) -> bool:
         """True while the piston has not followed the commands (after ``samples_needed``)."""
+        if self.holdoff > 0:
+            self.holdoff -= 1
+            return False
         limit = self.limits.not_following_speed_m_s
         rising = speed_m_s > limit and self._settled(self.supply_off_since_s, t_s)
         falling = speed_m_s < -limit and self._settled(self.exhaust_off_since_s, t_s)

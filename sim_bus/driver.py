@@ -1,9 +1,9 @@
 """The scenario driver: the transmission controller of a scenario, as a clock-free node.
 
 Every 10 ms (PositionRequest's GenMsgCycleTime) it sends the scenario's request; arming as
-the scenario's ``arm`` says (``sim_bus.scenario``). It records what it sees on the bus, so
-that the expectations are judged from the bus: every ValveCommand and ClutchECUStatus frame
-with its time, and in real time (``record_trace``) a trace row at each PlantTruth frame,
+the scenario's ``arm`` says (``sim_bus.scenario``: auto, manual, rearm). It records what it
+sees on the bus, so that the expectations are judged from the bus: every ValveCommand and
+ClutchECUStatus frame with its time, and in real time (``record_trace``) a trace row at each PlantTruth frame,
 judged on the true position it carries.
 
 Times in the records are seconds from the driver's first tick (the scenario's t = 0).
@@ -62,7 +62,7 @@ class ScenarioDriver:
             return []
         target_mm, enable = self.scenario.request_at(t)
         first = self.record.requests_sent == 0
-        if self.scenario.arm == "auto" and (first or (self._rearm and enable)):
+        if self.scenario.arm != "manual" and (first or (self._rearm and enable)):
             enable = False
             self._rearm = False
         if not enable:
@@ -99,7 +99,8 @@ class ScenarioDriver:
             self.record.status.append((t, mode, int(v["FaultFlags"])))
             self._seen.update(mode=float(mode), y_hat_m=v["EstimatedPosition"] * 1e-3,
                               v_hat_m_s=v["EstimatedVelocity"])
-            if (mode == Mode.DISARMED and self._enabled_since is not None
+            if (self.scenario.arm == "rearm" and mode == Mode.DISARMED
+                    and self._enabled_since is not None
                     and t > self._enabled_since + 2 * self.period_s):
                 self._rearm = True
         elif name == "ClutchPosition":

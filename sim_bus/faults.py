@@ -94,6 +94,8 @@ class FaultInjector:
                 if kind in ("freeze", "repeat_counter") and t_s < a.start_s:
                     a.frozen = codec.decode(data, check_crc=False)  # the last values before
                 continue
+            if kind in ("freeze", "repeat_counter") and not a.frozen:
+                a.frozen = codec.decode(data, check_crc=False)  # nothing before: the first
             if not a.draw():
                 continue
             a.injected += 1

@@ -9,8 +9,10 @@ Per step (one position request, held until the next):
 * ``ss_error_mm``: the largest |true position - target| over the last 20 ms before the next
   request (or the end of the run).
 * ``passed``: settle_s not null, settle_s ≤ the limit and ss_error_mm ≤ the band.
-* ``judged``: false for a step requested with ``enable: false`` and for a step whose window
-  overlaps a fault; such a step is reported but only the expectations judge it.
+* ``judged``: false for a step requested with ``enable: false``, for a step whose window
+  overlaps a fault, and with ``arm: manual`` for a step before the first arming edge
+  (a point with ``enable: false`` followed by one with ``enable: true``); such a step is
+  reported but only the expectations judge it.
 
 Expectations (``sim_bus.scenario``) are judged from the bus record of the scenario driver
 (ValveCommand and ClutchECUStatus frames with their times) and the true position of the
@@ -33,10 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from ecu.controller import Mode
 from ecu.safety import fault_names, parse_fault
 from sim_bus.driver import BusRecord
-from sim_bus.scenario import MODE_NAMES, Scenario
+from sim_bus.scenario import MODE_NAMES, ReferencePoint, Scenario
 
 SS_WINDOW_S = 0.020
 
@@ -65,7 +66,10 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
     faults = scenario.fault_windows()
     for i, point in enumerate(points):
         t_end = points[i + 1].t_s if i + 1 < len(points) else scenario.duration_s
-        judged = point.enable and not any(a < t_end and point.t_s < b for a, b in faults)
+        # auto / rearm: the driver's first request is the Enable = 0 of the edge
+        armed = scenario.arm != "manual" or _edge_before(points, i)
+        judged = (point.enable and armed
+                  and not any(a < t_end and point.t_s < b for a, b in faults))
         in_area = lo <= previous <= hi and lo <= point.position_mm <= hi
         limit, band = ((req.settle_s, req.band_mm) if in_area
                        else (req.relaxed_settle_s, req.relaxed_band_mm))
@@ -88,6 +92,11 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
             ss_error_mm=round(ss_error, 4), passed=passed, judged=judged))
         previous = point.position_mm
     return out
+
+
+def _edge_before(points: tuple[ReferencePoint, ...], i: int) -> bool:
+    """An Enable 0 -> 1 edge at or before point i (arm: manual)."""
+    return any(not points[j - 1].enable and points[j].enable for j in range(1, i + 1))
 
 
 def judge_expectations(scenario: Scenario, record: BusRecord,
@@ -113,17 +122,21 @@ def judge_expectations(scenario: Scenario, record: BusRecord,
                 flag = int(parse_fault(e.fault))
                 ok = [bool(f & flag) for _, _, f in obs_s]
             else:
-                ok = [Mode(m).name.lower() == str(e.mode).lower() for _, m, _ in obs_s]
+                ok = [MODE_LABELS.get(m, "").lower() == str(e.mode).lower() for _, m, _ in obs_s]
             seen = [{"t_s": round(t, 6), "mode": MODE_LABELS.get(m, str(m)),
                      "faults": fault_names(f)} for t, m, f in obs_s]
-        passed = bool(ok) and (all(ok) if e.every else any(ok))
+        if not ok and e.every and e.valves == "closed":
+            # "no ValveCommand opens a valve here": true where none was sent at all
+            passed, seen = True, ["no ValveCommand in the window"]
+        else:
+            passed = bool(ok) and (all(ok) if e.every else any(ok))
         first_match = None if e.every or not passed else seen[ok.index(True)]
         out.append({"expect": e.describe(), "passed": passed, "observations": len(ok),
                     "seen": first_match if first_match is not None else _summary(seen)})
     return out
 
 
-MODE_LABELS = {int(m): label for m, label in zip(Mode, MODE_NAMES, strict=True)}
+MODE_LABELS = dict(enumerate(MODE_NAMES))  # the DBC's Mode value table
 
 
 def _summary(seen: list[Any]) -> Any:

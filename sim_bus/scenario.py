@@ -30,10 +30,11 @@ the emulated actuator (the ECU keeps the nominal model), ``ecu`` only the ECU.
 
 Reference points may carry ``enable: false`` (default true). Arming: with ``arm: auto`` the
 driver's first request (t = 0) carries Enable = 0 and every later one its reference point's
-``enable``, and when the ECU reports Disarmed (after a latched fault) while the reference
-asks for Enable = 1, the driver sends one request with Enable = 0 to re-arm it, as a
-transmission controller would; with ``arm: manual`` every request carries its reference
-point's ``enable`` from the first one on and nothing is re-armed.
+``enable``; with ``arm: manual`` every request carries its reference point's ``enable`` from
+the first one on (steps before the first Enable 0 -> 1 edge are then not judged);
+``arm: rearm`` is ``auto`` and, when the ECU reports Disarmed after a latched fault while
+the reference asks for Enable = 1, one request with Enable = 0 to re-arm it, as a
+transmission controller might.
 
 Fault kinds (``ecu.safety`` lists what the ECU detects; ``sim_bus.faults`` injects):
 
@@ -175,7 +176,7 @@ class Scenario:
     noise: bool = True
     initial_position_mm: float = field(default=0.0, metadata={"lo": 0.0, "hi": 100.0})
     requirement: Requirement = field(default_factory=Requirement)
-    arm: str = field(default="auto", metadata={"choices": ("auto", "manual")})
+    arm: str = field(default="auto", metadata={"choices": ("auto", "manual", "rearm")})
     faults: tuple[FaultSpec, ...] = ()
     expect: tuple[Expectation, ...] = ()
     source: str = field(default="<scenario>", compare=False, metadata={"internal": True})
@@ -241,6 +242,15 @@ def _check_fault(src: str, key: str, f: FaultSpec) -> None:
                                      f"{f.message} (known: {', '.join(codec.signal_names[2:])})")
         if f.kind == "repeat_counter" and not codec.protected:
             raise ParameterError(src, f"{key}.message", f"{f.message} has no alive counter")
+        if f.kind == "set" and f.value is not None and f.signal in codec.signal_names:
+            sig = codec.signals[codec.signal_names.index(f.signal)]
+            raw = round((f.value - sig.offset) / sig.scale)
+            if not sig.raw_min <= raw <= sig.raw_max:
+                lo, hi = sorted((sig.raw_min * sig.scale + sig.offset,
+                                 sig.raw_max * sig.scale + sig.offset))
+                raise ParameterError(src, f"{key}.value", f"{f.value} {sig.unit} does not fit "
+                                     f"in the {sig.length} bits of {f.message}.{f.signal} "
+                                     f"([{lo:g}, {hi:g}] is what the bits can carry)")
     if f.kind == "set" and f.value is None:
         raise ParameterError(src, f"{key}.value", "kind set needs a value")
     if f.kind == "delay" and f.delay_s is None:

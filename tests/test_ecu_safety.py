@@ -323,3 +323,106 @@ def test_a_stalled_ecu_knows_the_actuator_closed_its_valves(bench: Bench) -> Non
     delay = bench.node.core.observer.valves.supply_delay_ticks
     closed_at = round((0.0092 + 0.003) / 1e-4) + delay  # last send 9.2 ms + timeout
     assert (closed_at, False) in supply
+
+
+@pytest.mark.parametrize("message", ["ClutchPosition", "PositionRequest"])
+def test_a_sender_stuck_on_one_frame_stays_stale_however_long(bench: Bench, message: str) -> None:
+    """The same frame (same alive counter) every period for 0.3 s: every repeat is stale,
+    never taken for 16 lost frames; a stuck PositionRequest does not hold off the timeout."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(0.0, 0.0, 0.01, request=(10.0, True))
+    codec = bench.contract[message]
+    if message == "ClutchPosition":
+        data = codec.encode({"SensorStatus": 0, "PistonPosition": 0.0}, bench._counter(message))
+        period = T
+    else:
+        data = codec.encode({"Enable": 1, "TargetPosition": 10.0}, bench._counter(message))
+        period = 0.01
+    accepted = (bench.node.counters.accepted_samples if message == "ClutchPosition"
+                else bench.node.counters.requests)
+    for k in range(round(0.3 / period)):
+        tk = t + k * period
+        bench.tick(tk)
+        bench._take(bench.node.on_frame(codec.frame_id, data, tk + 0.0001), tk)
+        if message == "PositionRequest":  # the actuator keeps sampling meanwhile
+            for j in range(1, 10):
+                bench.position(0.0, tk + j * T)
+    after = (bench.node.counters.accepted_samples if message == "ClutchPosition"
+             else bench.node.counters.requests)
+    assert after == accepted + 1  # the first of the stuck frames only
+    if message == "ClutchPosition":
+        assert not bench.opened_since(t + 0.005)
+    else:
+        assert any(f & Fault.REQUEST_TIMEOUT for _, _, f in bench.status)
+
+
+def test_a_steady_new_track_after_a_jump_resyncs_as_a_latched_fault(bench: Bench) -> None:
+    """The piston read 5 mm away for good (it moved while the sensor was frozen): rejected
+    for position_resync_s, then taken as the new reference, IMPLAUSIBLE_POSITION latched
+    (disarmed), the observer reset there; no lockout for ever."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(4.0, 0.0, 0.02, request=(10.0, True))
+    t = bench.run(9.0, t, t + 0.09, request=(10.0, True))
+    assert bench.node.counters.rejected_samples["IMPLAUSIBLE_POSITION"] >= 85
+    assert bench.node.armed
+    t = bench.run(9.0, t, t + 0.03, request=(10.0, True))
+    assert not bench.node.armed and bench.node.latched & Fault.IMPLAUSIBLE_POSITION
+    assert bench.node.plausibility.reference_m == pytest.approx(0.009)
+    assert bench.node.core.observer.state.y_m == pytest.approx(0.009, abs=1e-4)
+    assert not bench.opened_since(t - 0.02)
+
+
+def test_an_unsteady_bogus_reading_never_resyncs(bench: Bench) -> None:
+    """Readings that jump about (a broken sensor) never form a steady track: rejected."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(4.0, 0.0, 0.02, request=(10.0, True))
+    rng = np.random.default_rng(0)
+    for k in range(300):
+        tk = t + k * T
+        bench.tick(tk)
+        bench.position(float(rng.uniform(10, 25)), tk + 0.0002)
+    assert bench.node.plausibility.reference_m == pytest.approx(0.004)
+    assert not bench.opened_since(t + 0.001)
+
+
+def test_the_events_of_a_status_frame_that_failed_to_send_go_into_the_next(bench: Bench) -> None:
+    bench.arm(4.0, 0.0)
+    bench.run(4.0, 0.0, 0.005, request=(4.0, True))
+    bench.position(4.0, 0.0052, corrupt=True)   # POSITION_E2E raised
+    status_id = bench.contract["ClutchECUStatus"].frame_id
+    bench.node.status_frame()                  # ... carried by a frame that is then lost
+    bench.node.transmit_failed(status_id)
+    _, data = bench.node.status_frame()
+    flags = int(bench.contract.decode("ClutchECUStatus", data)["FaultFlags"])
+    assert flags & Fault.POSITION_E2E and flags & Fault.TRANSMIT
+
+
+def test_only_accepted_samples_keep_the_watchdog_quiet(bench: Bench) -> None:
+    """Rejected samples arriving every 1 ms do not refresh the watchdog: after 3 ms of
+    them, POSITION_TIMEOUT."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(4.0, 0.0, 0.02, request=(10.0, True))
+    for k in range(8):
+        bench.tick(t + k * T)
+        bench.position(4.0, t + k * T + 0.0002, status=2)  # sensor fault: rejected
+    assert bench.node.blind and bench.node.fault_flags() & Fault.POSITION_TIMEOUT
+
+
+def test_an_expired_pressure_reading_does_not_reach_the_controller(
+        params: ParameterSet, contract: BusContract, monkeypatch: pytest.MonkeyPatch) -> None:
+    bench = Bench(params, contract, feedback=Feedback.PRESSURE_SENSOR)
+    bench.arm(4.0, 0.0)
+    seen: list[float | None] = []
+    original = bench.node.core.step
+
+    def spy(y: float, tick: int, p_a: float | None = None, *args: object, **kw: object) -> object:
+        seen.append(p_a)
+        return original(y, tick, p_a, *args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(bench.node.core, "step", spy)
+    bench.pressure(300.0, 0.0)
+    bench.position(4.0, 0.0005)   # fresh: used
+    bench.position(4.0, 0.0015)   # 1.5 ms old: used
+    bench.position(4.0, 0.0035)   # 3.5 ms old: expired, the observer's estimate instead
+    assert seen[0] == pytest.approx(300e3) and seen[1] == pytest.approx(300e3)
+    assert seen[2] is None

@@ -264,3 +264,72 @@ def test_the_fig3_steps_hold_through_the_stalls_of_a_noisy_machine(seed: int) ->
                         result.trace["y_m"])
     assert all(s.passed for s in steps), [s for s in steps if not s.passed]
     assert result.ecu_node.counters.latched_faults == 0
+
+
+def test_a_set_value_beyond_the_signals_bits_is_refused_at_load(tmp_path: Path) -> None:
+    import yaml
+
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({
+        "name": "x", "duration_s": 1.0, "reference": [{"t_s": 0.0, "position_mm": 0.0}],
+        "faults": [{"t_s": 0.1, "kind": "set", "message": "PositionRequest",
+                    "signal": "TargetPosition", "value": 70.0}]}))  # 16 bits of 1 µm: 65.535
+    with pytest.raises(ParameterError) as exc:
+        load_scenario(path)
+    assert exc.value.key == "faults[0].value" and "16 bits" in str(exc.value)
+
+
+def test_freeze_from_the_first_frame_holds_the_first_value(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.0, kind="freeze", message="ClutchPosition",
+                   signal="PistonPosition")
+    codec = contract["ClutchPosition"]
+    seen = []
+    for k in range(4):
+        out = inj.outgoing("actuator", codec.frame_id, position_frame(contract, float(k), k), k * 1e-3)
+        assert out is not None
+        seen.append(codec.decode(out[1])["PistonPosition"])
+    assert seen == [0.0, 0.0, 0.0, 0.0]
+
+
+def test_an_empty_window_of_no_opening_valve_passes_and_says_so() -> None:
+    """A stalled ECU sends no ValveCommand: "no ValveCommand opens a valve" holds."""
+    s = scenario_with(expect=(Expectation(from_s=0.1, to_s=0.2, valves="closed"),
+                              Expectation(from_s=0.1, to_s=0.2, mode="Fault")))
+    t = np.arange(0, 0.3, 1e-3)
+    results = judge_expectations(s, BusRecord(), trace_of(t, np.zeros_like(t)))
+    assert results[0]["passed"] and "no ValveCommand" in str(results[0]["seen"])
+    assert not results[1]["passed"]  # a mode needs a status frame that shows it
+
+
+def test_with_manual_arming_steps_before_the_first_edge_are_not_judged() -> None:
+    s = scenario_with(arm="manual", reference=(
+        ReferencePoint(0.0, 0.0), ReferencePoint(0.2, 4.0),            # no edge: not judged
+        ReferencePoint(0.5, 4.0, enable=False), ReferencePoint(0.6, 5.0)))  # the edge
+    t = np.arange(0, 1.0, 1e-3)
+    steps = judge_steps(s, t, np.zeros_like(t))
+    assert [x.judged for x in steps] == [False, False, False, True]
+
+
+def test_manual_arming_without_an_edge_moves_nothing() -> None:
+    """arm: manual, Enable = 1 from the first request on: the ECU never arms, no valve
+    opens, the piston stays; nothing is judged but the expectations."""
+    s = scenario_with(arm="manual", seed=4,
+                      reference=(ReferencePoint(0.0, 4.0), ReferencePoint(0.3, 5.0)),
+                      expect=(Expectation(from_s=0.0, to_s=1.0, valves="closed"),
+                              Expectation(from_s=0.0, to_s=1.0, position_mm=(-0.01, 0.01))))
+    plant, ecu = scenario_parameters(s)
+    result = run_cosimulation(s, plant, ecu)
+    report = build_report(s, result.trace, result.wall_s, result.driver.record)
+    assert report["passed"] and all(e["passed"] for e in report["expectations"])
+    assert not any(st["judged"] for st in report["steps"])
+    assert result.driver.record.status[-1][1] == 5  # Disarmed
+
+
+def test_rearm_recovers_after_a_latched_fault_auto_does_not() -> None:
+    base = load_scenario(FAULT_DIR / "corrupt-request.yaml")
+    plant, ecu = scenario_parameters(base)
+    for arm, reopened in (("rearm", True), ("auto", False)):
+        s = dataclasses.replace(base, arm=arm)
+        result = run_cosimulation(s, plant, ecu)
+        opened_after = any(sup or exh for t, sup, exh in result.driver.record.valves if t > 0.6)
+        assert opened_after == reopened, arm

@@ -212,7 +212,10 @@ def test_an_ecu_process_arms_only_on_an_edge_closes_when_blind_and_survives_rand
         blind = collector.since(t_stop + 0.05, "ValveCommand")
         assert blind and not opened(blind)
         assert collector.since(t_stop + 0.05, "ClutchECUStatus")[-1]["Mode"] == 4
-        # the positions resume: control resumes
+        # the positions resume: control resumes. (This scripted actuator never moves while
+        # the supply is open, so the ECU may rightly find its estimate diverged from the
+        # measurements and latch that; a new edge re-arms it either way.)
+        play(0.02, enable=0)
         t = play(0.1, enable=1)
         assert opened(collector.since(t, "ValveCommand"))
         # 10 s of random frames at ~2 kHz from another client, the actuator still talking

@@ -102,13 +102,16 @@ safety:
   max_position_rate_m_s: 1.0           # 1 mm per 1 ms sample: no piston here moves that fast
                                        # (full supply reaches ~0.2 m/s)
   position_jump_margin_m: 0.0002       # noise allowance on top (150 sigma of the sensor)
-  max_position_jump_m: 0.003           # after a long gap, no jump above 3 mm is accepted
+  max_position_jump_m: 0.003           # after a long gap, no jump above 3 mm is accepted ...
+  position_resync_s: 0.1               # ... until the samples keep steady elsewhere for 100 ms:
+                                       # then they are the reference (latched, disarmed)
   pressure_expiry_samples: 2           # a pressure reading is used for two sample periods
   pressure_min_pa: 5.0e4               # plausible absolute chamber pressure
   pressure_max_pa: 1.5e6
   max_estimated_speed_m_s: 5.0         # beyond these an estimate has diverged
   max_estimated_pressure_pa: 3.0e6
   estimate_margin_m: 0.005
+  max_position_error_m: 0.003          # y_hat 3 mm from the measured position: diverged
   not_following_settle_s: 0.05         # a valve off 50 ms after its delay: its air has settled ...
   not_following_speed_m_s: 0.02        # ... rising (supply off) or falling (exhaust off) faster
                                        # than 20 mm/s is not following

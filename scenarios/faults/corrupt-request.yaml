@@ -3,6 +3,7 @@ description: "PositionRequest frames with a wrong CRC for 150 ms: they are count
 duration_s: 1.0
 seed: 3
 observer_initial: {theta: [5.0, 9.0], D: 4500.0}
+arm: rearm                 # the driver re-arms the ECU after the latched request timeout
 reference:
   - {t_s: 0.0, position_mm: 0.0}
   - {t_s: 0.1, position_mm: 4.5}

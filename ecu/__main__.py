@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ecu.busconfig import add_bus_arguments, open_bus
 from ecu.contract import ContractError, load_contract
-from ecu.core import EcuCore, Feedback
+from ecu.core import EcuCore, Feedback, warm_up
 from ecu.node import EcuNode
 from ecu.params import ParameterError, load_parameters, parse_override
 from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
@@ -86,8 +86,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         safety = dataclasses.replace(safety, request_timeout_action=args.on_request_timeout)
     node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract, safety)
     runner = WallClockRunner(bus, node, WallClock(args.spin_us * 1e-6))
-    # warm up (JIT-compiled kernels load here, not in the first cycle), then real time
-    EcuCore(params).step(0.0, 0)
+    # warm up (JIT-compiled kernels compile or load here, not in the first cycles)
+    warm_up(params, Feedback(args.feedback))
     if args.realtime:
         warnings = enter_realtime(args.rt_priority, True, args.cpu)
         for w in warnings:

@@ -156,3 +156,22 @@ class EcuCore:
         return EcuEstimates(mode=self.last.mode, y_m=s.y_m, v_m_s=s.v_m_s,
                             p_a_pa=self.observer.p_a_pa, p_b_pa=self.observer.p_b_pa,
                             theta=tuple(s.theta), d_n_s_per_m=s.d_n_s_per_m)
+
+
+def warm_up(params: ParameterSet, feedback: Feedback = Feedback.OBSERVER) -> None:
+    """Run every numerical path of the observer and the controller once on a throw-away
+    core (W2 towards a far target, W1 and HOLD near one), so that the just-in-time compiled
+    kernels are compiled (or loaded from numba's cache) before the real-time loop starts,
+    not in its first cycles: in a fresh installation that is hundreds of milliseconds."""
+    core = EcuCore(params, feedback=feedback)
+    stroke = params.actuator.stroke_m
+    tick = 0
+    for target, y in ((0.5 * stroke, 0.0), (0.2 * stroke, 0.19 * stroke),
+                      (0.2 * stroke, 0.2 * stroke)):
+        core.set_request(target, True)
+        for _ in range(5):
+            core.step(y, tick, 3e5 if feedback is Feedback.PRESSURE_SENSOR else None)
+            tick += core.sample_ticks
+        core.estimates()
+        core.observer.load_and_friction_force_n(y)
+

@@ -104,7 +104,7 @@ class PlantNode:
         A frame with a bad CRC or length is dropped (the valves keep their last command
         until the command timeout); a repeated alive counter is dropped as stale.
         """
-        if frame_id != self.valve_codec.frame_id:
+        if self.contract.by_frame_id(frame_id) is not self.valve_codec:  # any J1939 priority
             return []
         try:
             values = self.valve_codec.decode(data, check_range=True)

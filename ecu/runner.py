@@ -6,9 +6,11 @@ or the tick (with the time) to the node, send what comes back.
 
 * Deadlines are absolute, t0 + k·period. When a deadline is due, the frames already
   received are handed over first (a stalled process finds them waiting, and their receive
-  times say when they came), then the tick; its lateness is recorded.
-* One stall policy: a runner more than a period behind skips the deadlines it missed (one
-  tick, never a burst) and counts them (``missed_deadlines``).
+  times say when they came), then the tick, with its deadline's time (a sample source keeps
+  its grid however late the process wakes); its lateness is recorded.
+* One stall policy: on waking, the deadlines more than two periods old are skipped and
+  counted (``missed_deadlines``), the (at most two) others served at once: a wake-up a
+  little over a period late loses no tick, a stall is never made up by a burst.
 * Receive time: the interface's timestamp (SocketCAN's kernel stamp, the hub's send stamp),
   mapped onto this clock; the runner's own clock where the interface gives none.
 * Transmit: a failed send is retried (``tx_attempts``), counted, and reported to the node
@@ -49,7 +51,7 @@ class Node(Protocol):
     def on_frame(self, frame_id: int, data: bytes, t_s: float,
                  now_s: float | None = None) -> list[Frame]: ...
 
-    def on_tick(self, t_s: float) -> list[Frame]: ...
+    def on_tick(self, t_s: float) -> list[Frame]: ...  # t_s: the tick's deadline
 
     def on_stop(self, t_s: float) -> list[Frame]: ...
 
@@ -159,16 +161,16 @@ class WallClockRunner:
             if t >= end:
                 break
             if t >= deadline:
-                self._drain()
-                t = now()
-                self.lateness.add(t - deadline)
-                self.ticks += 1
-                self._send_all(self.node.on_tick(t))
-                k += 1
-                behind = math.floor((now() - t0) / period) + 1 - k
-                if behind > 0:  # more than a period behind: skip, never burst
+                behind = math.floor((t - deadline) / period) - 1
+                if behind > 0:  # deadlines more than two periods old: skipped, never a burst
                     self.missed_deadlines += behind
                     k += behind
+                    deadline = t0 + k * period
+                self._drain()
+                self.lateness.add(now() - deadline)
+                self.ticks += 1
+                self._send_all(self.node.on_tick(deadline))
+                k += 1
                 deadline = t0 + k * period
                 continue
             msg = self._recv(max(deadline - t - self.clock.spin_s, 0.0))

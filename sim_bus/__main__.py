@@ -318,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     _add_fault_options(p, "stuck valves")
-    _add_realtime_options(p, 40)
+    _add_realtime_options(p, 48)
     p.set_defaults(func=cmd_plant)
 
     p = sub.add_parser("campaign", help="random clutch sequences over random actuators, "

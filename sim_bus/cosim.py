@@ -99,8 +99,9 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
     The nodes are the ones the wall-clock runner serves (``EcuNode``, ``PlantNode``,
     ``ScenarioDriver``): each ticks on its own period at t = k·period (integer ns), and
     gets every frame of the others at the end of its time on the wire. A stalled node
-    processes nothing: frames to it wait (and keep their receive times), and its one
-    late tick comes at the end of the stall (skip, never burst), as on the wall clock.
+    processes nothing: frames to it wait (and keep their receive times), and at the end of
+    the stall it gets them and the ticks of the deadlines then at most two periods old (the
+    older ones skipped, never a burst), as from the wall-clock runner.
     """
     contract = contract or load_contract()
     pressure_sensor = scenario.feedback == Feedback.PRESSURE_SENSOR
@@ -118,6 +119,7 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
     period_ns = {name: round(node.period_s * NS) for name, node in nodes.items()}
     next_tick = dict.fromkeys(nodes, 0)
     held: dict[str, list[tuple[int, int, bytes]]] = {name: [] for name in nodes}
+    late_deadlines: dict[str, list[int]] = {}  # a stalled node's deadlines at its wake-up
     delayed: list[tuple[int, int, str, int, bytes]] = []
     stuck_changes = [round(t * NS) for t in injector.change_times()]
     end_ns = round(scenario.duration_s * NS)
@@ -188,17 +190,24 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
             plant.stuck = injector.stuck_valves(t / NS)
         else:
             node = nodes[name]
+            period = period_ns[name]
             stall_end = injector.stall_end(name, t / NS)
-            if stall_end is not None:
-                next_tick[name] = max(round(stall_end * NS), t + 1)
+            if stall_end is not None:  # wakes at the stall's end
+                wake = max(round(stall_end * NS), t + 1)
+                next_tick[name] = wake
+                # as the wall-clock runner: the deadlines more than two periods old skipped
+                latest = wake // period * period
+                late_deadlines[name] = [d for d in (latest - period, latest) if d >= t]
                 continue
             for t_rx, frame_id, data in held[name]:
                 send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
             held[name].clear()
-            send(name, node.on_tick(t / NS), t)
+            deadlines = late_deadlines.pop(name, None) or [t]
+            for deadline in deadlines:  # each tick with its deadline's time
+                send(name, node.on_tick(deadline / NS), t)
             if name == ACTUATOR:
                 record(t)
-            next_tick[name] = (t // period_ns[name] + 1) * period_ns[name]
+            next_tick[name] = (deadlines[-1] // period + 1) * period
         bus.start_next(t)
     wall_s = time.perf_counter() - wall0
     return SimResult(

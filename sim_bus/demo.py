@@ -124,8 +124,7 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
     try:
         print(f"demo: hub on 127.0.0.1:{port}, plant and ECU as separate processes, "
               f"scenario {scenario.name}", flush=True)
-        procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port), "--bitrate",
-                            str(scenario.bitrate), *rt, *faults],
+        procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port), *rt, *faults],
                     capture=True)
         wait_for_port("127.0.0.1", port, 10.0)
         procs.start("plant", ["-m", "sim_bus", "plant", *bus_args, "--seed", str(scenario.seed),

@@ -50,6 +50,7 @@ class PlantNode:
         self.last_command_t: float | None = None
         self._timed_out = False
         self._last_slot = -1
+        self._slot_origin: float | None = None
         #: fault injection: t_s -> the valves stuck at t_s (``ClutchPlant.stuck``), or None
         self.stuck_schedule: Callable[[float], dict[str, bool | None]] | None = None
 
@@ -73,7 +74,11 @@ class PlantNode:
             if self.last_command_t is not None:
                 self.command_timeouts += 1
             self.plant.set_inputs(False, False)
-        slot = round((t_s - self.t_origin) / self.period_s)
+        # the sample slot this tick falls in, counted from the first tick (a tick up to a
+        # period late is still its slot's)
+        if self._slot_origin is None:
+            self._slot_origin = t_s
+        slot = math.floor((t_s - self._slot_origin) / self.period_s + 1e-6)
         if slot <= self._last_slot:
             return []  # two ticks in one sample slot: one sample
         if self._last_slot >= 0:

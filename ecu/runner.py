@@ -134,11 +134,12 @@ class WallClockRunner:
         self._transmit_failed: Callable[[int], None] | None = getattr(node, "transmit_failed", None)
 
     # ----------------------------------------------------------------- the loop
-    def run(self, duration_s: float | None = None) -> RunnerSummary:
+    def run(self, duration_s: float | None = None, start_at: float | None = None) -> RunnerSummary:
         """Serve until stopped (or ``duration_s``); a lost bus ends the run with an error
-        logged and ``bus_error`` set, never with a traceback."""
+        logged and ``bus_error`` set, never with a traceback. ``start_at`` (this runner's
+        clock): the time of the first deadline, t0, when it is agreed with other processes."""
         try:
-            self._loop(duration_s)
+            self._loop(duration_s, start_at)
         except BusLostError as exc:
             self.bus_error = str(exc)
             log.error("the bus failed: %s; stopping", self.bus_error)
@@ -147,12 +148,12 @@ class WallClockRunner:
                 log.error("could not send the last frame 0x%08X", frame[0])
         return self.summary()
 
-    def _loop(self, duration_s: float | None) -> None:
+    def _loop(self, duration_s: float | None, start_at: float | None = None) -> None:
         now = self.clock.now
         period = self.period_s
-        t0 = now()
+        t0 = now() if start_at is None else start_at
         self._t0 = t0
-        self._epoch_offset = time.time() - t0
+        self._epoch_offset = time.time() - now()
         k = 0
         deadline = t0
         end = math.inf if duration_s is None else t0 + duration_s

@@ -145,7 +145,7 @@ def cmd_plant(args: argparse.Namespace) -> int:
     plant.set_state(ClutchPlant(params, seed=args.seed, noise=args.noise,
                                 y0_m=args.from_mm * 1e-3).get_state())
     if args.faults:
-        node.stuck_schedule = _stuck_schedule(args.faults, args.faults_epoch_file)
+        _plant_faults(node, args.faults, args.faults_epoch_file)
     runner = WallClockRunner(bus, node)
     runner.realtime = _enter_realtime(args, "sim_bus.plant")
     freeze_garbage_collector()
@@ -168,33 +168,47 @@ def cmd_plant(args: argparse.Namespace) -> int:
         Path(args.summary_json).write_text(json.dumps({"runner": summary.as_dict(), "node": {
             "samples": node.samples, "skipped_samples": node.skipped_samples,
             "valve_frames": node.valve_frames, "bad_frames": node.bad_frames,
-            "stale_frames": node.stale_frames, "command_timeouts": node.command_timeouts}},
+            "stale_frames": node.stale_frames, "command_timeouts": node.command_timeouts,
+            "faulted_frames": node.faulted_frames}},
             indent=2) + "\n")
     return 1 if summary.bus_error else 0
 
 
-def _stuck_schedule(scenario_file: str, epoch_file: str | None):  # type: ignore[no-untyped-def]
-    """The stuck valves of a fault scenario on the wall clock, from the t = 0 in epoch_file."""
+def _plant_faults(node, scenario_file: str, epoch_file: str | None) -> None:  # type: ignore[no-untyped-def]
+    """The faults of a fault scenario that the plant injects itself (``sim_bus.faults``),
+    on the wall clock from the t = 0 the demo writes to epoch_file."""
     import time
 
-    from sim_bus.faults import FaultInjector, read_epoch
+    from sim_bus.faults import FaultInjector, injected_at_the_actuator, read_epoch
     from sim_bus.scenario import load_scenario
 
     if epoch_file is None:
         raise ParameterError("--faults", scenario_file, "needs --faults-epoch-file")
     scenario = load_scenario(scenario_file)
-    injector = FaultInjector(scenario.faults, load_contract(), scenario.duration_s, scenario.seed)
+    contract = load_contract()
+    injector = FaultInjector([f for f in scenario.faults if injected_at_the_actuator(contract, f)],
+                             contract, scenario.duration_s, scenario.seed)
     offset = time.time() - time.perf_counter()  # the runner's clock is perf_counter
     epoch: list[float | None] = [None]
 
-    def stuck(t_s: float) -> dict[str, bool | None]:
+    def t_rel(t_s: float) -> float | None:
         if epoch[0] is None:
             epoch[0] = read_epoch(epoch_file)
-            if epoch[0] is None:
-                return {"supply": None, "exhaust": None}
-        return injector.stuck_valves(t_s + offset - epoch[0])
+        return None if epoch[0] is None else t_s + offset - epoch[0]
 
-    return stuck
+    def stuck(t_s: float) -> dict[str, bool | None]:
+        t = t_rel(t_s)
+        return {"supply": None, "exhaust": None} if t is None else injector.stuck_valves(t)
+
+    def outgoing(frame: tuple[int, bytes], t_s: float) -> tuple[int, bytes] | None:
+        t = t_rel(t_s)
+        if t is None:
+            return frame
+        out = injector.outgoing("actuator", frame[0], frame[1], t)
+        return None if out is None else (frame[0], out[1])
+
+    node.stuck_schedule = stuck
+    node.outgoing_faults = outgoing
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
@@ -230,8 +244,11 @@ def cmd_hub(args: argparse.Namespace) -> int:
 
         if args.faults_epoch_file is None:
             raise ParameterError("--faults", args.faults, "needs --faults-epoch-file")
+        from sim_bus.faults import injected_at_the_actuator
+
         scenario = load_scenario(args.faults)
-        message_faults = [f for f in scenario.faults if f.kind not in ("stall", "stuck_valve")]
+        message_faults = [f for f in scenario.faults if f.kind != "stall"
+                          and not injected_at_the_actuator(load_contract(), f)]
         faults = HubFaults(FaultInjector(message_faults, load_contract(), scenario.duration_s,
                                          scenario.seed), load_contract(), args.faults_epoch_file)
     _enter_realtime(args, "sim_bus.hub")
@@ -317,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from-mm", type=float, default=0.0, help="start at rest here")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
-    _add_fault_options(p, "stuck valves")
+    _add_fault_options(p, "faults of its own frames and stuck valves")
     _add_realtime_options(p, 48)
     p.set_defaults(func=cmd_plant)
 
@@ -351,7 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="log per-channel statistics every S seconds")
     p.add_argument("--max-clients", type=int, default=64)
     _add_fault_options(p, "message faults (drop, delay, corrupt, repeat_counter, set, "
-                       "freeze, silence)")
+                       "freeze, silence) but those the plant injects")
     _add_realtime_options(p, 45)
     p.set_defaults(func=cmd_hub)
     return parser

@@ -52,6 +52,7 @@ class ScenarioDriver:
         self._rearm = False
 
     def _t(self, t_s: float) -> float:
+        """Seconds since the first tick (the scenario's t = 0)."""
         if self.t_start is None:
             self.t_start = t_s
         return t_s - self.t_start
@@ -82,7 +83,8 @@ class ScenarioDriver:
     def on_frame(self, frame_id: int, data: bytes, t_s: float,
                  now_s: float | None = None) -> list[Frame]:
         codec = self._codecs.get(frame_id)
-        if codec is None or (frame_id in self._trace_only and not self.record_trace):
+        if (codec is None or (frame_id in self._trace_only and not self.record_trace)
+                or self.t_start is None):  # before the first tick: not the scenario's yet
             return []
         try:
             v = codec.decode(data)

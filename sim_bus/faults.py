@@ -33,6 +33,19 @@ def sender_of(contract: BusContract, frame_id: int) -> str | None:
     return SENDER_NODES.get(codec.message.senders[0])
 
 
+def injected_at_the_actuator(contract: BusContract, f: FaultSpec) -> bool:
+    """On the processes, the plant injects the faults of its own frames (at its sample
+    times, which the hub cannot know) except delays, and the stuck valves; the hub the rest."""
+    if f.kind == "stuck_valve":
+        return True
+    if f.kind == "silence":
+        return f.node == "actuator"
+    if f.kind in MESSAGE_KINDS and f.kind != "delay" and f.message in contract.codecs:
+        senders = contract[f.message].message.senders
+        return bool(senders) and SENDER_NODES.get(senders[0]) == "actuator"
+    return False
+
+
 def read_epoch(path: str) -> float | None:
     """The wall-clock time (time.time()) of a real-time scenario's t = 0, once the demo has
     written it to ``path``; None before that."""

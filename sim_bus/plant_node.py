@@ -47,12 +47,15 @@ class PlantNode:
         self.bad_frames = 0
         self.stale_frames = 0
         self.command_timeouts = 0
+        self.faulted_frames = 0  # dropped or changed by fault injection
         self.last_command_t: float | None = None
         self._timed_out = False
         self._last_slot = -1
         self._slot_origin: float | None = None
         #: fault injection: t_s -> the valves stuck at t_s (``ClutchPlant.stuck``), or None
         self.stuck_schedule: Callable[[float], dict[str, bool | None]] | None = None
+        #: fault injection: (frame, t_s) -> the frame as it goes out, or None (lost)
+        self.outgoing_faults: Callable[[Frame, float], Frame | None] | None = None
 
     def advance_to(self, t_s: float) -> None:
         """Integrate the plant to the integration tick at or after ``t_s``."""
@@ -84,7 +87,12 @@ class PlantNode:
         if self._last_slot >= 0:
             self.skipped_samples += slot - self._last_slot - 1
         self._last_slot = slot
-        return self.sample_frames(slot)
+        frames = self.sample_frames(slot)
+        if self.outgoing_faults is not None:
+            out = [self.outgoing_faults(frame, t_s) for frame in frames]
+            self.faulted_frames += sum(1 for a, b in zip(frames, out, strict=True) if a != b)
+            frames = [frame for frame in out if frame is not None]
+        return frames
 
     def sample_frames(self, slot: int) -> list[Frame]:
         """The frames of sample slot ``slot`` (the plant's sample-and-hold outputs)."""

@@ -73,23 +73,26 @@ def run_realtime(scenario: Scenario, bus: can.BusABC, contract: BusContract,
     which the driver waits for; it injects nothing itself.
     """
     wait_for_nodes(bus, contract, wait_s)
+    driver = ScenarioDriver(scenario, contract, record_trace=True, injector=None)
+    start_at = None
     if start is None:
-        reachable = [f for f in scenario.faults if driver_can_inject(f)]
+        driver.injector = FaultInjector(
+            [f for f in scenario.faults if driver_can_inject(f)], contract,
+            scenario.duration_s, scenario.seed)
         unreachable = [f"{f.kind} {f.message or f.node or f.valve} at {f.t_s} s"
                        for f in scenario.faults if not driver_can_inject(f)]
-        injector: FaultInjector | None = FaultInjector(reachable, contract,
-                                                       scenario.duration_s, scenario.seed)
     else:
-        injector, unreachable = None, []
+        unreachable = []
         epoch = start()
-        while (rest := epoch - time.time()) > 0:
-            time.sleep(min(rest, 0.05))
+        while (rest := epoch - time.time()) > 0.002:
+            time.sleep(min(rest - 0.002, 0.05))
             while bus.recv(timeout=0.0) is not None:
                 pass  # what came before t = 0 is not the scenario's
-    driver = ScenarioDriver(scenario, contract, record_trace=True, injector=injector)
+        # t = 0 is the agreed epoch, however late this process wakes for it
+        start_at = epoch - (time.time() - time.perf_counter())
     runner = WallClockRunner(bus, driver, realtime=realtime)
     t0 = time.perf_counter()
-    summary = runner.run(scenario.duration_s)
+    summary = runner.run(scenario.duration_s, start_at)
     wall = time.perf_counter() - t0
     if summary.bus_error:
         raise RealTimeRunError(f"the bus failed: {summary.bus_error}")

@@ -130,6 +130,8 @@ def judge_expectations(scenario: Scenario, record: BusRecord,
             passed, seen = True, ["no ValveCommand in the window"]
         else:
             passed = bool(ok) and (all(ok) if e.every else any(ok))
+        if e.every and not passed and len(seen) == len(ok):  # show what broke it
+            seen = [x for x, good in zip(seen, ok, strict=True) if not good]
         first_match = None if e.every or not passed else seen[ok.index(True)]
         out.append({"expect": e.describe(), "passed": passed, "observations": len(ok),
                     "seen": first_match if first_match is not None else _summary(seen)})

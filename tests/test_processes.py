@@ -8,7 +8,6 @@ runs over SocketCAN on vcan0 where the kernel has CAN, and skips with the reason
 from __future__ import annotations
 
 import json
-import re
 import signal
 import socket
 import subprocess
@@ -258,8 +257,9 @@ def test_an_ecu_process_arms_only_on_an_edge_closes_when_blind_and_survives_rand
 
 @pytest.mark.parametrize("name", ["drop-position", "stuck-supply"])
 def test_a_fault_scenario_runs_on_the_processes(tmp_path: Path, name: str) -> None:
-    """``demo`` with a fault scenario: the hub (message faults) and the plant (stuck
-    valves) inject the faults on the wall clock, and the ECU process sees them. Function
+    """``demo`` with a fault scenario: the plant (its own frames, stuck valves) and the hub
+    (the other message faults) inject the faults on the wall clock, and the ECU process sees
+    them. Function
     only: whether each expectation's window is met on a shared machine is a figure of the
     closing notes, not of this test."""
     scenario = Path(__file__).resolve().parent.parent / "scenarios" / "faults" / f"{name}.yaml"
@@ -268,9 +268,7 @@ def test_a_fault_scenario_runs_on_the_processes(tmp_path: Path, name: str) -> No
     assert run.returncode in (0, 1), run.stdout[-2000:] + run.stderr[-2000:]
     report = json.loads((tmp_path / "demo.json").read_text())
     assert len(report["expectations"]) == len(yaml_load(scenario.read_text())["expect"])
-    if name == "drop-position":  # position frames dropped by the hub (20 ms of them, fewer
-        # where the plant process itself was descheduled meanwhile)
-        faulted = re.search(r"(\d+) frames faulted", run.stdout)
-        assert faulted and int(faulted.group(1)) >= 1, run.stdout[-1500:]
+    if name == "drop-position":  # position frames dropped at the plant (20 ms of them)
+        assert report["processes"]["plant"]["node"]["faulted_frames"] >= 1
     else:  # the plant's supply valve stuck open: the ECU saw the piston not following
         assert report["processes"]["ecu"]["node"]["not_following"] >= 1

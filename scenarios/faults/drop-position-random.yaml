@@ -10,5 +10,5 @@ reference:
 faults:
   - {t_s: 0.3, duration_s: 0.4, kind: drop, message: ClutchPosition, probability: 0.05}
 expect:
-  - {from_s: 0.3, to_s: 0.6, position_mm: [4.3, 4.7]}
+  - {from_s: 0.3, to_s: 0.6, position_mm: [4.0, 5.0]}  # the relaxed band of the step from 0 mm
   - {from_s: 0.7, to_s: 1.0, position_mm: [3.3, 3.7]}

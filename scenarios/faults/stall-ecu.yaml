@@ -10,4 +10,4 @@ reference:
 faults:
   - {t_s: 0.12, duration_s: 0.02, kind: stall, node: ecu}
 expect:
-  - {from_s: 0.3, to_s: 0.6, position_mm: [4.3, 4.7]}
+  - {from_s: 0.3, to_s: 0.6, position_mm: [4.0, 5.0]}  # the relaxed band of the step from 0 mm

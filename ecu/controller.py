@@ -24,8 +24,8 @@ On ξ3 = 0 the design model is ξ̇1 = ξ2 - k·ξ1, M·ξ̇2 = -D·ξ2 - M·k²
 actuator's own stiffness there with the valves closed (load slope + closed-chamber air
 spring, 3.5e5 N/m at 6 mm to 7e5 N/m at 3 mm): k ≈ 190-290 1/s, and a 0.2 mm error asks for
 140-280 N, more than the 100 N Coulomb friction. (A k sized for the design model alone,
-~40 1/s, asks for 10 N and the piston sticks short of the target:
-reference/paper-reading-notes.md. A fixed k over-corrects where the actuator is soft, near
+~40 1/s, asks for 10 N and the piston sticks short of the target; the paper leaves k
+open. A fixed k over-corrects where the actuator is soft, near
 6 mm, and under-corrects where it is stiff; ratios 1.7-2.4 did equally well over a campaign
 of random sequences and parameter sets, 1.0 failed 5x more steps.)
 
@@ -42,7 +42,7 @@ Choices the paper leaves open, and why:
 * Ω1 (the stability region of w1) = {|ξ1| < omega1_position_m, |x2| < omega1_velocity_m_s}:
   near the target, where the backstepping law's linear position stiffness is valid.
 * w2's surface with α2 = 0 is x3 = x3*: put the final air in at once and let the air mass
-  place the piston (reference/paper-reading-notes.md), the fastest the valves allow. With
+  place the piston (the paper's α2 is not given), the fastest the valves allow. With
   α2/(λ2·M) ≈ x3* it would be, to first order in ln(V_A/V_A*), "hold p_A at the target's
   equilibrium pressure p_A*", which stalls the piston where the load curve is flat or falls
   (beyond its peak near 9 mm a 12 mm target is never reached that way).

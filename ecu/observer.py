@@ -17,7 +17,7 @@ Equations, physical sign of the load (see ``ecu.physics``); y is the measured po
 with p̂_A = m̂_A·R·T0/V_A(y), p̂_B = m̂_B·R·T0/V_B(y). The signs of (9)-(10) follow from
 the Lyapunov function ½·M·ṽ² + ½·θ̃ᵀΓ⁻¹θ̃ + D̃²/(2γ_D) with the minus sign of the load.
 
-Departures from the paper, each for a reason given in docs/model.md:
+Departures from the paper, each with its reason:
 
 * ẏ comes from an alpha-beta filter of the 1 ms position samples (no lag on a ramp,
   ~0.75 mm/s of noise at σ_y = 1.3 µm), held over the sample.

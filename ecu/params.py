@@ -50,7 +50,8 @@ def _num(lo: float | None = None, hi: float | None = None, unit: str = "", lo_op
 
 @dataclass(frozen=True)
 class ActuatorParams:
-    """The physical actuator: eq. (1) of the paper, values from reference/parameters.md."""
+    """The physical actuator: eq. (1) of the paper; the values and their sources are in the
+    comments of ``ecu/data/actuator.yaml``."""
 
     mass_kg: float = field(metadata=_num(0.0, 1000.0, "kg", True, "M, piston + rod + reflected mass"))
     area_a_m2: float = field(metadata=_num(0.0, 1.0, "m^2", True, "A_A, chamber A piston area"))

@@ -1,4 +1,4 @@
-# The paper's Fig. 3 gear shift, reconstructed (reference/parameters.md): engaged, fast
+# The paper's Fig. 3 gear shift, reconstructed from its plot: engaged, fast
 # disengage, hold during the shift, to the touch point, through the slip band, engaged.
 # Observer started from the perturbed estimates of the paper's Fig. 5-6.
 name: fig3-perturbed

@@ -1,7 +1,7 @@
 """An independent high-accuracy integration of the paper's eq. (1), for checking the plant.
 
 Written from the equations, in the pressure form (1d)-(1e) rather than the plant's mass form,
-with its own orifice-flow formula (reference/parameters.md), and integrated by scipy's LSODA
+with its own orifice-flow formula (ISO-style choked / subsonic flow), and integrated by scipy's LSODA
 at tight tolerances, segment by segment between valve switching instants (the command times
 shifted by the valve delays), so the solver never steps across a discontinuity.
 """

@@ -32,7 +32,8 @@ def test_openloop_hold_from_a_held_position_stays_there() -> None:
 
 
 def test_openloop_exhaust_times_match_the_parameter_notes() -> None:
-    """parameters.md: full exhaust from a held 10 mm reaches 8/6/3/1 mm at ~48/76/135/224 ms."""
+    """An independent LSODA run of the parameter set: full exhaust from a held 10 mm
+    reaches 8/6/3/1 mm at ~48/76/135/224 ms."""
     out = run("sim_bus", "openloop", "--valve", "exhaust", "--duration", "0.3", "--from-mm",
               "10", "--mark", "8", "--mark", "6", "--mark", "3", "--mark", "1", "--json")
     crossings = json.loads(out.stdout)["crossings_s"]

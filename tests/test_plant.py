@@ -66,7 +66,7 @@ def test_mixed_valve_sequence_matches_lsoda(params: ParameterSet) -> None:
 
 
 def test_supply_for_100ms_lands_where_the_parameter_notes_say(params: ParameterSet) -> None:
-    """reference/parameters.md: y = 8.45 mm, p_A = 4.70 bar, p_B = 1.33 bar at t = 0.1 s."""
+    """An LSODA run of the parameter set: y = 8.45 mm, p_A = 4.70 bar, p_B = 1.33 bar at t = 0.1 s."""
     _, _, plant = run_plant(params, [(0.0, True, False)], 0.1)
     assert plant.y == pytest.approx(8.45e-3, abs=0.05e-3)
     assert plant.p_a == pytest.approx(4.70e5, abs=0.02e5)

@@ -1,5 +1,5 @@
 # Electropneumatic clutch actuator: the default parameter set.
-# Sources (see shared reference/parameters.md): [K] Kluever, Dynamic Systems (2015),
+# Sources: [K] Kluever, Dynamic Systems (2015),
 # problems 4.20/6.28; [P] the paper; [D] derived; [G] engineering guess, tunable.
 # Every key carries its unit in its name. Pressures are absolute.
 
@@ -44,7 +44,7 @@ simulation:
   integration_step_s: 1.0e-4           # [P] explicit Euler, 0.1 ms
 
 # The ECU's adaptive observer, eq. (8)-(10). Gains l_y, l_v, Gamma, gamma_D from the paper;
-# l_m sized from the error dynamics (reference/paper-reading-notes.md): a chamber-A mass
+# l_m sized from the error dynamics (the paper gives no value): a chamber-A mass
 # error is removed at lambda ~ l_m A_A R T0 / (V_A^2 l_v) ~ 50 1/s.
 observer:
   l_y_per_s: 10.0

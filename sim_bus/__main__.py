@@ -214,7 +214,7 @@ def _plant_faults(node, scenario_file: str, epoch_file: str | None) -> None:  # 
 def cmd_campaign(args: argparse.Namespace) -> int:
     from sim_bus.campaign import format_campaign, run_campaign, write_campaign
 
-    result = run_campaign(args.runs, args.seed, args.jobs, args.params)
+    result = run_campaign(args.runs, args.seed, args.jobs, args.params, args.calibrated)
     print(format_campaign(result))
     if args.report:
         write_campaign(result, args.report)
@@ -343,7 +343,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=40)
     p.add_argument("--seed", type=int, default=0, help="run i uses seed + i")
     p.add_argument("--jobs", type=int, help="processes (default: one per core)")
-    p.add_argument("--params", metavar="FILE", help="the parameter file the draws vary")
+    p.add_argument("--params", metavar="FILE", help="the parameter file the draws vary (the "
+                   "ECU's nominal file)")
+    p.add_argument("--calibrated", action="store_true", help="give the ECU each drawn actuator "
+                   "too (for comparison; by default it keeps the nominal file)")
     p.add_argument("--report", metavar="OUT.json")
     p.set_defaults(func=cmd_campaign)
 

@@ -4,11 +4,13 @@ Each run ``i`` is drawn from ``random.Random(seed + i)`` and is reproducible on 
 (``--seed S+i --runs 1``). Its actuator differs from the parameter file by, each with
 probability 1/2 (1/3 for the last three): Coulomb friction 50-180 N, damping
 1000-4000 N·s/m, clutch load θ ±30 % / ±50 %, supply pressure 8-10 bar, moving mass
-5-20 kg, valve areas ±20 %. The plant and the ECU both get that parameter set (as from a
-vehicle's own file); the observer starts from the file's θ0, D0 or from the perturbed
-θ0 = [5, 9], D0 = 4500. The sequence has 8 requests, held 0.4-0.6 s each (longer than the
-relaxed settle time): half inside the 3-6 mm area, some anywhere in 0-15 mm, some engaged.
-Every run goes through the same virtual-time co-simulation, bus and codec as ``run``.
+5-20 kg, valve areas ±20 %. Only the plant gets that actuator; the ECU keeps the nominal
+parameter file (``calibrated=True``: the ECU is given the drawn actuator too, for
+comparison); the observer starts from the file's θ0, D0 or from the perturbed θ0 = [5, 9],
+D0 = 4500. The sequence has 8 requests on the driver's 10 ms request grid, held 0.4-0.6 s
+each (longer than the relaxed settle time): half inside the 3-6 mm area, some anywhere in
+0-15 mm, some engaged; the resting start (t = 0, 0 -> 0 mm) is not counted. Every run goes
+through the same virtual-time co-simulation, bus and codec as ``run``.
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ from sim_bus.scenario import ObserverInitial, ReferencePoint, Scenario, scenario
 PERTURBED = ObserverInitial(theta=(5.0, 9.0), D=4500.0)
 
 
-def draw_run(seed: int, params_file: str | None) -> Scenario:
-    """The scenario of one campaign run (its ``plant`` and ``ecu`` carry the actuator)."""
+def draw_run(seed: int, params_file: str | None, calibrated: bool = False) -> Scenario:
+    """The scenario of one campaign run: ``plant`` carries the drawn actuator, ``ecu`` the
+    same only when ``calibrated`` (else the ECU runs on the nominal file)."""
     r = random.Random(seed)
     actuator: dict[str, Any] = {}
     load: dict[str, Any] = {}
@@ -61,24 +64,25 @@ def draw_run(seed: int, params_file: str | None) -> Scenario:
                   round(r.uniform(0.0, 15.0), 1) if kind < 0.8 else 0.0)
         if abs(target - position) < 0.3:
             target = round(min(6.0, position + 0.5), 1)
-        reference.append(ReferencePoint(round(t, 3), target))
+        reference.append(ReferencePoint(round(t, 2), target))  # the 10 ms request grid
         position = target
         t += r.uniform(0.4, 0.6)
-    return Scenario(name=f"campaign-{seed}", duration_s=round(t, 3), reference=tuple(reference),
-                    seed=seed, plant=overrides, ecu=overrides,
+    return Scenario(name=f"campaign-{seed}", duration_s=round(t, 2), reference=tuple(reference),
+                    seed=seed, plant=overrides, ecu=overrides if calibrated else {},
                     observer_initial=PERTURBED if r.random() < 0.5 else None,
                     source=params_file or "<campaign>")
 
 
-def run_one(args: tuple[int, str | None]) -> dict[str, Any]:
-    seed, params_file = args
-    scenario = draw_run(seed, params_file)
+def run_one(args: tuple[int, str | None, bool]) -> dict[str, Any]:
+    seed, params_file, calibrated = args
+    scenario = draw_run(seed, params_file, calibrated)
     try:
         plant, ecu = scenario_parameters(scenario, params_file)
     except ParameterError as exc:
         return {"seed": seed, "error": str(exc)}
     result = run_cosimulation(scenario, plant, ecu)
-    steps = judge_steps(scenario, result.trace["t_s"], result.trace["y_m"])
+    # the resting start (0 -> 0 mm at t = 0) asks nothing of the ECU: not counted
+    steps = judge_steps(scenario, result.trace["t_s"], result.trace["y_m"])[1:]
     c = result.ecu_node.counters
     return {"seed": seed, "overrides": scenario.plant,
             "perturbed_start": scenario.observer_initial is not None,
@@ -89,9 +93,9 @@ def run_one(args: tuple[int, str | None]) -> dict[str, Any]:
 
 
 def run_campaign(runs: int, seed: int, jobs: int | None,
-                 params_file: str | None) -> dict[str, Any]:
+                 params_file: str | None, calibrated: bool = False) -> dict[str, Any]:
     jobs = jobs or os.cpu_count() or 1
-    work = [(seed + i, params_file) for i in range(runs)]
+    work = [(seed + i, params_file, calibrated) for i in range(runs)]
     t0 = time.perf_counter()
     if jobs > 1:
         with mp.get_context("spawn").Pool(jobs) as pool:
@@ -105,6 +109,7 @@ def run_campaign(runs: int, seed: int, jobs: int | None,
     settles = sorted(s["settle_s"] for s in strict if s["settle_s"] is not None)
     return {
         "runs": runs, "seed": seed, "jobs": jobs, "wall_s": round(wall, 2),
+        "ecu_knows": "the drawn actuator" if calibrated else "the nominal parameter file",
         "steps": len(steps), "failed": len(failed),
         "strict_steps": len(strict), "strict_failed": sum(not s["passed"] for s in strict),
         "strict_settle_median_s": settles[len(settles) // 2] if settles else None,
@@ -119,7 +124,8 @@ def run_campaign(runs: int, seed: int, jobs: int | None,
 
 def format_campaign(c: dict[str, Any]) -> str:
     lines = [f"campaign: {c['runs']} runs (seeds {c['seed']}..{c['seed'] + c['runs'] - 1}), "
-             f"{c['steps']} steps, {c['wall_s']} s on {c['jobs']} processes",
+             f"{c['steps']} steps, {c['wall_s']} s on {c['jobs']} processes; the ECU knows "
+             f"{c['ecu_knows']}",
              f"  failed: {c['failed']} steps; inside the area {c['strict_failed']} of "
              f"{c['strict_steps']} (settle median {c['strict_settle_median_s']} s, max "
              f"{c['strict_settle_max_s']} s)"]

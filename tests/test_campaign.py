@@ -13,12 +13,19 @@ def test_draws_are_reproducible_and_hold_longer_than_the_relaxed_settle_time() -
     times = [p.t_s for p in a.reference]
     holds = [t1 - t0 for t0, t1 in itertools.pairwise(times[1:])]
     assert min(holds) >= 0.4 and a.duration_s - times[-1] >= 0.4
-    assert a.plant == a.ecu  # the vehicle's own parameter file, for plant and ECU
+    assert all(abs(t * 100 - round(t * 100)) < 1e-9 for t in times)  # the 10 ms request grid
+
+
+def test_the_ecu_keeps_the_nominal_file_unless_calibrated() -> None:
+    drawn = next(draw_run(s, None) for s in range(20) if draw_run(s, None).plant)
+    assert drawn.plant and drawn.ecu == {}  # an honest campaign: the plant differs, the ECU not
+    calibrated = draw_run(drawn.seed, None, calibrated=True)
+    assert calibrated.ecu == calibrated.plant == drawn.plant
 
 
 def test_a_small_campaign_judges_every_step_and_lists_what_failed() -> None:
     c = run_campaign(runs=2, seed=11, jobs=1, params_file=None)
-    assert c["steps"] == 2 * 9 and not c["errors"]
+    assert c["steps"] == 2 * 8 and not c["errors"]  # the resting start is not counted
     assert c["failed"] == len(c["failures"])
     assert c["strict_steps"] >= 1
     for f in c["failures"]:

@@ -121,7 +121,4 @@ class ScenarioDriver:
     def on_stop(self, t_s: float) -> list[Frame]:
         return []
 
-    def finished(self, t_s: float) -> bool:
-        return self.t_start is not None and t_s - self.t_start >= self.scenario.duration_s
-
 

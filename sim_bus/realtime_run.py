@@ -73,12 +73,11 @@ def run_realtime(scenario: Scenario, bus: can.BusABC, contract: BusContract,
     which the driver waits for; it injects nothing itself.
     """
     wait_for_nodes(bus, contract, wait_s)
-    driver = ScenarioDriver(scenario, contract, record_trace=True, injector=None)
     start_at = None
+    injector: FaultInjector | None = None
     if start is None:
-        driver.injector = FaultInjector(
-            [f for f in scenario.faults if driver_can_inject(f)], contract,
-            scenario.duration_s, scenario.seed)
+        injector = FaultInjector([f for f in scenario.faults if driver_can_inject(f)],
+                                 contract, scenario.duration_s, scenario.seed)
         unreachable = [f"{f.kind} {f.message or f.node or f.valve} at {f.t_s} s"
                        for f in scenario.faults if not driver_can_inject(f)]
     else:
@@ -90,6 +89,7 @@ def run_realtime(scenario: Scenario, bus: can.BusABC, contract: BusContract,
                 pass  # what came before t = 0 is not the scenario's
         # t = 0 is the agreed epoch, however late this process wakes for it
         start_at = epoch - (time.time() - time.perf_counter())
+    driver = ScenarioDriver(scenario, contract, record_trace=True, injector=injector)
     runner = WallClockRunner(bus, driver, realtime=realtime)
     t0 = time.perf_counter()
     summary = runner.run(scenario.duration_s, start_at)

@@ -1,8 +1,9 @@
-"""Numerical kernels of the actuator model: the one implementation of the valve flow, the
-clutch load, and the 0.1 ms explicit-Euler loops of the plant (eq. 1) and of the observer
-(eq. 8-10). Plain Python over floats and numpy arrays, compiled by numba when available
-(``ecu.jit``). The equations are documented in ``ecu.physics``, ``sim_bus.plant`` and
-``ecu.observer``; these functions only evaluate them.
+"""Numerical kernels of the ECU's design model: the valve flow, the clutch load φ(y)ᵀθ and
+the 0.1 ms explicit-Euler loop of the observer (eq. 8-10). Plain Python over floats and numpy
+arrays, compiled by numba when available (``ecu.jit``). The equations are documented in
+``ecu.physics`` and ``ecu.observer``; these functions only evaluate them. The plant emulator
+has its own kernel (``sim_bus.plant_kernels``) and shares only ``orifice_flow``, the same
+physical fact.
 """
 
 from __future__ import annotations
@@ -85,46 +86,6 @@ def load_basis_into(kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray, y: 
     """out = φ(y)."""
     for i in range(out.shape[0]):
         out[i] = load_term(kinds[i], gains[i], rates[i], y)
-
-
-@njit
-def plant_steps(x: np.ndarray, n: int, h: float, supply_open: bool, exhaust_open: bool,
-                c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
-                theta: np.ndarray, totals: np.ndarray) -> None:
-    """n explicit-Euler steps of eq. (1) (mass form) with the valves held.
-
-    x = [y, v, z, m_A, m_B] is updated in place; totals += [supplied, exhausted, vented] kg.
-    z is advanced by the exact solution of (1c) for the step's v; end stops are inelastic.
-    """
-    y, v, z, m_a, m_b = x[0], x[1], x[2], x[3], x[4]
-    for _ in range(n):
-        v_a = c[V_A0] + c[AREA_A] * y
-        v_b = c[V_B0] - c[AREA_B] * y
-        p_a = m_a * c[RT] / v_a
-        p_b = m_b * c[RT] / v_b
-        w_s = orifice_flow(c, SUPPLY, c[P_S], p_a) if supply_open else 0.0
-        w_e = orifice_flow(c, EXHAUST, p_a, c[P_0]) if exhaust_open else 0.0
-        w_r = orifice_flow(c, VENT, c[P_0], p_b)
-        force = (-load_force(kinds, gains, rates, theta, y) - c[DAMPING] * v - c[FRICTION] * z
-                 + c[AREA_A] * p_a - c[AREA_B] * p_b - c[AREA_ROD] * c[P_0])
-        y_new = y + h * v
-        v_new = v + h * force / c[MASS]
-        if v != 0.0:
-            s = 1.0 if v > 0.0 else -1.0
-            z = s + (z - s) * math.exp(-c[FRICTION_RATE] * abs(v) * h)
-        if y_new <= 0.0:
-            y_new = 0.0
-            v_new = max(v_new, 0.0)
-        elif y_new >= c[STROKE]:
-            y_new = c[STROKE]
-            v_new = min(v_new, 0.0)
-        y, v = y_new, v_new
-        m_a += h * (w_s - w_e)
-        m_b += h * w_r
-        totals[0] += h * w_s
-        totals[1] += h * w_e
-        totals[2] += h * w_r
-    x[0], x[1], x[2], x[3], x[4] = y, v, z, m_a, m_b
 
 
 @njit

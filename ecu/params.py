@@ -224,6 +224,95 @@ class SafetyParams:
 
 
 @dataclass(frozen=True)
+class FrictionEffect:
+    """The piston seal's friction in the emulated actuator."""
+
+    model: str = field(default="presliding", metadata={
+        "choices": ("presliding", "stick_slip"),
+        "doc": "presliding: the paper's eq. (1c) with F and K_z of the actuator section; "
+        "stick_slip: static friction, Stribeck curve down to Coulomb, viscous D (Karnopp)"})
+    static_friction_n: float | None = field(default=None, metadata=_num(
+        0.0, 1e5, "N", False, "stick_slip: break-away force F_s >= coulomb_friction_n "
+        "(default: 1.5 x coulomb_friction_n)"))
+    stribeck_velocity_m_s: float = field(default=0.01, metadata=_num(
+        0.0, 10.0, "m/s", True, "stick_slip: F_c + (F_s - F_c) exp(-(v/v_s)^2)"))
+
+
+@dataclass(frozen=True)
+class AirEffect:
+    """The chamber air in the emulated actuator."""
+
+    polytropic_exponent: float = field(default=1.0, metadata=_num(
+        1.0, 1.4, "", False, "n of dp/dt = n/V (R T0 w - p dV/dt); 1.0 = the paper's isothermal, "
+        "1.4 = adiabatic"))
+
+
+@dataclass(frozen=True)
+class ValveEffect:
+    """The solenoid valves of the emulated actuator."""
+
+    supply_lag_s: float = field(default=0.0, metadata=_num(
+        0.0, 0.05, "s", False, "first-order opening/closing time constant after the delay"))
+    exhaust_lag_s: float = field(default=0.0, metadata=_num(
+        0.0, 0.05, "s", False, "first-order opening/closing time constant after the delay"))
+    delay_jitter_s: float = field(default=0.0, metadata=_num(
+        0.0, 0.01, "s", False, "each switching edge acts after its delay + U(-j, +j), seeded"))
+
+
+@dataclass(frozen=True)
+class SupplyEffect:
+    """The air supply of the emulated actuator."""
+
+    line_volume_m3: float = field(default=0.0, metadata=_num(
+        0.0, 0.1, "m^3", False, "volume between the reservoir restriction and the supply valve; "
+        "0 = an ideal source at supply_pressure_pa (the paper)"))
+    feed_cda_m2: float = field(default=2.0e-5, metadata=_num(
+        0.0, 1e-3, "m^2", True, "C_d A of the restriction that refills the line from the "
+        "reservoir at supply_pressure_pa"))
+
+
+@dataclass(frozen=True)
+class LoadEffect:
+    """The clutch spring of the emulated actuator."""
+
+    table: tuple[tuple[float, ...], ...] = field(default=(), metadata={
+        "doc": "[[position_mm, force_n], ...] with increasing positions, interpolated linearly "
+        "(held flat beyond the ends); empty = the load section's phi(y)^T theta"})
+
+
+@dataclass(frozen=True)
+class SensorEffect:
+    """The position sensor of the emulated actuator (its noise is the sensor section's)."""
+
+    resolution_m: float = field(default=0.0, metadata=_num(
+        0.0, 0.001, "m", False, "quantisation step of the reported position; 0 = none"))
+    drift_m_per_s: float = field(default=0.0, metadata=_num(
+        -0.01, 0.01, "m/s", False, "slow offset growing linearly with time"))
+
+
+@dataclass(frozen=True)
+class PlantEffects:
+    """How the emulated truck actuator differs from the paper's eq. (1), the ECU's design model.
+
+    Read by the plant emulator only (``sim_bus.plant``); every default is the paper's
+    behaviour, so a file without this section emulates the paper's actuator."""
+
+    friction: FrictionEffect = field(default_factory=FrictionEffect)
+    air: AirEffect = field(default_factory=AirEffect)
+    valves: ValveEffect = field(default_factory=ValveEffect)
+    supply: SupplyEffect = field(default_factory=SupplyEffect)
+    load: LoadEffect = field(default_factory=LoadEffect)
+    sensor: SensorEffect = field(default_factory=SensorEffect)
+
+    @property
+    def structural(self) -> list[str]:
+        """The names of the effects that are not the paper's behaviour."""
+        default = PlantEffects()
+        return [f.name for f in dataclasses.fields(self)
+                if getattr(self, f.name) != getattr(default, f.name)]
+
+
+@dataclass(frozen=True)
 class ParameterSet:
     """Everything the plant (and, as its model, the ECU) needs."""
 
@@ -234,6 +323,7 @@ class ParameterSet:
     observer: ObserverParams
     controller: ControllerParams
     safety: SafetyParams = field(default_factory=SafetyParams)
+    effects: PlantEffects = field(default_factory=PlantEffects)
     source: str = field(default="<defaults>", compare=False, metadata={"internal": True})
 
 
@@ -299,6 +389,22 @@ def _check_consistency(p: ParameterSet) -> None:
         raise ParameterError(src, "safety.pressure_expiry_samples", "must be at least 1")
     if sf.pressure_min_pa >= sf.pressure_max_pa:
         raise ParameterError(src, "safety.pressure_min_pa", "must be below pressure_max_pa")
+    fr = p.effects.friction
+    if fr.static_friction_n is not None and fr.static_friction_n < a.coulomb_friction_n:
+        raise ParameterError(src, "effects.friction.static_friction_n",
+                             f"{fr.static_friction_n} N is below actuator.coulomb_friction_n "
+                             f"({a.coulomb_friction_n} N)")
+    table = p.effects.load.table
+    if table:
+        if len(table) < 2:
+            raise ParameterError(src, "effects.load.table", "needs at least two points")
+        for i, point in enumerate(table):
+            if len(point) != 2:
+                raise ParameterError(src, f"effects.load.table[{i}]",
+                                     f"must be [position_mm, force_n], got {list(point)}")
+            if i and point[0] <= table[i - 1][0]:
+                raise ParameterError(src, f"effects.load.table[{i}]",
+                                     f"position {point[0]} mm does not increase")
 
 
 def _type_name(value: object) -> str:
@@ -398,9 +504,12 @@ def merge_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: 
         parts = dotted.split(".")
         node: Any = out
         for i, part in enumerate(parts[:-1]):
-            if not isinstance(node, dict) or part not in node:
-                raise ParameterError(source, ".".join(parts[: i + 1]), "unknown section in override")
-            node = node[part]
+            if not isinstance(node, dict):
+                raise ParameterError(source, ".".join(parts[:i]), "override inside a value that "
+                                     "is not a mapping")
+            # a section the file leaves out (all defaults) is created; an unknown one is then
+            # named by the validation with the keys known there
+            node = node.setdefault(part, {})
         if not isinstance(node, dict):
             raise ParameterError(source, dotted, "override of a key that is not in a mapping")
         node[parts[-1]] = value

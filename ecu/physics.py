@@ -1,4 +1,6 @@
-"""Physics shared by the plant emulator and the ECU's model of it: pure functions of floats.
+"""The ECU's design model of the actuator (the paper's eq. (1)): pure functions of floats.
+The plant emulator uses only its orifice coefficients (the same fact) and tabulates its
+φ(y)ᵀθ load when no load table is given.
 
 Sign convention (used everywhere in this project): y [m] is the piston position, 0 = clutch
 engaged, increasing as air enters chamber A. The clutch load F_load(y) = φ(y)ᵀθ ≥ 0 pushes

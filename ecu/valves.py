@@ -26,9 +26,18 @@ class ValveDelayLine:
         self.supply_queue: deque[tuple[int, bool]] = deque()
         self.exhaust_queue: deque[tuple[int, bool]] = deque()
 
-    def command(self, tick: int, supply: bool, exhaust: bool) -> None:
-        self.supply_queue.append((tick + self.supply_delay_ticks, bool(supply)))
-        self.exhaust_queue.append((tick + self.exhaust_delay_ticks, bool(exhaust)))
+    def command(self, tick: int, supply: bool, exhaust: bool,
+                supply_jitter_ticks: int = 0, exhaust_jitter_ticks: int = 0) -> None:
+        """Record a command given at ``tick``; a jitter (plant emulator only) lengthens or
+        shortens this command's delay, never below zero and never overtaking an earlier
+        command of the same valve."""
+        for queue, delay, jitter, value in (
+                (self.supply_queue, self.supply_delay_ticks, supply_jitter_ticks, supply),
+                (self.exhaust_queue, self.exhaust_delay_ticks, exhaust_jitter_ticks, exhaust)):
+            due = tick + max(0, delay + jitter)
+            if queue and queue[-1][0] > due:
+                due = queue[-1][0]
+            queue.append((due, bool(value)))
 
     def advance(self, tick: int) -> tuple[bool, bool]:
         sq, eq = self.supply_queue, self.exhaust_queue

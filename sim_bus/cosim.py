@@ -124,8 +124,6 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
     stuck_changes = [round(t * NS) for t in injector.change_times()]
     end_ns = round(scenario.duration_s * NS)
     seq = 0
-    friction = plant_params.actuator.coulomb_friction_n
-    damping = plant_params.actuator.damping_n_s_per_m
     trace = TraceBuilder()
 
     def send(sender: str, frames: list[Frame], t_ns: int) -> None:
@@ -157,7 +155,7 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
             "theta2_hat": theta[1] if len(theta) > 1 else math.nan,
             "supply": float(ecu_node.supply), "exhaust": float(ecu_node.exhaust),
             "mode": float(ecu_node.mode()),
-            "load_force_n": plant.physics.load.force(y) + damping * plant.v + friction * plant.z,
+            "load_force_n": plant.load_and_friction_force_n(),
             "load_force_hat_n": core.observer.load_and_friction_force_n(y),
         })
 

@@ -1,26 +1,38 @@
-"""The plant emulator: the paper's 5th-order simulation model of the clutch actuator.
+"""The plant emulator: the truck actuator, a superset of the paper's eq. (1).
 
-Equations (paper eq. (1a)-(1e), physical sign of the load, see ``ecu.physics``)::
+With every ``effects`` setting at its default this is the paper's 5th-order simulation model
+(physical sign of the load, see ``ecu.physics``)::
 
     dy/dt     = v
-    M·dv/dt   = -φ(y)ᵀθ - D·v - F·z + A_A·p_A - A_B·p_B - A_0·P_0
+    M·dv/dt   = -F_load(y) - D·v - F·z + A_A·p_A - A_B·p_B - A_0·P_0
     (F/K_z)·dz/dt = v - |v|·z
-    dm_A/dt   = w_v(p_A, u(t - τ))            p_A = m_A·R·T0 / V_A(y)
-    dm_B/dt   = w_r(p_B)                       p_B = m_B·R·T0 / V_B(y)
+    dp_A/dt   = n/V_A(y)·(R·T0·w_v - p_A·A_A·v)         V_A(y) = V_A0 + A_A·y
+    dp_B/dt   = n/V_B(y)·(R·T0·w_r + p_B·A_B·v)         V_B(y) = V_B0 - A_B·y
+    dm_A/dt = w_v,  dm_B/dt = w_r                        (air bookkeeping)
 
-The pressure equations (1d)-(1e) are integrated in their mass form (eq. (2)-(3) and (6d)-(6e)
-of the paper, the same model): the air mass then changes by exactly the integrated valve
-flow, step by step. Integration is explicit Euler at ``simulation.integration_step_s``
-(0.1 ms by default; the loop is ``ecu.kernels.plant_steps``), except the pre-sliding
-state z: for the step's velocity v it is advanced by the exact solution of the linear equation (1c),
-``z ← sgn(v) + (z - sgn(v))·exp(-(K_z/F)·|v|·h)``, because K_z/F·|v|·h exceeds 2 (explicit
-Euler unstable) at piston speeds above ~0.4 m/s.
+with n = 1 (isothermal) and F_load(y) = φ(y)ᵀθ of the parameter file. The effects of a real
+truck actuator (``effects`` section of the parameters, ``ecu.params.PlantEffects``):
 
-Valves: a command set at time t acts at t + 2 ms (supply) / t + 3.5 ms (exhaust); a valve
-in ``stuck`` (fault injection) is open or closed whatever it is commanded.
-End stops at y = 0 and y = stroke: inelastic, velocity into the stop set to zero.
-Sensors: position and both pressures with seeded white noise, sampled every 1 ms
-(sample-and-hold).
+* friction ``stick_slip`` (Karnopp): at v = 0 the seal holds the piston while the net force
+  |F_net| ≤ F_s; moving, the friction is sgn(v)·(F_c + (F_s - F_c)·exp(-(v/v_s)²)) + D·v, and
+  a velocity that crosses zero sticks. (The default is the paper's pre-sliding model.)
+* air: polytropic exponent n in [1.0, 1.4] in the pressure equations above.
+* valves: each switching edge acts after its delay + a seeded jitter U(-j, +j); the opening
+  a in [0, 1] follows the delayed command u with a first-order lag, da/dt = (u - a)/τ, and
+  the flow is a·q(p_up, p_down).
+* supply: a line of volume V_L between a restriction C_dA_feed (fed from the reservoir at
+  P_S) and the supply valve, dp_L/dt = R·T0/V_L·(q_feed(P_S → p_L) - w_s): the supply
+  pressure sags while the valve is open and recovers.
+* clutch load: a table of (position, force) points, linearly interpolated; without one, the
+  parameter file's φ(y)ᵀθ tabulated at 0.05 mm.
+* sensor: the reported position is quantise(y + drift·t + noise) with the resolution step.
+
+Integration is explicit Euler at ``simulation.integration_step_s`` (0.1 ms; the loop is
+``sim_bus.plant_kernels.actuator_steps``), except the pre-sliding state z, advanced by the
+exact solution of (1c) for the step's v (K_z/F·|v|·h exceeds 2 above ~0.4 m/s).
+End stops at y = 0 and y = stroke: inelastic, velocity into the stop set to zero. A valve in
+``stuck`` (fault injection) is open or closed whatever it is commanded. Sensors: position
+and chamber-A pressure with seeded white noise, sampled every 1 ms (sample-and-hold).
 
 Co-simulation shape (as FMI): ``set_inputs``, ``do_step(t, h)``, ``outputs``,
 ``get_state`` / ``set_state``. The master computes t = t0 + k·h.
@@ -34,10 +46,51 @@ from typing import Any
 
 import numpy as np
 
-from ecu.kernels import plant_steps
 from ecu.params import ParameterSet
-from ecu.physics import ActuatorPhysics
+from ecu.physics import ClutchLoad, orifice_coefficients
 from ecu.valves import ValveDelayLine
+from sim_bus import plant_kernels as pk
+
+#: spacing of the table a φ(y)ᵀθ load is tabulated at [m]
+LOAD_TABLE_STEP_M = 5e-5
+
+
+def actuator_constants(params: ParameterSet) -> np.ndarray:
+    """The kernel's constants vector (layout in ``sim_bus.plant_kernels``)."""
+    a, fx = params.actuator, params.effects
+    c = np.zeros(pk.N_CONSTANTS)
+    c[pk.MASS], c[pk.AREA_A], c[pk.AREA_B], c[pk.AREA_ROD] = (
+        a.mass_kg, a.area_a_m2, a.area_b_m2, a.area_rod_m2)
+    c[pk.V_A0], c[pk.V_B0], c[pk.STROKE] = a.volume_a0_m3, a.volume_b0_m3, a.stroke_m
+    c[pk.DAMPING], c[pk.COULOMB] = a.damping_n_s_per_m, a.coulomb_friction_n
+    c[pk.FRICTION_RATE] = a.presliding_stiffness_n_per_m / a.coulomb_friction_n
+    fr = fx.friction
+    c[pk.STICK_SLIP] = 1.0 if fr.model == "stick_slip" else 0.0
+    c[pk.STATIC] = (fr.static_friction_n if fr.static_friction_n is not None
+                    else 1.5 * a.coulomb_friction_n)
+    c[pk.STRIBECK_V] = fr.stribeck_velocity_m_s
+    rt = a.gas_constant_j_per_kg_k * a.temperature_k
+    c[pk.P_S], c[pk.P_0], c[pk.RT] = a.supply_pressure_pa, a.ambient_pressure_pa, rt
+    c[pk.N_POLY] = fx.air.polytropic_exponent
+    c[pk.LAG_S], c[pk.LAG_E] = fx.valves.supply_lag_s, fx.valves.exhaust_lag_s
+    c[pk.LINE_VOLUME] = fx.supply.line_volume_m3
+    for offset, cda in ((pk.SUPPLY, a.supply_valve_cda_m2), (pk.EXHAUST, a.exhaust_valve_cda_m2),
+                        (pk.VENT, a.vent_cda_m2), (pk.FEED, fx.supply.feed_cda_m2)):
+        c[offset:offset + 6] = orifice_coefficients(cda, a.gas_constant_j_per_kg_k,
+                                                    a.temperature_k, a.heat_capacity_ratio)
+    return c
+
+
+def load_table(params: ParameterSet) -> tuple[np.ndarray, np.ndarray]:
+    """The clutch load curve as (positions [m], forces [N]): the effects table, or the
+    parameter file's φ(y)ᵀθ tabulated every LOAD_TABLE_STEP_M over the stroke."""
+    table = params.effects.load.table
+    if table:
+        return (np.array([p[0] * 1e-3 for p in table]), np.array([p[1] for p in table]))
+    load = ClutchLoad(params.load)
+    ys = np.linspace(0.0, params.actuator.stroke_m,
+                     round(params.actuator.stroke_m / LOAD_TABLE_STEP_M) + 1)
+    return ys, np.array([load.force(float(y)) for y in ys])
 
 
 class PlantDivergedError(RuntimeError):
@@ -69,38 +122,42 @@ class PlantSnapshot:
     """The complete plant state, for get_state / set_state (checkpoint, replay)."""
 
     tick: int
-    y_m: float
-    v_m_s: float
-    z: float
-    m_a_kg: float
-    m_b_kg: float
+    x: tuple[float, ...]
+    totals: tuple[float, float, float]
     valves: tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]
+    last_command: tuple[bool, bool]
     y_measured_m: float
     p_a_measured_pa: float
     rng_state: dict[str, Any] = field(compare=False)
-    supplied_kg: float = 0.0
-    exhausted_kg: float = 0.0
-    vented_kg: float = 0.0
+    jitter_rng_state: dict[str, Any] = field(compare=False)
 
 
 class ClutchPlant:
-    """The actuator: the 5th-order model with valves, delays, end stops and noisy sensors."""
+    """The truck actuator: eq. (1) and the ``effects``, valves, delays, end stops, sensors."""
 
     def __init__(self, params: ParameterSet, seed: int = 0, noise: bool = True,
                  y0_m: float = 0.0, z0: float = 0.0) -> None:
         self.params = params
-        self.physics = ActuatorPhysics(params.actuator, params.load)
-        a = params.actuator
+        a, fx = params.actuator, params.effects
         self.dt = params.simulation.integration_step_s
+        self.constants = actuator_constants(params)
+        self.load_y, self.load_f = load_table(params)
+        self.rt = a.gas_constant_j_per_kg_k * a.temperature_k
         self.valves = ValveDelayLine(round(a.supply_delay_s / self.dt),
                                      round(a.exhaust_delay_s / self.dt))
+        self.jitter_ticks = round(fx.valves.delay_jitter_s / self.dt)
         self.sample_ticks = round(params.sensor.sample_period_s / self.dt)
         self.noise = noise
         self.position_sigma_m = math.sqrt(params.sensor.position_noise_variance_m2)
         self.pressure_sigma_pa = math.sqrt(params.sensor.pressure_noise_variance_pa2)
+        self.resolution_m = fx.sensor.resolution_m
+        self.drift_m_per_s = fx.sensor.drift_m_per_s
         self.rng = np.random.default_rng(seed)
-        self.x = np.zeros(5)  # [y, v, z, m_A, m_B]
+        # the valve-delay jitter has its own stream: it never shifts the sensor noise
+        self.jitter_rng = np.random.default_rng([seed, 0x7A1E])
+        self.x = np.zeros(pk.N_STATES)
         self.totals = np.zeros(3)  # integrated supply, exhaust and vent flow [kg]
+        self._last_command = (False, False)
         #: a valve stuck open (True) or closed (False) whatever it is commanded; None: follows
         self.stuck: dict[str, bool | None] = {"supply": None, "exhaust": None}
         self.tick = 0
@@ -108,10 +165,10 @@ class ClutchPlant:
 
     # ----------------------------------------------------------------- state
     def set_equilibrium(self, y_m: float, z: float = 0.0) -> None:
-        """Put the piston at rest at ``y_m`` with pre-sliding state ``z`` in [-1, 1].
+        """Put the piston at rest at ``y_m`` with friction state ``z`` in [-1, 1].
 
         p_B = P_0 and p_A balances the load and the friction force F·z:
-        A_A·p_A = φ(y)ᵀθ + F·z + A_A·P_0. z = +1 is a piston that was pushed up to y_m and
+        A_A·p_A = F_load(y) + F·z + A_A·P_0. z = +1 is a piston that was pushed up to y_m and
         stopped there (the usual way a held position is reached), z = -1 one that came down.
         """
         a = self.params.actuator
@@ -119,21 +176,28 @@ class ClutchPlant:
             raise ValueError(f"initial position {y_m} m is outside the stroke [0, {a.stroke_m}]")
         if not -1.0 <= z <= 1.0:
             raise ValueError(f"pre-sliding state z = {z} is outside [-1, 1]")
-        ph = self.physics
-        self.y = y_m
-        self.v = 0.0
-        self.z = z
-        p_a = ph.holding_pressure_a(y_m) + a.coulomb_friction_n * z / a.area_a_m2
-        self.m_a = p_a * ph.volume_a(y_m) / ph.rt
-        self.m_b = a.ambient_pressure_pa * ph.volume_b(y_m) / ph.rt
+        x = self.x
+        x[:] = 0.0
+        x[pk.Y], x[pk.Z] = y_m, z
+        x[pk.P_A] = self.load_force(y_m) / a.area_a_m2 + a.ambient_pressure_pa \
+            + a.coulomb_friction_n * z / a.area_a_m2
+        x[pk.P_B] = a.ambient_pressure_pa
+        x[pk.M_A] = x[pk.P_A] * self.volume_a(y_m) / self.rt
+        x[pk.M_B] = x[pk.P_B] * self.volume_b(y_m) / self.rt
+        x[pk.P_LINE] = a.supply_pressure_pa
         self._sample()
 
     # the state, as named attributes over the kernel's array
-    y = property(lambda self: float(self.x[0]), lambda self, v: self.x.__setitem__(0, v))
-    v = property(lambda self: float(self.x[1]), lambda self, v: self.x.__setitem__(1, v))
-    z = property(lambda self: float(self.x[2]), lambda self, v: self.x.__setitem__(2, v))
-    m_a = property(lambda self: float(self.x[3]), lambda self, v: self.x.__setitem__(3, v))
-    m_b = property(lambda self: float(self.x[4]), lambda self, v: self.x.__setitem__(4, v))
+    y = property(lambda self: float(self.x[pk.Y]), lambda self, v: self.x.__setitem__(pk.Y, v))
+    v = property(lambda self: float(self.x[pk.V]), lambda self, v: self.x.__setitem__(pk.V, v))
+    z = property(lambda self: float(self.x[pk.Z]), lambda self, v: self.x.__setitem__(pk.Z, v))
+    p_a = property(lambda self: float(self.x[pk.P_A]),
+                   lambda self, v: self.x.__setitem__(pk.P_A, v))
+    p_b = property(lambda self: float(self.x[pk.P_B]),
+                   lambda self, v: self.x.__setitem__(pk.P_B, v))
+    m_a = property(lambda self: float(self.x[pk.M_A]))
+    m_b = property(lambda self: float(self.x[pk.M_B]))
+    supply_line_pa = property(lambda self: float(self.x[pk.P_LINE]))
     supplied_kg = property(lambda self: float(self.totals[0]))
     exhausted_kg = property(lambda self: float(self.totals[1]))
     vented_kg = property(lambda self: float(self.totals[2]))
@@ -143,35 +207,65 @@ class ClutchPlant:
         """Plant time [s] = tick · integration step."""
         return self.tick * self.dt
 
-    @property
-    def p_a(self) -> float:
-        return self.m_a * self.physics.rt / self.physics.volume_a(self.y)
+    def volume_a(self, y: float) -> float:
+        """V_A(y) = V_A0 + A_A·y [m³]."""
+        return self.params.actuator.volume_a0_m3 + self.params.actuator.area_a_m2 * y
 
-    @property
-    def p_b(self) -> float:
-        return self.m_b * self.physics.rt / self.physics.volume_b(self.y)
+    def volume_b(self, y: float) -> float:
+        """V_B(y) = V_B0 - A_B·y [m³]."""
+        return self.params.actuator.volume_b0_m3 - self.params.actuator.area_b_m2 * y
+
+    def load_force(self, y: float) -> float:
+        """The clutch load F_load(y) [N], pushing towards y = 0."""
+        return float(pk.table_load(self.load_y, self.load_f, y))
+
+    def friction_force(self) -> float:
+        """Friction + viscous damping [N] now (for a stick-slip seal at rest: 0, it holds
+        whatever the net force is, up to F_s)."""
+        return float(pk.friction_force(self.constants, self.v, self.z))
+
+    def load_and_friction_force_n(self) -> float:
+        """F_load(y) + friction + D·v [N], the force the observer's φᵀθ̂ + D̂·v̂ + F·ẑ models;
+        a stick-slip seal at rest holds the net pressure force."""
+        if self.constants[pk.STICK_SLIP] and self.v == 0.0:
+            a = self.params.actuator
+            return (a.area_a_m2 * self.p_a - a.area_b_m2 * self.p_b
+                    - a.area_rod_m2 * a.ambient_pressure_pa)
+        return self.load_force(self.y) + self.friction_force()
 
     def get_state(self) -> PlantSnapshot:
         return PlantSnapshot(
-            tick=self.tick, y_m=self.y, v_m_s=self.v, z=self.z, m_a_kg=self.m_a,
-            m_b_kg=self.m_b, valves=self.valves.snapshot(),
+            tick=self.tick, x=tuple(float(v) for v in self.x),
+            totals=(self.supplied_kg, self.exhausted_kg, self.vented_kg),
+            valves=self.valves.snapshot(), last_command=self._last_command,
             y_measured_m=self.y_measured, p_a_measured_pa=self.p_a_measured,
-            rng_state=dict(self.rng.bit_generator.state), supplied_kg=self.supplied_kg,
-            exhausted_kg=self.exhausted_kg, vented_kg=self.vented_kg,
-        )
+            rng_state=dict(self.rng.bit_generator.state),
+            jitter_rng_state=dict(self.jitter_rng.bit_generator.state))
 
     def set_state(self, s: PlantSnapshot) -> None:
-        self.tick, self.y, self.v, self.z = s.tick, s.y_m, s.v_m_s, s.z
-        self.m_a, self.m_b = s.m_a_kg, s.m_b_kg
+        self.tick = s.tick
+        self.x[:] = s.x
+        self.totals[:] = s.totals
         self.valves.restore(s.valves)
+        self._last_command = s.last_command
         self.y_measured, self.p_a_measured = s.y_measured_m, s.p_a_measured_pa
         self.rng.bit_generator.state = s.rng_state
-        self.totals[:] = (s.supplied_kg, s.exhausted_kg, s.vented_kg)
+        self.jitter_rng.bit_generator.state = s.jitter_rng_state
 
     # ----------------------------------------------------------------- co-simulation
     def set_inputs(self, supply: bool, exhaust: bool) -> None:
-        """Command the valves now; each acts after its response delay."""
-        self.valves.command(self.tick, supply, exhaust)
+        """Command the valves now; each acts after its response delay (and, with
+        ``effects.valves.delay_jitter_s``, a seeded jitter on every switching edge)."""
+        supply, exhaust = bool(supply), bool(exhaust)
+        jitter = [0, 0]
+        if self.jitter_ticks:
+            for i, (new, old) in enumerate(zip((supply, exhaust), self._last_command,
+                                               strict=True)):
+                if new != old:
+                    jitter[i] = int(self.jitter_rng.integers(-self.jitter_ticks,
+                                                             self.jitter_ticks + 1))
+        self._last_command = (supply, exhaust)
+        self.valves.command(self.tick, supply, exhaust, jitter[0], jitter[1])
 
     def do_step(self, t: float, h: float) -> None:
         """Advance from ``t`` (must be the plant's time) to ``t + h`` (a multiple of the step)."""
@@ -182,7 +276,6 @@ class ClutchPlant:
             raise CoSimulationError(
                 f"step h = {h} s is not a positive multiple of the integration step {self.dt} s")
         end = self.tick + n
-        ph = self.physics
         while self.tick < end:
             supply_open, exhaust_open = self.valves.advance(self.tick)
             stuck_supply, stuck_exhaust = self.stuck["supply"], self.stuck["exhaust"]
@@ -192,8 +285,8 @@ class ClutchPlant:
                 exhaust_open = stuck_exhaust
             next_sample = (self.tick // self.sample_ticks + 1) * self.sample_ticks
             stop = min(end, next_sample, self.valves.next_change(self.tick))
-            plant_steps(self.x, stop - self.tick, self.dt, supply_open, exhaust_open,
-                        ph.constants, *ph.load.kernel_basis, ph.load.theta, self.totals)
+            pk.actuator_steps(self.x, stop - self.tick, self.dt, supply_open, exhaust_open,
+                              self.constants, self.load_y, self.load_f, self.totals)
             self.tick = stop
             if stop == next_sample:
                 self._check(self.t)
@@ -208,18 +301,20 @@ class ClutchPlant:
 
     # ----------------------------------------------------------------- internals
     def _sample(self) -> None:
+        y = self.y + self.drift_m_per_s * self.t
+        p_a = self.p_a
         if self.noise:
-            self.y_measured = self.y + self.position_sigma_m * float(self.rng.standard_normal())
-            self.p_a_measured = self.p_a + self.pressure_sigma_pa * float(
-                self.rng.standard_normal())
-        else:
-            self.y_measured = self.y
-            self.p_a_measured = self.p_a
+            y += self.position_sigma_m * float(self.rng.standard_normal())
+            p_a += self.pressure_sigma_pa * float(self.rng.standard_normal())
+        if self.resolution_m > 0.0:
+            y = round(y / self.resolution_m) * self.resolution_m
+        self.y_measured = y
+        self.p_a_measured = p_a
 
     def _check(self, t: float) -> None:
         """Raise PlantDivergedError if a state left its domain (checked every sample)."""
-        checks = (("y", self.y), ("v", self.v), ("z", self.z),
-                  ("m_A", self.m_a), ("m_B", self.m_b))
+        checks = (("y", self.y), ("v", self.v), ("z", self.z), ("p_A", self.p_a),
+                  ("p_B", self.p_b), ("m_A", self.m_a), ("m_B", self.m_b))
         for name, value in checks:
             if not math.isfinite(value):
                 raise PlantDivergedError(f"plant state {name} = {value} at t = {t:.4f} s")

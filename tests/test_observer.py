@@ -52,7 +52,7 @@ def test_velocity_and_position_errors_shrink_and_pressure_converges_under_excita
     obs = AdaptiveObserver(params, 0.004, theta0=params.load.theta,
                            d0=params.actuator.damping_n_s_per_m)
     obs.state.z = 1.0
-    obs.state.m_a_kg = plant.m_a + 40e3 * plant.physics.volume_a(0.004) / plant.physics.rt
+    obs.state.m_a_kg = plant.m_a + 40e3 * plant.volume_a(0.004) / plant.rt
     err = np.array(excite(params, obs, plant, 960, PATTERN))
     assert err[0, 2] == pytest.approx(40e3, rel=0.05)
     # at rest friction hides the pressure error; each pulse removes part of it

@@ -90,7 +90,7 @@ def test_overrides_apply_and_are_validated() -> None:
         load_parameters(overrides={"actuator.mass_kg": -1})
     with pytest.raises(ParameterError, match=r"actuator\.massa: unknown key"):
         load_parameters(overrides={"actuator.massa": 1})
-    with pytest.raises(ParameterError, match=r"nosection: unknown section"):
+    with pytest.raises(ParameterError, match=r"nosection: unknown key"):
         load_parameters(overrides={"nosection.x": 1})
     with pytest.raises(ParameterError, match=r"section\.key=value"):
         parse_override("actuator.mass_kg")

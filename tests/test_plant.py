@@ -93,7 +93,7 @@ def test_holding_pressure_is_the_static_force_balance(params: ParameterSet, y_mm
     assert abs(plant.y - y_mm * MS) < 1e-9
     # 2 % less air and the same piston is no longer held: it moves by more than 10 µm
     plant = ClutchPlant(params, noise=False, y0_m=y_mm * MS)
-    plant.m_a *= 0.98
+    plant.p_a *= 0.98  # isothermal: 2 % less air is 2 % less pressure
     for k in range(500):
         plant.do_step(k * MS, MS)
     assert plant.y < y_mm * MS - 10e-6

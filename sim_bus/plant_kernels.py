@@ -1,0 +1,130 @@
+"""The truck actuator's numerical kernel: the plant emulator's own 0.1 ms explicit-Euler loop.
+
+It shares with the ECU only what is the same physical fact: the orifice (valve) flow
+equation, ``ecu.kernels.orifice_flow``. Everything else (friction, chamber air, valve
+dynamics, supply line, clutch load, end stops) is written here for the emulated actuator,
+a superset of the paper's eq. (1); the equations are in ``sim_bus.plant``.
+
+State vector ``x`` (SI units)::
+
+    Y, V, Z        position [m], velocity [m/s], pre-sliding state [-]
+    P_A, P_B       chamber pressures [Pa]
+    M_A, M_B       chamber air masses [kg] (bookkeeping: each changes by its integrated flow)
+    P_LINE         supply-line pressure upstream of the supply valve [Pa]
+    OPEN_S, OPEN_E valve openings in [0, 1] (first-order lag behind the delayed command)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ecu.jit import njit
+from ecu.kernels import orifice_flow
+
+Y, V, Z, P_A, P_B, M_A, M_B, P_LINE, OPEN_S, OPEN_E = range(10)
+N_STATES = 10
+
+# constants vector layout
+(MASS, AREA_A, AREA_B, AREA_ROD, V_A0, V_B0, STROKE, DAMPING, COULOMB, FRICTION_RATE,
+ STATIC, STRIBECK_V, STICK_SLIP, P_S, P_0, RT, N_POLY, LAG_S, LAG_E, LINE_VOLUME) = range(20)
+SUPPLY, EXHAUST, VENT, FEED = 20, 26, 32, 38  # offsets of the four orifices' coefficients
+N_CONSTANTS = 44
+
+
+@njit
+def table_load(ys: np.ndarray, fs: np.ndarray, y: float) -> float:
+    """The clutch load [N] at y [m]: linear interpolation in the table, flat beyond its ends."""
+    n = ys.shape[0]
+    if y <= ys[0]:
+        return fs[0]
+    if y >= ys[n - 1]:
+        return fs[n - 1]
+    lo, hi = 0, n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ys[mid] <= y:
+            lo = mid
+        else:
+            hi = mid
+    w = (y - ys[lo]) / (ys[hi] - ys[lo])
+    return fs[lo] + w * (fs[hi] - fs[lo])
+
+
+@njit
+def friction_force(c: np.ndarray, v: float, z: float) -> float:
+    """Seal friction + viscous damping [N] opposing the motion (not valid at stick, v = 0,
+    for the stick-slip model: there the friction is whatever holds the piston)."""
+    if c[STICK_SLIP] == 0.0:
+        return c[DAMPING] * v + c[COULOMB] * z
+    if v == 0.0:
+        return 0.0
+    s = 1.0 if v > 0.0 else -1.0
+    stribeck = c[COULOMB] + (c[STATIC] - c[COULOMB]) * math.exp(-(v / c[STRIBECK_V]) ** 2)
+    return s * stribeck + c[DAMPING] * v
+
+
+@njit
+def actuator_steps(x: np.ndarray, n: int, h: float, supply_cmd: bool, exhaust_cmd: bool,
+                   c: np.ndarray, load_y: np.ndarray, load_f: np.ndarray,
+                   totals: np.ndarray) -> None:
+    """n explicit-Euler steps of the truck actuator with the (delayed) valve commands held.
+
+    ``x`` is updated in place; totals += [supplied, exhausted, vented] kg.
+    """
+    y, v, z, p_a, p_b = x[Y], x[V], x[Z], x[P_A], x[P_B]
+    m_a, m_b, p_line, a_s, a_e = x[M_A], x[M_B], x[P_LINE], x[OPEN_S], x[OPEN_E]
+    u_s = 1.0 if supply_cmd else 0.0
+    u_e = 1.0 if exhaust_cmd else 0.0
+    k_s = 1.0 if c[LAG_S] == 0.0 else 1.0 - math.exp(-h / c[LAG_S])
+    k_e = 1.0 if c[LAG_E] == 0.0 else 1.0 - math.exp(-h / c[LAG_E])
+    n_poly = c[N_POLY]
+    for _ in range(n):
+        a_s += (u_s - a_s) * k_s
+        a_e += (u_e - a_e) * k_e
+        v_a = c[V_A0] + c[AREA_A] * y
+        v_b = c[V_B0] - c[AREA_B] * y
+        w_s = a_s * orifice_flow(c, SUPPLY, p_line, p_a) if a_s > 0.0 else 0.0
+        w_e = a_e * orifice_flow(c, EXHAUST, p_a, c[P_0]) if a_e > 0.0 else 0.0
+        w_r = orifice_flow(c, VENT, c[P_0], p_b)
+        pressure_force = (c[AREA_A] * p_a - c[AREA_B] * p_b - c[AREA_ROD] * c[P_0]
+                          - table_load(load_y, load_f, y))
+        if c[STICK_SLIP] == 0.0:
+            # the paper's pre-sliding model, eq. (1b)-(1c); z by the exact solution of (1c)
+            v_new = v + h * (pressure_force - c[DAMPING] * v - c[COULOMB] * z) / c[MASS]
+            if v != 0.0:
+                s = 1.0 if v > 0.0 else -1.0
+                z = s + (z - s) * math.exp(-c[FRICTION_RATE] * abs(v) * h)
+        elif v == 0.0:
+            # stuck: the seal holds up to the break-away force F_s
+            if abs(pressure_force) <= c[STATIC]:
+                v_new = 0.0
+            else:
+                s = 1.0 if pressure_force > 0.0 else -1.0
+                v_new = h * (pressure_force - s * c[STATIC]) / c[MASS]
+        else:
+            v_new = v + h * (pressure_force - friction_force(c, v, z)) / c[MASS]
+            if v_new * v <= 0.0:
+                v_new = 0.0  # the velocity crossed zero: the seal sticks (Karnopp)
+        y_new = y + h * v
+        if y_new <= 0.0:
+            y_new = 0.0
+            v_new = max(v_new, 0.0)
+        elif y_new >= c[STROKE]:
+            y_new = c[STROKE]
+            v_new = min(v_new, 0.0)
+        # polytropic chambers: dp/dt = n/V (R T0 w - p dV/dt), n = 1 isothermal
+        p_a += h * n_poly / v_a * (c[RT] * (w_s - w_e) - p_a * c[AREA_A] * v)
+        p_b += h * n_poly / v_b * (c[RT] * w_r + p_b * c[AREA_B] * v)
+        if c[LINE_VOLUME] > 0.0:
+            w_feed = orifice_flow(c, FEED, c[P_S], p_line)
+            p_line += h * c[RT] / c[LINE_VOLUME] * (w_feed - w_s)
+        m_a += h * (w_s - w_e)
+        m_b += h * w_r
+        totals[0] += h * w_s
+        totals[1] += h * w_e
+        totals[2] += h * w_r
+        y, v = y_new, v_new
+    x[Y], x[V], x[Z], x[P_A], x[P_B] = y, v, z, p_a, p_b
+    x[M_A], x[M_B], x[P_LINE], x[OPEN_S], x[OPEN_E] = m_a, m_b, p_line, a_s, a_e

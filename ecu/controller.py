@@ -52,16 +52,21 @@ Choices the paper leaves open, and why:
   command 3.5 ms later. x3 and x1 are predicted to the moment the new command can act, with
   the air the commands already sent will still move (a Smith-predictor correction); the
   predicted x1 is kept within the end stops.
-* A valve that would move the piston away from the target is opened only when the piston's
-  coasting position x1 + ẏ·anticipation_s is already beyond the band (an overshoot to
-  anticipate); otherwise such a command comes from the load model's error (θ̂ far off
-  before the adaptation has converged), not from a control need.
+* The supply opens only while the piston's coasting position x1 + ẏ·anticipation_s is
+  short of the target by more than the hold band, the exhaust only while it is beyond the
+  target by more than that: a valve that would move the piston away from where it is
+  heading relative to the target (an exhaust while it rests or coasts short of it) comes
+  from the model's error (θ̂ far off before the adaptation has converged, friction or air
+  that is not the design model's), not from a control need. (Before, a command was let
+  through while the coasting position was merely inside the wider exit band, on the
+  target's far side: against a stick-slip seal the exhaust then dropped a piston that
+  rested 0.27 mm short of a 12 mm target and the cycle repeated.)
 * Detuning: a lightly damped or heavy actuator can fall into a limit cycle, supply and
   exhaust pulses alternating around the target at its mechanical period (~30 ms). Every
   ``detune_reversals`` reversals of the valve direction since the last new target multiply
-  k by ``detune_factor``; a new target restores it. (``python -m sim_bus campaign --runs 80``,
-  seeds 1000 / 5000: 17 / 11 failed steps without, 11 / 10 with 6 reversals, 8 / 8 with 4;
-  4 also leaves the Fig. 3 steps closer to the band, so 6.)
+  k by ``detune_factor``; a new target restores it. 2 reversals, one period of a cycle:
+  against a stick-slip seal with adiabatic air a cycle with 6 used up a third of the 100 ms
+  before its first detuning (the figures are in the parameter file).
 * Nudge: at rest outside the band with ξ3 inside the dead band (a wrong load model before
   the adaptation has converged, or friction holding the piston), one 1 ms pulse towards the
   target every ``nudge_interval_s``: position feedback with small pulses, whatever θ̂ says.
@@ -246,8 +251,8 @@ class SwitchedController:
         # would otherwise overshoot it: with the coasting position still short of the band,
         # such a command comes from the load model's error, not from a control need
         coast_m = u.x1_m + u.ydot_m_s * c.anticipation_s
-        supply = supply and coast_m < u.target_m + hold_exit
-        exhaust = exhaust and coast_m > u.target_m - hold_exit
+        supply = supply and coast_m < u.target_m - hold_enter
+        exhaust = exhaust and coast_m > u.target_m + hold_enter
         if (in_omega1 and not supply and not exhaust and error > hold_exit and at_rest
                 and self._samples_since_pulse >= self._nudge_samples
                 and u.committed_supply_j == 0.0 and u.committed_exhaust_j == 0.0):

@@ -322,7 +322,7 @@ class EcuNode:
                       "estimate diverged (%s): valves closed, observer reset, disarmed", why)
             self._latch(Fault.ESTIMATE_DIVERGED)
             return [self._closed(now, Mode.FAULT)]
-        self.not_following_now = self.not_following.check(t_s, self.core.observer.ydot_m_s)
+        self.not_following_now = self.not_following.check(t_s, self.core.observer.ydot_m_s, y_m)
         if self.not_following_now:
             if not self.latched & Fault.NOT_FOLLOWING:
                 self.counters.not_following += 1

@@ -221,6 +221,9 @@ class SafetyParams:
     not_following_speed_m_s: float = field(default=0.02, metadata=_num(
         0.0, 10.0, "m/s", True, "moving faster than this with the valves closed and settled: "
         "NOT_FOLLOWING"))
+    not_following_travel_m: float = field(default=0.001, metadata=_num(
+        0.0, 0.1, "m", False, "... and travelled this far that way (more than a stick-slip "
+        "jump)"))
 
 
 @dataclass(frozen=True)

@@ -151,8 +151,13 @@ class NotFollowingMonitor:
     command's time plus the longest valve delay and the bus latency). Once the supply has
     been off for ``not_following_settle_s`` longer, the piston must not rise faster than
     ``not_following_speed_m_s``; once the exhaust has, it must not fall faster. A speed
-    beyond that on ``samples_needed`` consecutive samples means air is flowing that the
+    beyond that on ``samples_needed`` consecutive samples, over which the piston has also
+    travelled ``not_following_travel_m`` in that direction, means air is flowing that the
     ECU did not command (a valve stuck open, a burst line): the actuator is not following.
+    The travel condition tells it from a stick-slip jump: a seal that sticks and slips
+    releases the force difference between static and Coulomb friction, 2·(F_s - F_c)/k
+    ≈ 0.5 mm at the closed chamber's stiffness k, and stops again; a stuck-open valve drives
+    the piston to its end stop.
     """
 
     limits: SafetyParams
@@ -163,6 +168,7 @@ class NotFollowingMonitor:
     exhaust_off_since_s: float | None = None
     count: int = 0
     holdoff: int = 0
+    start_position_m: float = 0.0
 
     def gap(self) -> None:
         """Samples were lost (or none came for a while): the velocity filter needs a few
@@ -184,13 +190,21 @@ class NotFollowingMonitor:
     def _settled(self, off_since_s: float | None, t_s: float) -> bool:
         return off_since_s is not None and t_s - off_since_s >= self.limits.not_following_settle_s
 
-    def check(self, t_s: float, speed_m_s: float) -> bool:
-        """True while the piston has not followed the commands (after ``samples_needed``)."""
+    def check(self, t_s: float, speed_m_s: float, position_m: float) -> bool:
+        """True while the piston has not followed the commands: ``samples_needed``
+        consecutive samples too fast, and ``not_following_travel_m`` travelled since the
+        first of them (measured position [m], filtered speed [m/s])."""
         if self.holdoff > 0:
             self.holdoff -= 1
             return False
         limit = self.limits.not_following_speed_m_s
         rising = speed_m_s > limit and self._settled(self.supply_off_since_s, t_s)
         falling = speed_m_s < -limit and self._settled(self.exhaust_off_since_s, t_s)
-        self.count = self.count + 1 if rising or falling else 0
-        return self.count >= self.samples_needed
+        if not (rising or falling):
+            self.count = 0
+            return False
+        if self.count == 0:
+            self.start_position_m = position_m
+        self.count += 1
+        travel = (position_m - self.start_position_m) * (1.0 if rising else -1.0)
+        return self.count >= self.samples_needed and travel >= self.limits.not_following_travel_m

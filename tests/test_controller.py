@@ -147,12 +147,16 @@ def test_outside_the_area_the_hold_band_is_the_relaxed_one(params: ParameterSet)
 
 def test_no_valve_pushes_a_resting_piston_away_from_the_target(params: ParameterSet) -> None:
     """0.9 mm short, at rest, with air that the (wrong) load model calls too much: no
-    exhaust; a nudge towards the target instead. Moving fast towards it, exhaust is right."""
+    exhaust; a nudge towards the target instead. Moving so fast towards it that it coasts
+    past it by more than the hold band (x1 + ẏ·anticipation_s = 4.3 mm), exhaust is right;
+    coasting only up to it (90 mm/s: 4.0 mm), it is not."""
     too_much = holding_air_j(4.0e-3) + 3.0
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much))
     assert (out.mode, out.supply, out.exhaust) == (Mode.W1, True, False)
-    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=0.09))
+    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=0.12))
     assert (out.supply, out.exhaust) == (False, True)
+    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=0.09))
+    assert not out.exhaust
 
 
 def test_a_limit_cycle_detunes_the_gain_and_a_new_target_restores_it(

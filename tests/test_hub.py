@@ -12,7 +12,7 @@ import can
 import pytest
 
 from ecu.contract import frame_time_s
-from sim_bus.hub import Hub
+from sim_bus.hub import TIMER_RESOLUTION_S, Hub
 
 
 class HubThread:
@@ -229,8 +229,9 @@ def test_pacing_serialises_by_priority_and_takes_the_bit_time() -> None:
         # the first takes the wire at once; the rest wait and leave lowest identifier first
         assert [m.arbitration_id for m in got] == [0x700, 0x100, 0x200, 0x300, 0x500, 0x600]
         # a lower bound (what pacing guarantees, not a timing of this machine): each of the
-        # 6 frames is delivered at the end of its wire time
-        assert elapsed >= 6 * frame_time_s(8, bitrate, extended=False)
+        # 6 frames is delivered at the end of its wire time, the last one early by at most
+        # the hub's timer allowance
+        assert elapsed >= 6 * frame_time_s(8, bitrate, extended=False) - TIMER_RESOLUTION_S
     finally:
         tx.close()
         rx.shutdown()

@@ -39,26 +39,29 @@ def excite(params: ParameterSet, observer: AdaptiveObserver, plant: ClutchPlant,
 
 
 # short supply and exhaust pulses every 80 ms: the piston moves between ~4 and ~6 mm
-PATTERN = [item for k in range(0, 960, 80)
+PATTERN = [item for k in range(0, 2400, 80)
            for item in ((k, True, False), (k + 4, False, False), (k + 40, False, True),
                         (k + 45, False, False))]
 
 
 def test_velocity_and_position_errors_shrink_and_pressure_converges_under_excitation() -> None:
     """Theorem (paper section 3): ṽ, ỹ -> 0; with PE also m̃_A -> 0. With θ and D known
-    (adaptation off, so a pressure error cannot hide in θ̂), p̂_A starts 40 kPa off."""
+    (adaptation off, so a pressure error cannot hide in θ̂), p̂_A starts 40 kPa off. The air
+    estimate rests mostly on the integrated valve flow (l_m is small against l_v, see the
+    parameter file): each 80 ms cycle removes ~1/6 of the error."""
     params = load_parameters(overrides={"observer.gamma_theta": 0.0, "observer.gamma_d": 0.0})
     plant = ClutchPlant(params, noise=False, y0_m=0.004, z0=1.0)
     obs = AdaptiveObserver(params, 0.004, theta0=params.load.theta,
                            d0=params.actuator.damping_n_s_per_m)
     obs.state.z = 1.0
     obs.state.m_a_kg = plant.m_a + 40e3 * plant.volume_a(0.004) / plant.rt
-    err = np.array(excite(params, obs, plant, 960, PATTERN))
+    err = np.array(excite(params, obs, plant, 2400, PATTERN))
     assert err[0, 2] == pytest.approx(40e3, rel=0.05)
     # at rest friction hides the pressure error; each pulse removes part of it
     per_cycle = err[79::80, 2]
     assert np.all(np.diff(per_cycle) < 0)
-    assert err[-60:, 2].max() < 3e3  # p_A within 3 kPa once excited
+    assert np.all(per_cycle[1:] < 0.9 * per_cycle[:-1])
+    assert err[-60:, 2].max() < 1e3  # p_A within 1 kPa after 30 cycles
     # ṽ and ỹ shrink: the last cycle's worst errors are well below the first cycle's
     assert err[-80:, 1].max() < 0.5 * err[:80, 1].max()
     assert err[-80:, 0].max() < 0.5 * err[:80, 0].max()

@@ -43,12 +43,19 @@ sensor:
 simulation:
   integration_step_s: 1.0e-4           # [P] explicit Euler, 0.1 ms
 
-# The ECU's adaptive observer, eq. (8)-(10). Gains l_y, l_v, Gamma, gamma_D from the paper;
-# l_m sized from the error dynamics (the paper gives no value): a chamber-A mass
-# error is removed at lambda ~ l_m A_A R T0 / (V_A^2 l_v) ~ 50 1/s.
+# The ECU's adaptive observer, eq. (8)-(10). Gains l_y, Gamma, gamma_D from the paper.
+# l_v is 10x the paper's 2000: with l_v/M = 2000 1/s the velocity estimate follows the
+# measured velocity within ~0.5 ms whatever the model gets wrong. With the paper's gain it
+# lagged ~5 ms behind an actuator whose friction sticks and slips and whose air is not
+# isothermal: a quarter of the closed chamber's ~28 ms period, so the controller's damping
+# term acted a quarter period late and fed a limit cycle (0.5 mm around the target).
+# l_m (the paper gives none): a chamber-A mass error is removed at
+# lambda ~ l_m A_A R T0 / (V_A^2 l_v) ~ 5 1/s. The air estimate rests on the integrated
+# valve flow, not on the force balance that friction and load errors corrupt (10x this l_m
+# failed 29 of 540 steps against the plant effects, this one 5).
 observer:
   l_y_per_s: 10.0
-  l_v_n_s_per_m: 2000.0
+  l_v_n_s_per_m: 20000.0
   l_m_kg_m2: 4.0e-6
   gamma_theta: 0.1
   gamma_theta_area_factor: 30.0        # Gamma 30x in the 3-6 mm area
@@ -79,9 +86,12 @@ controller:
   # Stuck outside the band with xi3 ~ 0 (a wrong load model, friction): one pulse towards
   # the target per interval, long enough for the piston to answer a pulse (~1/omega ~ 5 ms).
   nudge_interval_s: 0.008
-  # A limit cycle around the target lowers its own gain: every 6 supply <-> exhaust
-  # reversals since the last new target, k x 0.7.
-  detune_reversals: 6
+  # A limit cycle around the target lowers its own gain: every 2 supply <-> exhaust
+  # reversals since the last new target (one period of a cycle, ~25-30 ms), k x 0.7.
+  # With 6 (the earlier value) a cycle lost a third of the 100 ms budget before the first
+  # detuning: against stick-slip friction with adiabatic air 12 of 360 steps failed, with 2
+  # none (6 effects configurations x 3 scenarios x 5 seeds: 1 of 900 failed).
+  detune_reversals: 2
   detune_factor: 0.7
   # Push away from the target only when the piston would coast past it within this time
   # (~2/omega of the closed chamber).
@@ -115,4 +125,6 @@ safety:
                                        # (a stroke against a wrong model lags ~3 mm)
   not_following_settle_s: 0.05         # a valve off 50 ms after its delay: its air has settled ...
   not_following_speed_m_s: 0.02        # ... rising (supply off) or falling (exhaust off) faster
-                                       # than 20 mm/s is not following
+                                       # than 20 mm/s ...
+  not_following_travel_m: 0.001        # ... and over 1 mm: NOT_FOLLOWING (a stick-slip jump
+                                       # is ~0.5 mm and stops)

@@ -1,0 +1,78 @@
+"""The ECU with its nominal parameter file against truck actuators that are not its design
+model: each plant effect alone and all together, on the shipped Fig. 3 scenarios and the
+area sequence, in virtual time. Every step must meet the requirement, no fault may latch,
+and no step may end in a limit cycle."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from sim_bus.cosim import run_cosimulation
+from sim_bus.report import judge_steps
+from sim_bus.scenario import load_scenario, scenario_parameters
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+# a linear-segment spring curve, 8-12 % below the design model's φ(y)ᵀθ (positions mm, N)
+WORN_SPRING = [[0.0, 0.0], [2.0, 2100.0], [4.0, 3000.0], [6.0, 3400.0], [8.0, 3500.0],
+               [12.0, 3300.0], [25.0, 2600.0]]
+EFFECTS: dict[str, dict[str, Any]] = {
+    "stick_slip": {"friction": {"model": "stick_slip", "static_friction_n": 150.0,
+                                "stribeck_velocity_m_s": 0.01}},
+    "adiabatic_air": {"air": {"polytropic_exponent": 1.4}},
+    "valve_lag": {"valves": {"supply_lag_s": 0.001, "exhaust_lag_s": 0.001}},
+    "delay_jitter": {"valves": {"delay_jitter_s": 0.0005}},
+    "supply_line": {"supply": {"line_volume_m3": 5e-4, "feed_cda_m2": 1e-5}},
+    "load_table": {"load": {"table": WORN_SPRING}},
+    "sensor": {"sensor": {"resolution_m": 6e-6, "drift_m_per_s": 1e-5}},
+}
+EFFECTS["stick_slip_and_adiabatic_air"] = {**EFFECTS["stick_slip"], **EFFECTS["adiabatic_air"]}
+EFFECTS["all_together"] = {
+    **EFFECTS["stick_slip"], **EFFECTS["adiabatic_air"],
+    "valves": {**EFFECTS["valve_lag"]["valves"], **EFFECTS["delay_jitter"]["valves"]},
+    **EFFECTS["supply_line"], **EFFECTS["load_table"], **EFFECTS["sensor"]}
+FILES = ("fig3-nominal.yaml", "fig3-perturbed.yaml", "area-sequence.yaml")
+SEEDS = (11, 12)  # not the seeds the gains were chosen with (1-3)
+
+
+def limit_cycle(t: np.ndarray, y: np.ndarray, supply: np.ndarray, exhaust: np.ndarray,
+                start_s: float, end_s: float) -> str | None:
+    """A limit cycle in [start_s, end_s): the valves alternating supply <-> exhaust more
+    than twice while the piston swings by more than 0.1 mm; None when there is none."""
+    window = (t >= start_s) & (t < end_s)
+    direction = np.where(supply[window] > 0, 1, np.where(exhaust[window] > 0, -1, 0))
+    moves = direction[direction != 0]
+    reversals = int(np.count_nonzero(np.diff(moves)))
+    swing_mm = float(np.ptp(y[window])) * 1e3 if window.any() else 0.0
+    if reversals > 2 and swing_mm > 0.1:
+        return f"{reversals} valve reversals, swing {swing_mm:.2f} mm in [{start_s}, {end_s}) s"
+    return None
+
+
+@pytest.mark.parametrize("effect", list(EFFECTS))
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_nominal_ecu_meets_every_step_against_the_effect(effect: str, seed: int) -> None:
+    failures = []
+    for name in FILES:
+        base = load_scenario(SCENARIOS / name)
+        scenario = dataclasses.replace(base, seed=seed, plant={"effects": EFFECTS[effect]})
+        plant, ecu = scenario_parameters(scenario)
+        assert plant.effects.structural and ecu.effects.structural == []
+        result = run_cosimulation(scenario, plant, ecu)
+        tr = result.trace
+        steps = judge_steps(scenario, tr["t_s"], tr["y_m"])
+        failures += [f"{name}: {s}" for s in steps if not s.passed]
+        if result.ecu_node.counters.latched_faults:
+            failures.append(f"{name}: {result.ecu_node.counters.as_dict()}")
+        ends = [p.t_s for p in scenario.reference[1:]] + [scenario.duration_s]
+        for step, end in zip(steps, ends, strict=True):
+            # the last 100 ms before the next request: the piston holds, no cycle
+            cycle = limit_cycle(tr["t_s"], tr["y_m"], tr["supply"], tr["exhaust"],
+                                max(step.t_s, end - 0.1), end)
+            if cycle:
+                failures.append(f"{name}: step at {step.t_s} s: {cycle}")
+    assert not failures, "\n".join(failures)

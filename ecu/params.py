@@ -309,10 +309,19 @@ class PlantEffects:
 
     @property
     def structural(self) -> list[str]:
-        """The names of the effects that are not the paper's behaviour."""
-        default = PlantEffects()
-        return [f.name for f in dataclasses.fields(self)
-                if getattr(self, f.name) != getattr(default, f.name)]
+        """The names of the effects that make this actuator differ from the paper's (a
+        setting that has no effect, like a static friction for the pre-sliding model, does
+        not count)."""
+        active = {
+            "friction": self.friction.model == "stick_slip",
+            "air": self.air.polytropic_exponent != 1.0,
+            "valves": bool(self.valves.supply_lag_s or self.valves.exhaust_lag_s
+                           or self.valves.delay_jitter_s),
+            "supply": self.supply.line_volume_m3 > 0.0,
+            "load": bool(self.load.table),
+            "sensor": bool(self.sensor.resolution_m or self.sensor.drift_m_per_s),
+        }
+        return [name for name, on in active.items() if on]
 
 
 @dataclass(frozen=True)

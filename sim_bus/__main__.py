@@ -212,13 +212,20 @@ def _plant_faults(node, scenario_file: str, epoch_file: str | None) -> None:  # 
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from sim_bus.campaign import format_campaign, run_campaign, write_campaign
+    from sim_bus.campaign import format_campaign, run_campaign, write_campaign, write_campaign_plot
 
-    result = run_campaign(args.runs, args.seed, args.jobs, args.params, args.calibrated)
+    result = run_campaign(args.runs, args.seed, args.spread, args.params, args.calibrated,
+                          executor=args.executor, workers=args.workers,
+                          scheduler=args.scheduler, dashboard=args.dashboard)
     print(format_campaign(result))
     if args.report:
         write_campaign(result, args.report)
         print(f"report: {args.report}")
+    if args.plot:
+        write_campaign_plot(result, args.plot)
+        print(f"plot: {args.plot}")
+    if result["interrupted"]:
+        return 130
     return 0 if result["failed"] == 0 and not result["errors"] else 1
 
 
@@ -338,16 +345,30 @@ def build_parser() -> argparse.ArgumentParser:
     _add_realtime_options(p, 48)
     p.set_defaults(func=cmd_plant)
 
-    p = sub.add_parser("campaign", help="random clutch sequences over random actuators, "
-                       "in virtual time on all cores")
+    p = sub.add_parser("campaign", help="random clutch sequences over a fleet of random trucks, "
+                       "in virtual time, on local processes or a Dask cluster")
     p.add_argument("--runs", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0, help="run i uses seed + i")
-    p.add_argument("--jobs", type=int, help="processes (default: one per core)")
-    p.add_argument("--params", metavar="FILE", help="the parameter file the draws vary (the "
-                   "ECU's nominal file)")
-    p.add_argument("--calibrated", action="store_true", help="give the ECU each drawn actuator "
-                   "too (for comparison; by default it keeps the nominal file)")
+    p.add_argument("--seed", type=int, default=0, help="the campaign's seed: run i draws from "
+                   "numpy SeedSequence(seed, spawn_key=(i,))")
+    p.add_argument("--spread", metavar="FILE", help="the fleet the trucks are drawn from "
+                   "(YAML; default: the shipped sim_bus/data/fleet.yaml)")
+    p.add_argument("--params", metavar="FILE", help="the ECU's nominal parameter file (the "
+                   "draws vary it for the plant)")
+    p.add_argument("--calibrated", action="store_true", help="give the ECU each drawn truck's "
+                   "parameters too (not its effects), for comparison; by default it keeps the "
+                   "nominal file")
+    p.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local: a process pool; dask: Dask distributed (pip install -e "
+                   "'.[cluster]')")
+    p.add_argument("--workers", type=int, help="processes (local) or LocalCluster workers "
+                   "(dask, without --scheduler); default: one per core")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="dask: an existing scheduler, e.g. "
+                   "tcp://10.0.0.5:8786 (default: a LocalCluster on 127.0.0.1)")
+    p.add_argument("--dashboard", action="store_true", help="dask LocalCluster: serve the "
+                   "dashboard on 127.0.0.1:8787 (off by default)")
     p.add_argument("--report", metavar="OUT.json")
+    p.add_argument("--plot", metavar="OUT.png", help="settle-time histograms against the "
+                   "requirement and the failed steps against the drawn parameters")
     p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("fuzz", help="feed the ECU node random and random-valued valid frames; "

@@ -1,150 +1,383 @@
-"""Robustness campaign: many random clutch sequences over many random actuators, on all cores.
+"""Robustness campaign: random clutch sequences over a fleet of random trucks.
 
-Each run ``i`` is drawn from ``random.Random(seed + i)`` and is reproducible on its own
-(``--seed S+i --runs 1``). Its actuator differs from the parameter file by, each with
-probability 1/2 (1/3 for the last three): Coulomb friction 50-180 N, damping
-1000-4000 N·s/m, clutch load θ ±30 % / ±50 %, supply pressure 8-10 bar, moving mass
-5-20 kg, valve areas ±20 %. Only the plant gets that actuator; the ECU keeps the nominal
-parameter file (``calibrated=True``: the ECU is given the drawn actuator too, for
-comparison); the observer starts from the file's θ0, D0 or from the perturbed θ0 = [5, 9],
-D0 = 4500. The sequence has 8 requests on the driver's 10 ms request grid, held 0.4-0.6 s
-each (longer than the relaxed settle time): half inside the 3-6 mm area, some anywhere in
-0-15 mm, some engaged; the resting start (t = 0, 0 -> 0 mm) is not counted. Every run goes
-through the same virtual-time co-simulation, bus and codec as ``run``.
+What is drawn, per run ``i`` of a campaign with seed S, from its own random stream
+``numpy.random.SeedSequence(S, spawn_key=(i,))`` (the same as ``SeedSequence(S).spawn(n)[i]``
+for any n, so a run does not depend on the campaign's size, the executor or the workers):
+
+* the truck: a class of the spread file and its parameters and structural effects
+  (``--spread FILE``, default ``sim_bus/data/fleet.yaml``; format in ``sim_bus.spread``);
+* the sequence: 8 requests on the driver's 10 ms request grid, each held 0.4-0.6 s (longer
+  than the relaxed settle time): half inside the 3-6 mm area, some anywhere in 0-15 mm, some
+  engaged; the resting start (t = 0, 0 -> 0 mm) is not counted;
+* the observer's start: the file's θ0, D0 or (half the runs) the perturbed θ0 = [5, 9],
+  D0 = 4500 of the paper's Fig. 5-6;
+* the seed of the plant's sensor noise and valve jitter.
+
+What the ECU knows: the nominal parameter file and nothing of the truck; with
+``calibrated=True`` also the drawn parameters (never the structural effects, which its
+design model does not have), for comparison. Every run goes through the same virtual-time
+co-simulation, bus and codec as ``run``.
+
+Executors: ``local`` (the standard library's process pool) or ``dask`` (Dask distributed:
+an existing scheduler, or a LocalCluster on 127.0.0.1 with the dashboard off). A progress bar
+(tqdm) is drawn on a terminal; Ctrl-C stops the campaign and leaves a partial report
+(``interrupted``: true) with the runs that finished.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
+import json
+import math
 import os
-import random
+import signal
+import sys
 import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from ecu.params import ParameterError
+import numpy as np
+
+from ecu.params import ParameterError, load_parameters
 from sim_bus.cosim import run_cosimulation
 from sim_bus.report import judge_steps
 from sim_bus.scenario import ObserverInitial, ReferencePoint, Scenario, scenario_parameters
+from sim_bus.spread import Spread, design_model_overrides, load_spread
 
 PERTURBED = ObserverInitial(theta=(5.0, 9.0), D=4500.0)
+STEP_KEYS = ("t_s", "from_mm", "target_mm", "in_area", "settle_s", "ss_error_mm", "passed")
 
 
-def draw_run(seed: int, params_file: str | None, calibrated: bool = False) -> Scenario:
-    """The scenario of one campaign run: ``plant`` carries the drawn actuator, ``ecu`` the
-    same only when ``calibrated`` (else the ECU runs on the nominal file)."""
-    r = random.Random(seed)
-    actuator: dict[str, Any] = {}
-    load: dict[str, Any] = {}
-    if r.random() < 0.5:
-        actuator["coulomb_friction_n"] = round(r.uniform(50.0, 180.0), 1)
-    if r.random() < 0.5:
-        actuator["damping_n_s_per_m"] = round(r.uniform(1000.0, 4000.0))
-    if r.random() < 0.5:
-        load["theta"] = [round(4.0 * r.uniform(0.7, 1.3), 2), round(5.0 * r.uniform(0.5, 1.5), 2)]
-    if r.random() < 1 / 3:
-        actuator["supply_pressure_pa"] = round(r.uniform(8e5, 10e5))
-    if r.random() < 1 / 3:
-        actuator["mass_kg"] = round(r.uniform(5.0, 20.0), 1)
-    if r.random() < 1 / 3:
-        scale = r.uniform(0.8, 1.2)
-        actuator["supply_valve_cda_m2"] = 5.6e-6 * scale
-        actuator["exhaust_valve_cda_m2"] = 5.6e-6 * scale
-    overrides: dict[str, Any] = {}
-    if actuator:
-        overrides["actuator"] = actuator
-    if load:
-        overrides["load"] = load
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """What a worker needs to draw and run run ``index`` of the campaign ``seed``."""
+
+    seed: int
+    index: int
+    spread: Spread
+    params_file: str | None
+    calibrated: bool
+
+
+def draw_run(spec: RunSpec) -> tuple[Scenario, str, dict[str, Any]]:
+    """(scenario, truck class, drawn parameters) of one run; the scenario's ``plant`` carries
+    the truck, its ``ecu`` the same parameters only when calibrated."""
+    rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(spec.index,)))
+    plant_seed = int(rng.integers(2**31))
+    truck, drawn = spec.spread.draw(rng, load_parameters(spec.params_file))
     reference = [ReferencePoint(0.0, 0.0)]
     t, position = 0.1, 0.0
     for _ in range(8):
-        kind = r.random()
-        target = (round(r.uniform(3.0, 6.0), 1) if kind < 0.5 else
-                  round(r.uniform(0.0, 15.0), 1) if kind < 0.8 else 0.0)
+        kind = rng.random()
+        target = (round(float(rng.uniform(3.0, 6.0)), 1) if kind < 0.5 else
+                  round(float(rng.uniform(0.0, 15.0)), 1) if kind < 0.8 else 0.0)
         if abs(target - position) < 0.3:
             target = round(min(6.0, position + 0.5), 1)
         reference.append(ReferencePoint(round(t, 2), target))  # the 10 ms request grid
         position = target
-        t += r.uniform(0.4, 0.6)
-    return Scenario(name=f"campaign-{seed}", duration_s=round(t, 2), reference=tuple(reference),
-                    seed=seed, plant=overrides, ecu=overrides if calibrated else {},
-                    observer_initial=PERTURBED if r.random() < 0.5 else None,
-                    source=params_file or "<campaign>")
+        t += float(rng.uniform(0.4, 0.6))
+    perturbed = rng.random() < 0.5
+    scenario = Scenario(
+        name=f"campaign-{spec.seed}-{spec.index}", duration_s=round(t, 2),
+        reference=tuple(reference), seed=plant_seed, plant=drawn,
+        ecu=design_model_overrides(drawn) if spec.calibrated else {},
+        observer_initial=PERTURBED if perturbed else None,
+        source=spec.spread.source)
+    return scenario, truck, drawn
 
 
-def run_one(args: tuple[int, str | None, bool]) -> dict[str, Any]:
-    seed, params_file, calibrated = args
-    scenario = draw_run(seed, params_file, calibrated)
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """Draw and run one campaign run; its record for the report's ``runs``."""
+    scenario, truck, drawn = draw_run(spec)
+    record: dict[str, Any] = {"index": spec.index, "seed": scenario.seed, "class": truck,
+                              "drawn": drawn, "perturbed_start": scenario.observer_initial
+                              is not None}
     try:
-        plant, ecu = scenario_parameters(scenario, params_file)
+        plant, ecu = scenario_parameters(scenario, spec.params_file)
     except ParameterError as exc:
-        return {"seed": seed, "error": str(exc)}
+        return {**record, "effects": [], "steps": [], "error": str(exc)}
+    record["effects"] = plant.effects.structural
     result = run_cosimulation(scenario, plant, ecu)
     # the resting start (0 -> 0 mm at t = 0) asks nothing of the ECU: not counted
     steps = judge_steps(scenario, result.trace["t_s"], result.trace["y_m"])[1:]
     c = result.ecu_node.counters
-    return {"seed": seed, "overrides": scenario.plant,
-            "perturbed_start": scenario.observer_initial is not None,
-            "steps": [dataclasses.asdict(s) for s in steps], "wall_s": result.wall_s,
+    return {**record,
+            "steps": [{k: getattr(s, k) for k in STEP_KEYS} for s in steps],
+            "wall_s": round(result.wall_s, 3),
             "ecu_faults": {"latched": c.latched_faults, "not_following": c.not_following,
                            "diverged": c.divergences, "watchdog_trips": c.watchdog_trips,
                            "rejected_samples": sum(c.rejected_samples.values())}}
 
 
-def run_campaign(runs: int, seed: int, jobs: int | None,
-                 params_file: str | None, calibrated: bool = False) -> dict[str, Any]:
-    jobs = jobs or os.cpu_count() or 1
-    work = [(seed + i, params_file, calibrated) for i in range(runs)]
-    t0 = time.perf_counter()
-    if jobs > 1:
-        with mp.get_context("spawn").Pool(jobs) as pool:
-            results = pool.map(run_one, work)
+# ----------------------------------------------------------------------------- executors
+def _ignore_sigint() -> None:
+    """Workers leave Ctrl-C to the parent, which stops the campaign in order."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _local_results(specs: list[RunSpec], workers: int | None) -> Iterator[dict[str, Any]]:
+    workers = workers or os.cpu_count() or 1
+    if workers == 1:
+        yield from (run_one(s) for s in specs)
+        return
+    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
+                               initializer=_ignore_sigint)
+    try:
+        futures = [pool.submit(run_one, s) for s in specs]
+        for future in as_completed(futures):
+            yield future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _dask_results(specs: list[RunSpec], scheduler: str | None, workers: int | None,
+                  dashboard: bool) -> Iterator[dict[str, Any]]:
+    try:
+        from distributed import Client, LocalCluster, as_completed as dask_completed
+    except ImportError:  # the optional extra
+        raise SystemExit("--executor dask needs Dask distributed: pip install -e '.[cluster]'"
+                         ) from None
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                               processes=True, host="127.0.0.1",
+                               dashboard_address="127.0.0.1:8787" if dashboard else None)
+        client = Client(cluster)
     else:
-        results = [run_one(w) for w in work]
+        client = Client(scheduler)
+    try:
+        futures = client.map(run_one, specs, pure=False)
+        try:
+            for future in dask_completed(futures):
+                yield future.result()
+        finally:
+            client.cancel(futures)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _progress(results: Iterable[dict[str, Any]], total: int,
+              show: bool | None) -> Iterator[dict[str, Any]]:
+    """A tqdm bar on a terminal (``show`` None: when stderr is one), silent otherwise."""
+    if show is None:
+        show = sys.stderr.isatty()
+    if not show:
+        yield from results
+        return
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        yield from results
+        return
+    with tqdm(total=total, unit="run", file=sys.stderr) as bar:
+        for r in results:
+            bar.update(1)
+            yield r
+
+
+# ----------------------------------------------------------------------------- the campaign
+def run_campaign(runs: int, seed: int, spread_file: str | Path | None = None,
+                 params_file: str | None = None, calibrated: bool = False,
+                 executor: str = "local", workers: int | None = None,
+                 scheduler: str | None = None, dashboard: bool = False,
+                 progress: bool | None = None,
+                 on_result: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Run the campaign; the report (see ``summarise``). Ctrl-C gives a partial one."""
+    spread = load_spread(spread_file, params_file)
+    specs = [RunSpec(seed, i, spread, params_file, calibrated) for i in range(runs)]
+    if executor == "local":
+        source = _local_results(specs, workers)
+    elif executor == "dask":
+        source = _dask_results(specs, scheduler, workers, dashboard)
+    else:
+        raise ValueError(f"unknown executor {executor!r} (local or dask)")
+    results: list[dict[str, Any]] = []
+    interrupted = False
+    t0 = time.perf_counter()
+    try:
+        for r in _progress(source, runs, progress):
+            results.append(r)
+            if on_result is not None:
+                on_result(r)
+    except KeyboardInterrupt:
+        interrupted = True
     wall = time.perf_counter() - t0
-    steps = [(r, s) for r in results for s in r.get("steps", [])]
-    failed = [(r, s) for r, s in steps if not s["passed"]]
-    strict = [s for _, s in steps if s["in_area"]]
+    results.sort(key=lambda r: r["index"])
+    return summarise(results, runs=runs, seed=seed, spread=spread, calibrated=calibrated,
+                     executor=executor, workers=workers, wall_s=wall, interrupted=interrupted)
+
+
+def _rate(steps: list[dict[str, Any]]) -> tuple[int, int]:
+    return len(steps), sum(not s["passed"] for s in steps)
+
+
+def causes(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Where the failed steps come from: per truck class, per structural effect (runs with it
+    against runs without), and per drawn number (runs in its lower half against its upper
+    half, split at the median)."""
+    def table(groups: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+        out = {}
+        for name, rs in sorted(groups.items()):
+            steps = [s for r in rs for s in r["steps"]]
+            strict = [s for s in steps if s["in_area"]]
+            n, failed = _rate(steps)
+            ns, failed_strict = _rate(strict)
+            out[name] = {"runs": len(rs), "steps": n, "failed": failed, "strict_steps": ns,
+                         "strict_failed": failed_strict}
+        return out
+
+    ok = [r for r in results if "error" not in r]
+    by_class: dict[str, list[dict[str, Any]]] = {}
+    for r in ok:
+        by_class.setdefault(r["class"], []).append(r)
+    effects = sorted({e for r in ok for e in r["effects"]})
+    by_effect = {e: {"with": table({"": [r for r in ok if e in r["effects"]]}).get("", {}),
+                     "without": table({"": [r for r in ok if e not in r["effects"]]}).get("", {})}
+                 for e in effects}
+    numbers: dict[str, Any] = {}
+    keys = sorted({k for r in ok for k, v in r["drawn"].items()
+                   if isinstance(v, (int, float)) and not isinstance(v, bool)})
+    for key in keys:
+        rs = [r for r in ok if key in r["drawn"]]
+        if len(rs) < 4:
+            continue
+        median = float(np.median([r["drawn"][key] for r in rs]))
+        low = [r for r in rs if r["drawn"][key] <= median]
+        high = [r for r in rs if r["drawn"][key] > median]
+        numbers[key] = {"median": median, **{f"{k}_{half}": v for half, group in
+                                             (("low", low), ("high", high))
+                                             for k, v in table({"": group})[""].items()
+                                             if k in ("steps", "failed")}}
+    return {"by_class": table(by_class), "by_effect": by_effect, "by_parameter": numbers}
+
+
+def summarise(results: list[dict[str, Any]], *, runs: int, seed: int, spread: Spread,
+              calibrated: bool, executor: str, workers: int | None, wall_s: float,
+              interrupted: bool) -> dict[str, Any]:
+    steps = [s for r in results for s in r["steps"]]
+    strict = [s for s in steps if s["in_area"]]
+    relaxed = [s for s in steps if not s["in_area"]]
     settles = sorted(s["settle_s"] for s in strict if s["settle_s"] is not None)
     return {
-        "runs": runs, "seed": seed, "jobs": jobs, "wall_s": round(wall, 2),
-        "ecu_knows": "the drawn actuator" if calibrated else "the nominal parameter file",
-        "steps": len(steps), "failed": len(failed),
+        "seed": seed, "runs_requested": runs, "runs_completed": len(results),
+        "interrupted": interrupted, "executor": executor, "workers": workers,
+        "wall_s": round(wall_s, 2), "spread": spread.source,
+        "ecu_knows": ("the nominal parameter file and the drawn parameters (not the effects)"
+                      if calibrated else "the nominal parameter file"),
+        "steps": len(steps), "failed": sum(not s["passed"] for s in steps),
         "strict_steps": len(strict), "strict_failed": sum(not s["passed"] for s in strict),
+        "relaxed_steps": len(relaxed), "relaxed_failed": sum(not s["passed"] for s in relaxed),
         "strict_settle_median_s": settles[len(settles) // 2] if settles else None,
-        "strict_settle_max_s": settles[-1] if settles else None,
-        "errors": [r for r in results if "error" in r],
-        "runs_with_ecu_faults": [{"seed": r["seed"], **r["ecu_faults"]} for r in results
+        "strict_settle_p99_s": settles[min(len(settles) - 1, math.ceil(0.99 * len(settles)) - 1)]
+        if settles else None,
+        "errors": [{"index": r["index"], "error": r["error"]} for r in results if "error" in r],
+        "runs_with_ecu_faults": [{"index": r["index"], **r["ecu_faults"]} for r in results
                                  if any(r.get("ecu_faults", {}).values())],
-        "failures": [{"seed": r["seed"], "overrides": r["overrides"],
-                      "perturbed_start": r["perturbed_start"], **s} for r, s in failed],
+        "causes": causes(results),
+        "runs": results,
     }
 
 
+def _pct(failed: int, total: int) -> str:
+    return f"{failed}/{total} ({100.0 * failed / total:.1f} %)" if total else "0/0"
+
+
 def format_campaign(c: dict[str, Any]) -> str:
-    lines = [f"campaign: {c['runs']} runs (seeds {c['seed']}..{c['seed'] + c['runs'] - 1}), "
-             f"{c['steps']} steps, {c['wall_s']} s on {c['jobs']} processes; the ECU knows "
-             f"{c['ecu_knows']}",
-             f"  failed: {c['failed']} steps; inside the area {c['strict_failed']} of "
-             f"{c['strict_steps']} (settle median {c['strict_settle_median_s']} s, max "
-             f"{c['strict_settle_max_s']} s)"]
-    for f in c["failures"]:
-        settle = "never" if f["settle_s"] is None else f"{f['settle_s'] * 1e3:.0f} ms"
-        lines.append(f"  seed {f['seed']}: {f['from_mm']} -> {f['target_mm']} mm at {f['t_s']} s "
-                     f"({'strict' if f['in_area'] else 'relaxed'}): settle {settle}, ss error "
-                     f"{f['ss_error_mm']} mm; {f['overrides'] or 'file parameters'}"
-                     f"{', perturbed start' if f['perturbed_start'] else ''}")
+    lines = [f"campaign: {c['runs_completed']} of {c['runs_requested']} runs (seed {c['seed']}"
+             f"{', INTERRUPTED' if c['interrupted'] else ''}), {c['steps']} steps, "
+             f"{c['wall_s']} s on the {c['executor']} executor; spread {c['spread']}; the ECU "
+             f"knows {c['ecu_knows']}",
+             f"  failed strict steps (3-6 mm area, 0.1 s, 0.2 mm): "
+             f"{_pct(c['strict_failed'], c['strict_steps'])}; settle median "
+             f"{c['strict_settle_median_s']} s, p99 {c['strict_settle_p99_s']} s",
+             f"  failed relaxed steps (0.3 s, 0.5 mm): "
+             f"{_pct(c['relaxed_failed'], c['relaxed_steps'])}"]
+    causes_ = c["causes"]
+    lines.append("  failed steps by truck class:")
+    for name, t in causes_["by_class"].items():
+        lines.append(f"    {name:12s} {t['runs']:5d} runs: strict {_pct(t['strict_failed'], t['strict_steps'])}, "
+                     f"all {_pct(t['failed'], t['steps'])}")
+    lines.append("  failed steps with / without each effect:")
+    for name, t in causes_["by_effect"].items():
+        w, wo = t["with"], t["without"]
+        lines.append(f"    {name:12s} with {_pct(w.get('failed', 0), w.get('steps', 0))}, "
+                     f"without {_pct(wo.get('failed', 0), wo.get('steps', 0))}")
+    lines.append("  failed steps in the lower / upper half of each drawn number:")
+    for key, t in causes_["by_parameter"].items():
+        lines.append(f"    {key:40s} <= {t['median']:.4g}: {_pct(t['failed_low'], t['steps_low'])}"
+                     f", above: {_pct(t['failed_high'], t['steps_high'])}")
+    for r in c["runs"]:
+        for s in r["steps"]:
+            if not s["passed"]:
+                settle = "never" if s["settle_s"] is None else f"{s['settle_s'] * 1e3:.0f} ms"
+                lines.append(f"  run {r['index']} ({r['class']}, {', '.join(r['effects']) or 'no effects'}"
+                             f"{', perturbed start' if r['perturbed_start'] else ''}): "
+                             f"{s['from_mm']} -> {s['target_mm']} mm at {s['t_s']} s "
+                             f"({'strict' if s['in_area'] else 'relaxed'}): settle {settle}, "
+                             f"ss error {s['ss_error_mm']} mm")
     for e in c["errors"]:
-        lines.append(f"  seed {e['seed']}: {e['error']}")
+        lines.append(f"  run {e['index']}: {e['error']}")
     for f in c["runs_with_ecu_faults"]:
-        lines.append(f"  seed {f['seed']}: ECU faults in a fault-free run: {f}")
+        lines.append(f"  run {f['index']}: ECU faults in a fault-free run: {f}")
     return "\n".join(lines)
 
 
 def write_campaign(c: dict[str, Any], path: Path | str) -> None:
-    import json
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(c, indent=2) + "\n")
+    path.write_text(json.dumps(c, indent=1) + "\n")
+
+
+def write_campaign_plot(c: dict[str, Any], path: Path | str) -> None:
+    """Settle times against the requirement (strict and relaxed histograms), and each failed
+    step against the drawn numbers that differ most between failing and passing runs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [(r, s) for r in c["runs"] for s in r["steps"]]
+    keys = sorted(c["causes"]["by_parameter"],
+                  key=lambda k: -abs(_half_rate(c, k, "high") - _half_rate(c, k, "low")))[:4]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 8), constrained_layout=True)
+    for ax, strict, limit in ((axes[0, 0], True, 0.1), (axes[0, 1], False, 0.3)):
+        settles = [s["settle_s"] for _, s in steps if s["in_area"] is strict and s["settle_s"] is not None]
+        never = sum(1 for _, s in steps if s["in_area"] is strict and s["settle_s"] is None)
+        ax.hist(np.array(settles) * 1e3, bins=40, color="tab:blue")
+        ax.axvline(limit * 1e3, color="tab:red", label=f"requirement {limit * 1e3:.0f} ms")
+        ax.set_title(f"{'strict (3-6 mm area)' if strict else 'relaxed'} steps: "
+                     f"{len(settles) + never}, never settled {never}")
+        ax.set_xlabel("settle time [ms]")
+        ax.set_ylabel("steps")
+        ax.legend()
+    ax = axes[0, 2]
+    names = list(c["causes"]["by_class"])
+    rates = [100.0 * t["failed"] / t["steps"] if t["steps"] else 0.0
+             for t in c["causes"]["by_class"].values()]
+    ax.bar(names, rates, color="tab:orange")
+    ax.set_title("failed steps by truck class")
+    ax.set_ylabel("failed [%]")
+    for ax, key in zip(axes[1], keys[:3], strict=False):
+        xs = [r["drawn"][key] for r, s in steps if key in r["drawn"]]
+        ys = [(s["settle_s"] if s["settle_s"] is not None else 0.5) * 1e3
+              for r, s in steps if key in r["drawn"]]
+        bad = [not s["passed"] for r, s in steps if key in r["drawn"]]
+        ax.scatter(xs, ys, s=6, c=["tab:red" if b else "tab:blue" for b in bad])
+        ax.set_xlabel(key)
+        ax.set_ylabel("settle time [ms] (never: 500)")
+        ax.set_title("failed (red) against the drawn value")
+    fig.suptitle(f"campaign seed {c['seed']}: {c['runs_completed']} runs, {c['steps']} steps; "
+                 f"the ECU knows {c['ecu_knows']}")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _half_rate(c: dict[str, Any], key: str, half: str) -> float:
+    t = c["causes"]["by_parameter"][key]
+    return t[f"failed_{half}"] / t[f"steps_{half}"] if t[f"steps_{half}"] else 0.0

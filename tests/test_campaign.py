@@ -1,34 +1,126 @@
-"""The robustness campaign: reproducible draws, every step judged, failures listed."""
+"""The robustness campaign: reproducible draws from a documented fleet, what the ECU is told,
+every step judged and listed per run, the same results on every executor, a partial report
+on Ctrl-C."""
 
 from __future__ import annotations
 
 import itertools
+import json
+from pathlib import Path
+from typing import Any
 
-from sim_bus.campaign import draw_run, run_campaign
+import numpy as np
+import pytest
+
+from ecu.params import ParameterError, load_parameters
+from sim_bus import campaign as campaign_module
+from sim_bus.campaign import RunSpec, draw_run, run_campaign
+from sim_bus.spread import load_spread
 
 
-def test_draws_are_reproducible_and_hold_longer_than_the_relaxed_settle_time() -> None:
-    a, b = draw_run(7, None), draw_run(7, None)
-    assert a == b and a != draw_run(8, None)
-    times = [p.t_s for p in a.reference]
+def spec(index: int, seed: int = 7, calibrated: bool = False) -> RunSpec:
+    return RunSpec(seed, index, load_spread(), None, calibrated)
+
+
+def test_a_run_is_drawn_from_its_own_seed_whatever_the_campaign_size() -> None:
+    a, b = draw_run(spec(3)), draw_run(spec(3))
+    assert a == b and a != draw_run(spec(4)) and a != draw_run(spec(3, seed=8))
+    # SeedSequence(seed, spawn_key=(i,)) is child i of SeedSequence(seed).spawn(n), any n
+    child = np.random.SeedSequence(7).spawn(10)[3]
+    assert np.random.default_rng(child).integers(2**31) == a[0].seed
+    scenario = a[0]
+    times = [p.t_s for p in scenario.reference]
     holds = [t1 - t0 for t0, t1 in itertools.pairwise(times[1:])]
-    assert min(holds) >= 0.4 and a.duration_s - times[-1] >= 0.4
+    assert min(holds) >= 0.4 and scenario.duration_s - times[-1] >= 0.4
     assert all(abs(t * 100 - round(t * 100)) < 1e-9 for t in times)  # the 10 ms request grid
 
 
-def test_the_ecu_keeps_the_nominal_file_unless_calibrated() -> None:
-    drawn = next(draw_run(s, None) for s in range(20) if draw_run(s, None).plant)
-    assert drawn.plant and drawn.ecu == {}  # an honest campaign: the plant differs, the ECU not
-    calibrated = draw_run(drawn.seed, None, calibrated=True)
-    assert calibrated.ecu == calibrated.plant == drawn.plant
+def test_the_ecu_is_told_nothing_of_the_truck_unless_calibrated_and_never_its_effects() -> None:
+    scenario, truck, drawn = draw_run(spec(0))
+    assert drawn and scenario.plant == drawn and scenario.ecu == {}
+    assert truck in {c.name for c in load_spread().classes}
+    assert any(k.startswith("effects.") for k in drawn)  # the fleet has structural effects
+    calibrated, _, _ = draw_run(spec(0, calibrated=True))
+    assert calibrated.plant == drawn
+    assert calibrated.ecu == {k: v for k, v in drawn.items() if not k.startswith("effects.")}
 
 
-def test_a_small_campaign_judges_every_step_and_lists_what_failed() -> None:
-    c = run_campaign(runs=2, seed=11, jobs=1, params_file=None)
-    assert c["steps"] == 2 * 8 and not c["errors"]  # the resting start is not counted
-    assert c["failed"] == len(c["failures"])
-    assert c["strict_steps"] >= 1
-    for f in c["failures"]:
-        assert not f["passed"] and f["seed"] in (11, 12)
-    again = run_campaign(runs=1, seed=12, jobs=1, params_file=None)
-    assert [s for s in c["failures"] if s["seed"] == 12] == again["failures"]
+def test_the_default_fleet_draws_every_class_and_every_effect() -> None:
+    nominal = load_parameters()
+    spread = load_spread()
+    rng = np.random.default_rng(5)
+    classes, effects = set(), set()
+    for _ in range(300):
+        name, drawn = spread.draw(rng, nominal)
+        classes.add(name)
+        effects.update(load_parameters(overrides=drawn).effects.structural)
+    assert classes == {"new", "worn", "cold", "hot", "low_supply"}
+    assert effects == {"friction", "air", "valves", "supply", "load", "sensor"}
+
+
+@pytest.mark.parametrize(("text", "key"), [
+    ("classes: {a: {draw: {actuator.coulomb_friction: 100}}}", "actuator.coulomb_friction"),
+    ("classes: {a: {draw: {actuator.mass_kg: {uniform: [20, 10]}}}}",
+     "classes.a.draw.actuator.mass_kg.uniform"),
+    ("classes: {a: {draw: {actuator.mass_kg: {normal: [10, 1]}}}}",
+     "classes.a.draw.actuator.mass_kg"),
+    ("classes: {a: {weight: 0, draw: {}}}", "classes.a.weight"),
+    ("classes: {a: {draw: {actuator.mass_kg: -3}}}", "actuator.mass_kg"),
+    ("clases: {}", "clases"),
+])
+def test_a_bad_spread_file_names_the_file_and_the_key(tmp_path: Path, text: str, key: str) -> None:
+    path = tmp_path / "fleet.yaml"
+    path.write_text(text + "\n")
+    with pytest.raises(ParameterError) as err:
+        load_spread(path)
+    assert str(path) in str(err.value) and key in str(err.value)
+
+
+def comparable(report: dict[str, Any]) -> list[Any]:
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in report["runs"]]
+
+
+def test_a_small_campaign_lists_every_run_and_step_and_the_causes() -> None:
+    c = run_campaign(runs=2, seed=11, workers=1, progress=False)
+    assert c["runs_completed"] == 2 and not c["interrupted"] and not c["errors"]
+    assert [r["index"] for r in c["runs"]] == [0, 1]
+    for r in c["runs"]:
+        assert {"seed", "class", "drawn", "effects", "steps"} <= set(r)
+        assert len(r["steps"]) == 8  # the resting start is not counted
+        assert all({"t_s", "settle_s", "passed"} <= set(s) for s in r["steps"])
+    assert c["steps"] == 16 and c["failed"] == sum(not s["passed"] for r in c["runs"]
+                                                   for s in r["steps"])
+    by_class = c["causes"]["by_class"]
+    assert sum(t["steps"] for t in by_class.values()) == c["steps"]
+    json.dumps(c)  # the report is plain JSON
+    # one run again, on its own: the same record
+    again = run_campaign(runs=2, seed=11, workers=1, progress=False)
+    assert comparable(again) == comparable(c)
+
+
+def test_dask_local_cluster_and_process_pool_give_identical_results() -> None:
+    pytest.importorskip("distributed")
+    local = run_campaign(runs=4, seed=3, workers=2, progress=False)
+    dask = run_campaign(runs=4, seed=3, executor="dask", workers=2, progress=False)
+    assert dask["executor"] == "dask" and dask["runs_completed"] == 4
+    assert comparable(dask) == comparable(local)
+    single = run_campaign(runs=4, seed=3, workers=1, progress=False)
+    assert comparable(single) == comparable(local)
+
+
+def test_ctrl_c_leaves_a_partial_report_of_the_runs_that_finished(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    real = campaign_module.run_one
+    calls = {"n": 0}
+
+    def interrupt_on_third(s: RunSpec) -> dict[str, Any]:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(s)
+
+    monkeypatch.setattr(campaign_module, "run_one", interrupt_on_third)
+    c = run_campaign(runs=5, seed=2, workers=1, progress=False)
+    assert c["interrupted"] and c["runs_completed"] == 2 and c["runs_requested"] == 5
+    assert [r["index"] for r in c["runs"]] == [0, 1]
+    assert "INTERRUPTED" in campaign_module.format_campaign(c)

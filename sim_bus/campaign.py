@@ -136,7 +136,8 @@ def _local_results(specs: list[RunSpec], workers: int | None) -> Iterator[dict[s
 def _dask_results(specs: list[RunSpec], scheduler: str | None, workers: int | None,
                   dashboard: bool) -> Iterator[dict[str, Any]]:
     try:
-        from distributed import Client, LocalCluster, as_completed as dask_completed
+        from distributed import Client, LocalCluster
+        from distributed import as_completed as dask_completed
     except ImportError:  # the optional extra
         raise SystemExit("--executor dask needs Dask distributed: pip install -e '.[cluster]'"
                          ) from None
@@ -300,8 +301,9 @@ def format_campaign(c: dict[str, Any]) -> str:
     causes_ = c["causes"]
     lines.append("  failed steps by truck class:")
     for name, t in causes_["by_class"].items():
-        lines.append(f"    {name:12s} {t['runs']:5d} runs: strict {_pct(t['strict_failed'], t['strict_steps'])}, "
-                     f"all {_pct(t['failed'], t['steps'])}")
+        lines.append(f"    {name:12s} {t['runs']:5d} runs: strict "
+                     f"{_pct(t['strict_failed'], t['strict_steps'])}, all "
+                     f"{_pct(t['failed'], t['steps'])}")
     lines.append("  failed steps with / without each effect:")
     for name, t in causes_["by_effect"].items():
         w, wo = t["with"], t["without"]

@@ -67,9 +67,15 @@ Choices the paper leaves open, and why:
   k by ``detune_factor``; a new target restores it. 2 reversals, one period of a cycle:
   against a stick-slip seal with adiabatic air a cycle with 6 used up a third of the 100 ms
   before its first detuning (the figures are in the parameter file).
-* Nudge: at rest outside the band with ξ3 inside the dead band (a wrong load model before
-  the adaptation has converged, or friction holding the piston), one 1 ms pulse towards the
-  target every ``nudge_interval_s``: position feedback with small pulses, whatever θ̂ says.
+* Nudge: with ξ3 inside the dead band while the piston's coasting position x1 +
+  ẏ·anticipation_s is outside the band (a wrong load model before the adaptation has
+  converged, an air estimate off because the valves are not the model's, friction holding
+  or slowing the piston), one 1 ms pulse towards the coasting position's side of the target
+  every ``nudge_interval_s``: position feedback with small pulses, whatever the model says.
+  (Only at rest, as before, a worn actuator whose air estimate was 50 kPa high crept towards
+  a 12.9 mm target at 25 mm/s on chamber B's venting and took 380 ms to arrive; 200 runs of
+  the default fleet: strict steps failed 7 before, 4 after. A nudge that doubled while the
+  piston stayed stuck failed 7: the longer pulses overshoot once the seal lets go.)
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
   rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
   exceeds hold_exit_m or a new target arrives. For
@@ -253,12 +259,12 @@ class SwitchedController:
         coast_m = u.x1_m + u.ydot_m_s * c.anticipation_s
         supply = supply and coast_m < u.target_m - hold_enter
         exhaust = exhaust and coast_m > u.target_m + hold_enter
-        if (in_omega1 and not supply and not exhaust and error > hold_exit and at_rest
+        if (in_omega1 and not supply and not exhaust and abs(coast_m - u.target_m) > hold_exit
                 and self._samples_since_pulse >= self._nudge_samples
                 and u.committed_supply_j == 0.0 and u.committed_exhaust_j == 0.0):
-            # at rest outside the band although ξ3 ~ 0: the load model is off (or friction
+            # not going to reach the band although ξ3 ~ 0: the model is off (or friction
             # holds the piston); position feedback with one small pulse towards the target
-            supply = u.x1_m < u.target_m
+            supply = coast_m < u.target_m
             exhaust = not supply
         self._samples_since_pulse = 0 if (supply or exhaust) else self._samples_since_pulse + 1
         direction = 1 if supply else -1 if exhaust else 0

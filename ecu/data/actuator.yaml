@@ -83,9 +83,12 @@ controller:
   hold_enter_m: 0.0001                 # valves closed within 0.1 mm, at rest
   hold_exit_m: 0.00016                 # control resumes beyond 0.16 mm (the band is 0.2)
   rest_speed_m_s: 0.002
-  # Stuck outside the band with xi3 ~ 0 (a wrong load model, friction): one pulse towards
-  # the target per interval, long enough for the piston to answer a pulse (~1/omega ~ 5 ms).
-  nudge_interval_s: 0.008
+  # Not going to reach the band with xi3 ~ 0 (a wrong load or air model, friction): one
+  # 1 ms pulse towards the target per interval, once the last pulse has acted (valve delay
+  # up to 4 ms + opening lag; the piston answers within ~1/omega ~ 5 ms). 8 ms before;
+  # 6 ms: 200 runs of the default fleet failed 3 strict steps instead of 4, and no step of
+  # tests/test_robustness.py (8 ms: one, 116 ms).
+  nudge_interval_s: 0.006
   # A limit cycle around the target lowers its own gain: every 2 supply <-> exhaust
   # reversals since the last new target (one period of a cycle, ~25-30 ms), k x 0.7.
   # With 6 (the earlier value) a cycle lost a third of the 100 ms budget before the first

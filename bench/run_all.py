@@ -7,12 +7,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import frame_to_answer
 import realtime_bench
 import virtual_time
 
 
 def main() -> int:
     virtual_time.main()
+    print()
+    frame_to_answer.main([])
     print()
     realtime_bench.main(sys.argv[1:])
     return 0

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
@@ -143,19 +143,17 @@ class SignalLayout:
     maximum: float
     unit: str
     mask: int  # (1 << length) - 1
+    #: the raw range the signal's bits hold
+    raw_min: int = field(init=False)
+    raw_max: int = field(init=False)
+    #: half a raw step: a value at the range's edge may round to either side
+    tolerance: float = field(init=False)
 
-    @property
-    def raw_min(self) -> int:
-        return -(1 << (self.length - 1)) if self.signed else 0
-
-    @property
-    def raw_max(self) -> int:
-        return (1 << (self.length - 1)) - 1 if self.signed else self.mask
-
-    @property
-    def tolerance(self) -> float:
-        """Half a raw step: a value at the range's edge may round to either side."""
-        return 0.5 * abs(self.scale)
+    def __post_init__(self) -> None:  # computed once: decode checks them on every frame
+        object.__setattr__(self, "raw_min", -(1 << (self.length - 1)) if self.signed else 0)
+        object.__setattr__(self, "raw_max",
+                           (1 << (self.length - 1)) - 1 if self.signed else self.mask)
+        object.__setattr__(self, "tolerance", 0.5 * abs(self.scale))
 
 
 @dataclass(frozen=True)

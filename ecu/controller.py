@@ -89,6 +89,8 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum
 
+import numpy as np
+
 from ecu.params import ParameterSet
 from ecu.physics import ActuatorPhysics
 
@@ -116,7 +118,7 @@ class ControllerInput:
     x3_j: float          # accumulated air p_A·V_A
     p_a_pa: float        # chamber A pressure (for the pulse size)
     p_b_pa: float        # chamber B pressure (estimated)
-    theta: tuple[float, ...]
+    theta: tuple[float, ...] | np.ndarray
     d_n_s_per_m: float
     committed_supply_j: float   # air the sent commands move before a new supply acts
     committed_exhaust_j: float  # ... before a new exhaust acts
@@ -165,13 +167,13 @@ class SwitchedController:
         a = self.physics.p
         return a.area_b_m2 * p_b_pa + a.area_rod_m2 * a.ambient_pressure_pa
 
-    def x3_ref_j(self, target_m: float, theta: tuple[float, ...], p_b_pa: float) -> float:
+    def x3_ref_j(self, target_m: float, theta: tuple[float, ...] | np.ndarray, p_b_pa: float) -> float:
         """x3* = V_A(x1*)·(φ(x1*)ᵀθ̂ + A_B·p̂_B + A_0·P_0)/A_A [J]."""
         ph = self.physics
         force = ph.load.force(target_m, theta) + self.back_force_n(p_b_pa)
         return ph.volume_a(target_m) * force / ph.p.area_a_m2
 
-    def natural_stiffness_n_per_m(self, target_m: float, theta: tuple[float, ...],
+    def natural_stiffness_n_per_m(self, target_m: float, theta: tuple[float, ...] | np.ndarray,
                                   p_b_pa: float) -> float:
         """The actuator's own stiffness at the target with the valves closed [N/m]:
         d(φᵀθ̂)/dy + A_A²·p_A*/V_A(x1*) (load slope plus the closed chamber's isothermal air
@@ -183,7 +185,7 @@ class SwitchedController:
         p_hold = (ph.load.force(target_m, theta) + self.back_force_n(p_b_pa)) / a.area_a_m2
         return slope + a.area_a_m2**2 * p_hold / ph.volume_a(target_m)
 
-    def gain_k(self, target_m: float, theta: tuple[float, ...], d: float,
+    def gain_k(self, target_m: float, theta: tuple[float, ...] | np.ndarray, d: float,
                p_b_pa: float) -> float:
         """k [1/s] with D̂·k + M·k² = stiffness_ratio · natural stiffness at the target."""
         m = self.physics.p.mass_kg
@@ -192,7 +194,7 @@ class SwitchedController:
         return (-d + math.sqrt(d * d + 4.0 * m * stiffness)) / (2.0 * m)
 
     def xi3_j(self, x1: float, x2: float, x3: float, target_m: float,
-              theta: tuple[float, ...], d: float, p_b_pa: float, k: float) -> float:
+              theta: tuple[float, ...] | np.ndarray, d: float, p_b_pa: float, k: float) -> float:
         """ξ3 of eq. (14c), physical sign, chamber B at p̂_B, backstepping gain k [J]."""
         ph = self.physics
         a = ph.p
@@ -204,7 +206,8 @@ class SwitchedController:
 
     def __call__(self, u: ControllerInput) -> ControllerOutput:
         c, ph = self.c, self.physics
-        x3_ref = self.x3_ref_j(u.target_m, u.theta, u.p_b_pa)
+        theta = np.asarray(u.theta, dtype=float)  # once: every load evaluation below uses it
+        x3_ref = self.x3_ref_j(u.target_m, theta, u.p_b_pa)
         if not u.enabled:
             self.mode = Mode.OFF
             self._target_m = None
@@ -239,10 +242,10 @@ class SwitchedController:
                      and abs(u.x2_m_s) < c.omega1_velocity_m_s)
         if in_omega1:
             self.mode = Mode.W1
-            k = self.gain_k(u.target_m, u.theta, u.d_n_s_per_m, u.p_b_pa) * self.gain_scale
-            xi3_s = self.xi3_j(x1_s, u.x2_m_s, x3_s, u.target_m, u.theta, u.d_n_s_per_m,
+            k = self.gain_k(u.target_m, theta, u.d_n_s_per_m, u.p_b_pa) * self.gain_scale
+            xi3_s = self.xi3_j(x1_s, u.x2_m_s, x3_s, u.target_m, theta, u.d_n_s_per_m,
                                u.p_b_pa, k)
-            xi3_e = self.xi3_j(x1_e, u.x2_m_s, x3_e, u.target_m, u.theta, u.d_n_s_per_m,
+            xi3_e = self.xi3_j(x1_e, u.x2_m_s, x3_e, u.target_m, theta, u.d_n_s_per_m,
                                u.p_b_pa, k)
         else:
             self.mode = Mode.W2

@@ -23,6 +23,8 @@ import math
 from dataclasses import dataclass
 from enum import StrEnum
 
+import numpy as np
+
 from ecu.controller import ControllerInput, ControllerOutput, Mode, SwitchedController
 from ecu.observer import AdaptiveObserver
 from ecu.params import ParameterSet, SafetyParams
@@ -102,12 +104,13 @@ class EcuCore:
             p_a = p_a_measured_pa
             x2 = obs.ydot_m_s
             x3 = p_a * obs.physics.volume_a(y_measured_m)
-            theta, d = self.theta0, self.d0
+            theta: tuple[float, ...] | np.ndarray = self.theta0
+            d = self.d0
         else:
             p_a = obs.p_a_pa
             x2 = obs.state.v_m_s
             x3 = obs.x3_j
-            theta, d = tuple(obs.state.theta), obs.state.d_n_s_per_m
+            theta, d = obs.state.theta, obs.state.d_n_s_per_m  # the live θ̂ (read only)
         out = self.controller(ControllerInput(
             target_m=self.target_m, enabled=self.enabled, x1_m=y_measured_m, x2_m_s=x2,
             ydot_m_s=obs.ydot_m_s,
@@ -131,6 +134,17 @@ class EcuCore:
         """Why the estimates are not credible (non-finite or beyond physical bounds), or None."""
         obs = self.observer
         s = obs.state
+        # the common case first, without building the report (every sample, every run)
+        x = s.x
+        stroke = self.params.actuator.stroke_m
+        p_a, p_b = obs.p_a_pa, obs.p_b_pa
+        if (math.isfinite(float(x.sum()) + float(s.theta.sum()) + obs.ydot_m_s)
+                and -limits.estimate_margin_m <= s.y_m <= stroke + limits.estimate_margin_m
+                and abs(s.y_m - obs.y_measured_m) <= limits.max_position_error_m
+                and abs(s.v_m_s) <= limits.max_estimated_speed_m_s
+                and 0.0 < p_a <= limits.max_estimated_pressure_pa
+                and 0.0 < p_b <= limits.max_estimated_pressure_pa):
+            return None
         values = {"y_hat": s.y_m, "v_hat": s.v_m_s, "z_hat": s.z, "m_a_hat": s.m_a_kg,
                   "m_b_hat": s.m_b_kg, "D_hat": s.d_n_s_per_m, "ydot": obs.ydot_m_s}
         for i, th in enumerate(s.theta):

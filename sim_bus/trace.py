@@ -23,13 +23,15 @@ class TraceBuilder:
 
     def __init__(self) -> None:
         self._columns: dict[str, list[float]] = {name: [] for name in COLUMNS}
+        self._names = frozenset(COLUMNS)
 
     def add(self, row: Mapping[str, float]) -> None:
-        unknown = set(row) - set(self._columns)
-        if unknown:
-            raise KeyError(f"unknown trace columns {sorted(unknown)}")
+        if not row.keys() <= self._names:
+            raise KeyError(f"unknown trace columns {sorted(set(row) - self._names)}")
+        get = row.get
+        nan = math.nan
         for name, values in self._columns.items():
-            values.append(float(row.get(name, math.nan)))
+            values.append(float(get(name, nan)))
 
     def __len__(self) -> int:
         return len(self._columns["t_s"])

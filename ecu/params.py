@@ -401,6 +401,14 @@ def _check_consistency(p: ParameterSet) -> None:
         raise ParameterError(src, "safety.pressure_expiry_samples", "must be at least 1")
     if sf.pressure_min_pa >= sf.pressure_max_pa:
         raise ParameterError(src, "safety.pressure_min_pa", "must be below pressure_max_pa")
+    jitter = p.effects.valves.delay_jitter_s
+    if not _is_multiple(jitter, h):
+        raise ParameterError(src, "effects.valves.delay_jitter_s",
+                             f"must be a multiple of simulation.integration_step_s ({h})")
+    if jitter > min(a.supply_delay_s, a.exhaust_delay_s):
+        raise ParameterError(src, "effects.valves.delay_jitter_s",
+                             f"{jitter} s exceeds a valve delay (supply {a.supply_delay_s} s, "
+                             f"exhaust {a.exhaust_delay_s} s): a delay cannot be negative")
     fr = p.effects.friction
     if fr.static_friction_n is not None and fr.static_friction_n < a.coulomb_friction_n:
         raise ParameterError(src, "effects.friction.static_friction_n",
@@ -601,6 +609,7 @@ def load_parameters(
     except ParameterError as exc:
         # a value that came from an override is the override's fault: name that source
         if any(exc.key == k or exc.key.startswith(k + ".") or exc.key.startswith(k + "[")
+               or k.startswith(exc.key + ".")  # a section the override made up
                for k in overridden):
             raise ParameterError(override_source, exc.key, exc.problem) from None
         raise

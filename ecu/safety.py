@@ -169,6 +169,7 @@ class NotFollowingMonitor:
     count: int = 0
     holdoff: int = 0
     start_position_m: float = 0.0
+    direction: int = 0
 
     def gap(self) -> None:
         """Samples were lost (or none came for a while): the velocity filter needs a few
@@ -203,8 +204,11 @@ class NotFollowingMonitor:
         if not (rising or falling):
             self.count = 0
             return False
-        if self.count == 0:
+        direction = 1 if rising else -1
+        if self.count == 0 or direction != self.direction:
+            self.count = 0
             self.start_position_m = position_m
+        self.direction = direction
         self.count += 1
         travel = (position_m - self.start_position_m) * (1.0 if rising else -1.0)
         return self.count >= self.samples_needed and travel >= self.limits.not_following_travel_m

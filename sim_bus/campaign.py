@@ -18,10 +18,12 @@ What the ECU knows: the nominal parameter file and nothing of the truck; with
 design model does not have), for comparison. Every run goes through the same virtual-time
 co-simulation, bus and codec as ``run``.
 
-Executors: ``local`` (the standard library's process pool) or ``dask`` (Dask distributed:
-an existing scheduler, or a LocalCluster on 127.0.0.1 with the dashboard off). A progress bar
-(tqdm) is drawn on a terminal; Ctrl-C stops the campaign and leaves a partial report
-(``interrupted``: true) with the runs that finished.
+Executors: ``local`` (the standard library's ``multiprocessing.Pool``) or ``dask`` (Dask
+distributed: an existing scheduler, or a LocalCluster on 127.0.0.1 with the dashboard off).
+A progress bar (tqdm) is drawn on a terminal; Ctrl-C stops the campaign at once (the
+workers are terminated, the runs in progress dropped) and leaves a partial report
+(``interrupted``: true) with the runs that finished. A run that raises is reported with
+its ``error``; the campaign goes on.
 """
 
 from __future__ import annotations
@@ -34,7 +36,6 @@ import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -74,8 +75,8 @@ def draw_run(spec: RunSpec) -> tuple[Scenario, str, dict[str, Any]]:
         kind = rng.random()
         target = (round(float(rng.uniform(3.0, 6.0)), 1) if kind < 0.5 else
                   round(float(rng.uniform(0.0, 15.0)), 1) if kind < 0.8 else 0.0)
-        if abs(target - position) < 0.3:
-            target = round(min(6.0, position + 0.5), 1)
+        if abs(target - position) < 0.3:  # not a step: 0.5 mm on, inside the stroke's 0-15
+            target = round(position + 0.5 if position <= 14.5 else position - 0.5, 1)
         reference.append(ReferencePoint(round(t, 2), target))  # the 10 ms request grid
         position = target
         t += float(rng.uniform(0.4, 0.6))
@@ -100,7 +101,10 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     except ParameterError as exc:
         return {**record, "effects": [], "steps": [], "error": str(exc)}
     record["effects"] = plant.effects.structural
-    result = run_cosimulation(scenario, plant, ecu)
+    try:
+        result = run_cosimulation(scenario, plant, ecu)
+    except Exception as exc:  # one run's failure is that run's record, not the campaign's end
+        return {**record, "steps": [], "error": f"{type(exc).__name__}: {exc}"}
     # the resting start (0 -> 0 mm at t = 0) asks nothing of the ECU: not counted
     steps = judge_steps(scenario, result.trace["t_s"], result.trace["y_m"])[1:]
     c = result.ecu_node.counters
@@ -123,14 +127,12 @@ def _local_results(specs: list[RunSpec], workers: int | None) -> Iterator[dict[s
     if workers == 1:
         yield from (run_one(s) for s in specs)
         return
-    pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
-                               initializer=_ignore_sigint)
+    pool = get_context("spawn").Pool(workers, initializer=_ignore_sigint)
     try:
-        futures = [pool.submit(run_one, s) for s in specs]
-        for future in as_completed(futures):
-            yield future.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        yield from pool.imap_unordered(run_one, specs)
+    finally:  # normal end or Ctrl-C: the workers go at once (a run cut short is not reported)
+        pool.terminate()
+        pool.join()
 
 
 def _dask_results(specs: list[RunSpec], scheduler: str | None, workers: int | None,
@@ -189,6 +191,11 @@ def run_campaign(runs: int, seed: int, spread_file: str | Path | None = None,
                  progress: bool | None = None,
                  on_result: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Run the campaign; the report (see ``summarise``). Ctrl-C gives a partial one."""
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    if scheduler is not None and (executor != "dask" or workers is not None):
+        raise ValueError("--scheduler is for --executor dask, whose workers are the "
+                         "scheduler's (leave out --workers)")
     spread = load_spread(spread_file, params_file)
     specs = [RunSpec(seed, i, spread, params_file, calibrated) for i in range(runs)]
     if executor == "local":
@@ -200,13 +207,17 @@ def run_campaign(runs: int, seed: int, spread_file: str | Path | None = None,
     results: list[dict[str, Any]] = []
     interrupted = False
     t0 = time.perf_counter()
+    shown = _progress(source, runs, progress)
     try:
-        for r in _progress(source, runs, progress):
+        for r in shown:
             results.append(r)
             if on_result is not None:
                 on_result(r)
     except KeyboardInterrupt:
         interrupted = True
+    finally:  # stop the workers now: queued and running runs are dropped
+        shown.close()
+        source.close()
     wall = time.perf_counter() - t0
     results.sort(key=lambda r: r["index"])
     return summarise(results, runs=runs, seed=seed, spread=spread, calibrated=calibrated,
@@ -345,7 +356,7 @@ def write_campaign_plot(c: dict[str, Any], path: Path | str) -> None:
 
     steps = [(r, s) for r in c["runs"] for s in r["steps"]]
     keys = sorted(c["causes"]["by_parameter"],
-                  key=lambda k: -abs(_half_rate(c, k, "high") - _half_rate(c, k, "low")))[:4]
+                  key=lambda k: -abs(_half_rate(c, k, "high") - _half_rate(c, k, "low")))[:3]
     fig, axes = plt.subplots(2, 3, figsize=(14, 8), constrained_layout=True)
     for ax, strict, limit in ((axes[0, 0], True, 0.1), (axes[0, 1], False, 0.3)):
         settles = [s["settle_s"] for _, s in steps if s["in_area"] is strict and s["settle_s"] is not None]
@@ -364,7 +375,7 @@ def write_campaign_plot(c: dict[str, Any], path: Path | str) -> None:
     ax.bar(names, rates, color="tab:orange")
     ax.set_title("failed steps by truck class")
     ax.set_ylabel("failed [%]")
-    for ax, key in zip(axes[1], keys[:3], strict=False):
+    for ax, key in zip(axes[1], keys, strict=False):
         xs = [r["drawn"][key] for r, s in steps if key in r["drawn"]]
         ys = [(s["settle_s"] if s["settle_s"] is not None else 0.5) * 1e3
               for r, s in steps if key in r["drawn"]]

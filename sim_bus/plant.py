@@ -16,8 +16,13 @@ truck actuator (``effects`` section of the parameters, ``ecu.params.PlantEffects
 * friction ``stick_slip`` (Karnopp): at v = 0 the seal holds the piston while the net force
   |F_net| ≤ F_s; moving, the friction is sgn(v)·(F_c + (F_s - F_c)·exp(-(v/v_s)²)) + D·v, and
   a velocity that crosses zero sticks. (The default is the paper's pre-sliding model.)
-* air: polytropic exponent n in [1.0, 1.4] in the pressure equations above.
-* valves: each switching edge acts after its delay + a seeded jitter U(-j, +j); the opening
+* air: polytropic exponent n in [1.0, 1.4] in the pressure equations above. The chamber
+  temperature is not a state: the heat exchange is folded into n (a closed chamber keeps
+  its pressure; there is no slow cooling after a fill), the inflow enters at T0 and the
+  orifice coefficients use T0; the air masses are bookkeeping of the flows (with n > 1 they
+  are no longer p·V/(R·T0)).
+* valves: each switching edge acts after its delay + a seeded jitter, a whole number of
+  integration steps drawn uniformly in [-j, +j]; the opening
   a in [0, 1] follows the delayed command u with a first-order lag, da/dt = (u - a)/τ, and
   the flow is a·q(p_up, p_down).
 * supply: a line of volume V_L between a restriction C_dA_feed (fed from the reservoir at
@@ -47,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from ecu.params import ParameterSet
-from ecu.physics import ClutchLoad, orifice_coefficients
+from ecu.physics import orifice_coefficients
 from ecu.valves import ValveDelayLine
 from sim_bus import plant_kernels as pk
 
@@ -83,14 +88,22 @@ def actuator_constants(params: ParameterSet) -> np.ndarray:
 
 def load_table(params: ParameterSet) -> tuple[np.ndarray, np.ndarray]:
     """The clutch load curve as (positions [m], forces [N]): the effects table, or the
-    parameter file's φ(y)ᵀθ tabulated every LOAD_TABLE_STEP_M over the stroke."""
+    parameter file's φ(y)ᵀθ tabulated every LOAD_TABLE_STEP_M over the stroke (evaluated
+    here from the file's basis terms, not by the ECU's model)."""
     table = params.effects.load.table
     if table:
         return (np.array([p[0] * 1e-3 for p in table]), np.array([p[1] for p in table]))
-    load = ClutchLoad(params.load)
     ys = np.linspace(0.0, params.actuator.stroke_m,
                      round(params.actuator.stroke_m / LOAD_TABLE_STEP_M) + 1)
-    return ys, np.array([load.force(float(y)) for y in ys])
+    forces = np.zeros_like(ys)
+    for term, theta in zip(params.load.basis, params.load.theta, strict=True):
+        if term.kind == "saturating_exp":
+            forces += theta * term.gain_n * (1.0 - np.exp(-term.rate_per_m * ys))
+        elif term.kind == "linear":
+            forces += theta * term.gain_n_per_m * ys
+        else:
+            forces += theta * term.gain_n
+    return ys, forces
 
 
 class PlantDivergedError(RuntimeError):

@@ -1,9 +1,11 @@
 """The truck actuator's numerical kernel: the plant emulator's own 0.1 ms explicit-Euler loop.
 
 It shares with the ECU only what is the same physical fact: the orifice (valve) flow
-equation, ``ecu.kernels.orifice_flow``. Everything else (friction, chamber air, valve
-dynamics, supply line, clutch load, end stops) is written here for the emulated actuator,
-a superset of the paper's eq. (1); the equations are in ``sim_bus.plant``.
+equation, ``ecu.kernels.orifice_flow`` (and, in ``sim_bus.plant``, its coefficients and the
+timed command queue ``ecu.valves.ValveDelayLine``, a FIFO, not a model). Everything else
+(friction, chamber air, valve dynamics, supply line, clutch load, end stops) is written here
+for the emulated actuator, a superset of the paper's eq. (1); the equations are in
+``sim_bus.plant``.
 
 State vector ``x`` (SI units)::
 

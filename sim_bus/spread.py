@@ -71,10 +71,14 @@ _KEEP = object()
 
 
 def _current(key: str, drawn: dict[str, Any], nominal: ParameterSet) -> Any:
+    """The value of ``key`` so far: drawn before, or the parameter file's (KeyError: no
+    such parameter)."""
     if key in drawn:
         return drawn[key]
     node: Any = nominal
     for part in key.split("."):
+        if not hasattr(node, part):
+            raise KeyError(key)
         node = getattr(node, part)
     if dataclasses.is_dataclass(node):
         raise KeyError(key)
@@ -109,6 +113,8 @@ def _draw_value(spec: Any, key: str, drawn: dict[str, Any], nominal: ParameterSe
     if "scale" in spec:
         lo, hi = spec["scale"]
         base = spec["of"] if "of" in spec else _current(key, drawn, nominal)
+        if isinstance(base, (list, tuple)) and not base:
+            raise ValueError(f"{key}: scale of an empty value (give the base with of:)")
         return _scaled(base, float(rng.uniform(lo, hi)))
     lo, hi = spec["uniform"]
     return _scaled(_current(spec["times"], drawn, nominal), float(rng.uniform(lo, hi)))
@@ -135,6 +141,8 @@ def _check_spec(spec: Any, where: str, source: str) -> None:
                                for v in pair) or pair[0] > pair[1]):
                 raise ParameterError(source, f"{where}.{name}", "must be [low, high] numbers, "
                                      "low <= high")
+    if "of" in spec and "scale" not in spec:
+        raise ParameterError(source, f"{where}.of", "goes with scale only")
     if "choice" in spec and (not isinstance(spec["choice"], list) or not spec["choice"]):
         raise ParameterError(source, f"{where}.choice", "must be a non-empty list")
     p = spec.get("probability", 1.0)
@@ -179,17 +187,59 @@ def load_spread(path: Path | str | None = None, params_file: Path | str | None =
     spread = Spread(source, str(data.get("description", "")), tuple(classes),
                     _mapping_items(data.get("common", {}), "common", source))
     nominal = load_parameters(params_file)
-    rng = np.random.default_rng(0)
     for cls in spread.classes:
-        one = Spread(source, "", (cls,), spread.common)
-        for _ in range(3):
-            try:
-                _, drawn = one.draw(rng, nominal)
-            except KeyError as exc:
-                raise ParameterError(source, f"classes.{cls.name}", f"unknown parameter key "
-                                     f"{exc.args[0]}") from None
-            load_parameters(params_file, drawn, f"{source}: classes.{cls.name}")
+        _check_every_value(spread, cls, nominal, params_file)
     return spread
+
+
+class _Pinned(np.random.Generator):
+    """A stand-in random stream that gives every draw at one end of its range and picks a
+    given option of a choice: the validation walks every value a spread can give."""
+
+    def __init__(self, end: float, option: int) -> None:
+        super().__init__(np.random.PCG64(0))
+        self.end, self.option = end, option
+
+    def random(self, *args: Any, **kwargs: Any) -> Any:
+        return 0.0  # every ``probability`` applies
+
+    def uniform(self, low: Any = 0.0, high: Any = 1.0, size: Any = None) -> Any:
+        return low + self.end * (high - low)
+
+    def integers(self, low: Any, high: Any = None, *args: Any, **kwargs: Any) -> Any:
+        return min(self.option, int(low if high is None else high) - 1)
+
+    def choice(self, a: Any, *args: Any, **kwargs: Any) -> Any:
+        return 0
+
+
+def _check_every_value(spread: Spread, cls: TruckClass, nominal: ParameterSet,
+                       params_file: Path | str | None) -> None:
+    """Load the parameters with every key of the class (and of ``common``) at both ends of
+    its range and with every option of every choice; an error names the file and where."""
+    items = [(f"classes.{cls.name}.draw", k, v) for k, v in cls.draw] + \
+        [("common", k, v) for k, v in spread.common]
+    options = max([len(v["choice"]) for _, _, v in items if isinstance(v, dict) and "choice" in v],
+                  default=1)
+    for end in (0.0, 1.0):
+        for option in range(options):
+            rng = _Pinned(end, option)
+            drawn: dict[str, Any] = {}
+            for where, key, spec in items:
+                try:
+                    value = _draw_value(spec, key, drawn, nominal, rng)
+                except (KeyError, ValueError) as exc:
+                    raise ParameterError(spread.source, f"{where}.{key}",
+                                         f"cannot be drawn: {exc}") from None
+                if value is not _KEEP:
+                    drawn[key] = value
+            try:
+                load_parameters(params_file, drawn, spread.source)
+            except ParameterError as exc:
+                section = next((w for w, k, _ in items if exc.key == k or exc.key.startswith(k)),
+                               f"classes.{cls.name}")
+                raise ParameterError(spread.source, f"{section}.{exc.key}",
+                                     exc.problem) from None
 
 
 def design_model_overrides(drawn: dict[str, Any]) -> dict[str, Any]:

@@ -93,9 +93,9 @@ def test_a_small_campaign_lists_every_run_and_step_and_the_causes() -> None:
     by_class = c["causes"]["by_class"]
     assert sum(t["steps"] for t in by_class.values()) == c["steps"]
     json.dumps(c)  # the report is plain JSON
-    # one run again, on its own: the same record
-    again = run_campaign(runs=2, seed=11, workers=1, progress=False)
-    assert comparable(again) == comparable(c)
+    # run 1 again, on its own: the same record
+    alone = campaign_module.run_one(RunSpec(11, 1, load_spread(), None, False))
+    assert {k: v for k, v in alone.items() if k != "wall_s"} == comparable(c)[1]
 
 
 def test_dask_local_cluster_and_process_pool_give_identical_results() -> None:
@@ -106,6 +106,55 @@ def test_dask_local_cluster_and_process_pool_give_identical_results() -> None:
     assert comparable(dask) == comparable(local)
     single = run_campaign(runs=4, seed=3, workers=1, progress=False)
     assert comparable(single) == comparable(local)
+
+
+def test_a_run_that_raises_is_reported_and_the_campaign_goes_on(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    real = campaign_module.run_cosimulation
+    calls = {"n": 0}
+
+    def diverge_once(*args: Any, **kwargs: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("plant state v = nan at t = 0.1 s")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(campaign_module, "run_cosimulation", diverge_once)
+    c = run_campaign(runs=2, seed=4, workers=1, progress=False)
+    assert c["runs_completed"] == 2
+    assert c["errors"] == [{"index": 0, "error": "RuntimeError: plant state v = nan at t = 0.1 s"}]
+    assert c["runs"][1]["steps"] and not c["runs"][0]["steps"]
+
+
+def test_ctrl_c_on_the_command_line_stops_the_workers_and_writes_a_partial_report(
+        tmp_path: Path) -> None:
+    """SIGINT to ``python -m sim_bus campaign`` with 2 worker processes: exit 130 within
+    seconds, the report says interrupted and lists only whole runs, no worker is left."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    report = tmp_path / "partial.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_bus", "campaign", "--runs", "200", "--seed", "9",
+         "--workers", "2", "--report", str(report)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    import psutil  # a dependency of Dask distributed, in the test extra
+
+    time.sleep(6.0)  # workers up, some runs done (none is fine too: the report says 0)
+    workers = psutil.Process(proc.pid).children(recursive=True)
+    assert len(workers) >= 2  # the pool's two processes (and its resource tracker)
+    proc.send_signal(signal.SIGINT)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, out
+    c = json.loads(report.read_text())
+    assert c["interrupted"] and c["runs_completed"] < 200
+    assert all(len(r["steps"]) == 8 for r in c["runs"])
+    assert "INTERRUPTED" in out
+    _, alive = psutil.wait_procs(workers, timeout=10)
+    assert not alive, alive
 
 
 def test_ctrl_c_leaves_a_partial_report_of_the_runs_that_finished(

@@ -170,8 +170,8 @@ def test_delay_jitter_is_bounded_seeded_and_only_on_edges() -> None:
     assert all(nominal - 5 <= x <= nominal + 5 for x in edges)
     assert len(set(edges)) > 3  # it varies
     assert d == supply_delays(3) and d != supply_delays(4)
-    # a repeated command carries the delay of the edge before it (no new draw)
-    assert all(rep == edge or rep == nominal for edge, rep in zip(d[::2], d[1::2], strict=True))
+    # a command that repeats the last value is no edge: nothing to draw, the nominal delay
+    assert all(rep == nominal for rep in d[1::2])
 
 
 def test_sensor_resolution_and_drift() -> None:

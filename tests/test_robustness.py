@@ -36,7 +36,10 @@ EFFECTS["all_together"] = {
     "valves": {**EFFECTS["valve_lag"]["valves"], **EFFECTS["delay_jitter"]["valves"]},
     **EFFECTS["supply_line"], **EFFECTS["load_table"], **EFFECTS["sensor"]}
 FILES = ("fig3-nominal.yaml", "fig3-perturbed.yaml", "area-sequence.yaml")
-SEEDS = (11, 12)  # not the seeds the gains were chosen with (1-3)
+# The observer gain, the detuning and the 6 ms nudge interval were chosen on seeds 1-3 of
+# these files, and the nudge interval also on these two (see ecu/data/actuator.yaml): these
+# are regression points, the campaign (python -m sim_bus campaign) is the unseen test.
+SEEDS = (11, 12)
 
 
 def limit_cycle(t: np.ndarray, y: np.ndarray, supply: np.ndarray, exhaust: np.ndarray,

@@ -69,11 +69,13 @@ classes:
 common:
   actuator.mass_kg: {uniform: [8.0, 13.0]}
   load.theta: {probability: 0.5, scale: [0.9, 1.1]}
-  effects.air.polytropic_exponent: {uniform: [1.0, 1.4]}
+  # each effect below is left out of some trucks, so that the campaign's table of causes
+  # can compare trucks with and without it
+  effects.air.polytropic_exponent: {probability: 0.8, uniform: [1.0, 1.4]}
   actuator.supply_delay_s: {choice: [0.0015, 0.002, 0.0025]}
   actuator.exhaust_delay_s: {choice: [0.003, 0.0035, 0.004]}
-  effects.valves.supply_lag_s: {uniform: [0.0003, 0.0012]}
-  effects.valves.exhaust_lag_s: {uniform: [0.0003, 0.0012]}
-  effects.valves.delay_jitter_s: {uniform: [0.0, 0.0005]}
+  effects.valves.supply_lag_s: {probability: 0.7, uniform: [0.0003, 0.0012]}
+  effects.valves.exhaust_lag_s: {probability: 0.7, uniform: [0.0003, 0.0012]}
+  effects.valves.delay_jitter_s: {choice: [0.0, 0.0001, 0.0002, 0.0003, 0.0004, 0.0005]}
   effects.sensor.resolution_m: {choice: [0.0, 6.1e-6]}   # 12 bits over 25 mm
-  effects.sensor.drift_m_per_s: {uniform: [-5.0e-6, 5.0e-6]}
+  effects.sensor.drift_m_per_s: {probability: 0.5, uniform: [-5.0e-6, 5.0e-6]}

@@ -35,7 +35,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -122,7 +122,7 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _local_results(specs: list[RunSpec], workers: int | None) -> Iterator[dict[str, Any]]:
+def _local_results(specs: list[RunSpec], workers: int | None) -> Generator[dict[str, Any], None, None]:
     workers = workers or os.cpu_count() or 1
     if workers == 1:
         yield from (run_one(s) for s in specs)
@@ -136,7 +136,7 @@ def _local_results(specs: list[RunSpec], workers: int | None) -> Iterator[dict[s
 
 
 def _dask_results(specs: list[RunSpec], scheduler: str | None, workers: int | None,
-                  dashboard: bool) -> Iterator[dict[str, Any]]:
+                  dashboard: bool) -> Generator[dict[str, Any], None, None]:
     try:
         from distributed import Client, LocalCluster
         from distributed import as_completed as dask_completed
@@ -165,7 +165,7 @@ def _dask_results(specs: list[RunSpec], scheduler: str | None, workers: int | No
 
 
 def _progress(results: Iterable[dict[str, Any]], total: int,
-              show: bool | None) -> Iterator[dict[str, Any]]:
+              show: bool | None) -> Generator[dict[str, Any], None, None]:
     """A tqdm bar on a terminal (``show`` None: when stderr is one), silent otherwise."""
     if show is None:
         show = sys.stderr.isatty()

@@ -106,14 +106,31 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     except Exception as exc:  # one run's failure is that run's record, not the campaign's end
         return {**record, "steps": [], "error": f"{type(exc).__name__}: {exc}"}
     # the resting start (0 -> 0 mm at t = 0) asks nothing of the ECU: not counted
-    steps = judge_steps(scenario, result.trace["t_s"], result.trace["y_m"])[1:]
+    tr = result.trace
+    steps = judge_steps(scenario, tr["t_s"], tr["y_m"])
+    ends = [p.t_s for p in scenario.reference[1:]] + [scenario.duration_s]
     c = result.ecu_node.counters
     return {**record,
-            "steps": [{k: getattr(s, k) for k in STEP_KEYS} for s in steps],
+            "steps": [{**{k: getattr(s, k) for k in STEP_KEYS},
+                       "toward_valve_open_pct": toward_valve_open_pct(tr, s, end)}
+                      for s, end in zip(steps, ends, strict=True)][1:],
             "wall_s": round(result.wall_s, 3),
             "ecu_faults": {"latched": c.latched_faults, "not_following": c.not_following,
                            "diverged": c.divergences, "watchdog_trips": c.watchdog_trips,
                            "rejected_samples": sum(c.rejected_samples.values())}}
+
+
+def toward_valve_open_pct(trace: dict[str, np.ndarray], step: Any, end_s: float) -> float:
+    """How much of the step, from its request to its settling (or to the next request), the
+    valve that moves the piston towards the target was commanded open [%]. Near 100 % the
+    ECU asked all the actuator had: a failed step is then the actuator's limit."""
+    t = trace["t_s"]
+    until = step.t_s + step.settle_s if step.settle_s is not None else end_s
+    window = (t >= step.t_s) & (t < until)
+    if not window.any():
+        return 0.0
+    valve = trace["supply"] if step.target_mm > step.from_mm else trace["exhaust"]
+    return round(100.0 * float(np.mean(valve[window] > 0)), 1)
 
 
 # ----------------------------------------------------------------------------- executors
@@ -284,6 +301,10 @@ def summarise(results: list[dict[str, Any]], *, runs: int, seed: int, spread: Sp
         "steps": len(steps), "failed": sum(not s["passed"] for s in steps),
         "strict_steps": len(strict), "strict_failed": sum(not s["passed"] for s in strict),
         "relaxed_steps": len(relaxed), "relaxed_failed": sum(not s["passed"] for s in relaxed),
+        # failed although the valve towards the target was open 95 % of the time or more:
+        # what the actuator could not do, whatever the controller
+        "failed_at_the_actuators_limit": sum(
+            not s["passed"] and s.get("toward_valve_open_pct", 0.0) >= 95.0 for s in steps),
         "strict_settle_median_s": settles[len(settles) // 2] if settles else None,
         "strict_settle_p99_s": settles[min(len(settles) - 1, math.ceil(0.99 * len(settles)) - 1)]
         if settles else None,
@@ -308,7 +329,9 @@ def format_campaign(c: dict[str, Any]) -> str:
              f"{_pct(c['strict_failed'], c['strict_steps'])}; settle median "
              f"{c['strict_settle_median_s']} s, p99 {c['strict_settle_p99_s']} s",
              f"  failed relaxed steps (0.3 s, 0.5 mm): "
-             f"{_pct(c['relaxed_failed'], c['relaxed_steps'])}"]
+             f"{_pct(c['relaxed_failed'], c['relaxed_steps'])}",
+             f"  of the failed steps, {c['failed_at_the_actuators_limit']} had the valve towards "
+             "the target open >= 95 % of the time until settled (the actuator's limit)"]
     causes_ = c["causes"]
     lines.append("  failed steps by truck class:")
     for name, t in causes_["by_class"].items():
@@ -332,7 +355,8 @@ def format_campaign(c: dict[str, Any]) -> str:
                              f"{', perturbed start' if r['perturbed_start'] else ''}): "
                              f"{s['from_mm']} -> {s['target_mm']} mm at {s['t_s']} s "
                              f"({'strict' if s['in_area'] else 'relaxed'}): settle {settle}, "
-                             f"ss error {s['ss_error_mm']} mm")
+                             f"ss error {s['ss_error_mm']} mm, valve towards the target open "
+                             f"{s['toward_valve_open_pct']} %")
     for e in c["errors"]:
         lines.append(f"  run {e['index']}: {e['error']}")
     for f in c["runs_with_ecu_faults"]:

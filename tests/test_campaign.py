@@ -4,6 +4,7 @@ on Ctrl-C."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from pathlib import Path
@@ -173,3 +174,22 @@ def test_ctrl_c_leaves_a_partial_report_of_the_runs_that_finished(
     assert c["interrupted"] and c["runs_completed"] == 2 and c["runs_requested"] == 5
     assert [r["index"] for r in c["runs"]] == [0, 1]
     assert "INTERRUPTED" in campaign_module.format_campaign(c)
+
+
+def test_the_valve_towards_the_target_is_measured_until_the_step_settles() -> None:
+    """A step 0 -> 10 mm at 0.1 s that settles 0.2 s later: the supply was open for 150 of
+    those 200 samples (the exhaust's samples do not count for an upward step)."""
+    from sim_bus.report import StepResult
+
+    t = np.arange(0.0, 0.5, 0.001)
+    supply = ((t >= 0.1) & (t < 0.25)).astype(float)
+    exhaust = ((t >= 0.25) & (t < 0.3)).astype(float)
+    step = StepResult(t_s=0.1, from_mm=0.0, target_mm=10.0, in_area=False, limit_s=0.3,
+                      band_mm=0.5, settle_s=0.2, ss_error_mm=0.1, passed=True, judged=True)
+    trace = {"t_s": t, "supply": supply, "exhaust": exhaust}
+    # (to one sample: the window's float edges)
+    assert campaign_module.toward_valve_open_pct(trace, step, 0.5) == pytest.approx(75.0, abs=0.5)
+    down = dataclasses.replace(step, from_mm=10.0, target_mm=0.0)
+    assert campaign_module.toward_valve_open_pct(trace, down, 0.5) == pytest.approx(25.0, abs=0.5)
+    never = dataclasses.replace(step, settle_s=None)  # until the next request at 0.5 s
+    assert campaign_module.toward_valve_open_pct(trace, never, 0.5) == pytest.approx(37.5, abs=0.5)

@@ -70,7 +70,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ecu.params import ParameterError, ParameterSet, build, load_parameters, read_yaml
+from ecu.params import ParameterError, ParameterSet, build, flatten_overrides, load_parameters, read_yaml
 
 
 @dataclass(frozen=True)
@@ -301,7 +301,13 @@ def load_scenario(path: Path | str) -> Scenario:
 
 def scenario_parameters(scenario: Scenario, params_file: Path | str | None = None
                         ) -> tuple[ParameterSet, ParameterSet]:
-    """(plant parameters, ECU parameters): the parameter file with the scenario's overrides."""
+    """(plant parameters, ECU parameters): the parameter file with the scenario's overrides.
+    The ECU's design model has no plant effects: an ``ecu:`` override of ``effects`` is
+    refused."""
+    for key, _ in flatten_overrides(scenario.ecu):
+        if key == "effects" or key.startswith("effects."):
+            raise ParameterError(scenario.source, f"ecu.{key}", "the ECU's design model has no "
+                                 "plant effects (set them under plant:)")
     plant = load_parameters(params_file, scenario.plant, f"{scenario.source}: plant")
     ecu = load_parameters(params_file, scenario.ecu, f"{scenario.source}: ecu")
     for key, params in (("plant", plant), ("ecu", ecu)):

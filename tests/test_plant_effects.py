@@ -200,3 +200,18 @@ def test_a_bad_effect_names_its_key(effects: dict[str, Any], key: str) -> None:
     with pytest.raises(ParameterError) as err:
         load_parameters(overrides={"effects": effects}, override_source="scenario.yaml: plant")
     assert err.value.key == key
+
+
+def test_a_scenario_may_set_effects_for_the_plant_but_not_for_the_ecu(tmp_path: Any) -> None:
+    from sim_bus.scenario import load_scenario, scenario_parameters
+
+    path = tmp_path / "s.yaml"
+    body = ("name: s\nduration_s: 0.5\nreference: [{t_s: 0.0, position_mm: 0.0}]\n"
+            "plant: {effects: {air: {polytropic_exponent: 1.3}}}\n")
+    path.write_text(body)
+    plant, ecu = scenario_parameters(load_scenario(path))
+    assert plant.effects.structural == ["air"] and ecu.effects.structural == []
+    path.write_text(body + "ecu: {effects: {air: {polytropic_exponent: 1.3}}}\n")
+    with pytest.raises(ParameterError) as err:
+        scenario_parameters(load_scenario(path))
+    assert err.value.key == "ecu.effects.air.polytropic_exponent"

@@ -144,9 +144,13 @@ def test_ctrl_c_on_the_command_line_stops_the_workers_and_writes_a_partial_repor
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     import psutil  # a dependency of Dask distributed, in the test extra
 
-    time.sleep(6.0)  # workers up, some runs done (none is fine too: the report says 0)
-    workers = psutil.Process(proc.pid).children(recursive=True)
+    deadline = time.monotonic() + 60.0
+    workers: list[psutil.Process] = []
+    while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)  # wait for the pool (on a loaded machine the start takes a while)
+        workers = psutil.Process(proc.pid).children(recursive=True)
     assert len(workers) >= 2  # the pool's two processes (and its resource tracker)
+    time.sleep(2.0)  # runs under way (none finished is fine too: the report then says 0)
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, out

@@ -240,6 +240,10 @@ class FrictionEffect:
     stribeck_velocity_m_s: float = field(default=0.01, metadata=_num(
         0.0, 10.0, "m/s", True, "stick_slip: F_c + (F_s - F_c) exp(-(v/v_s)^2)"))
 
+    def static_n(self, coulomb_n: float) -> float:
+        """F_s [N]: the given break-away force, or 1.5 x the Coulomb friction F_c."""
+        return self.static_friction_n if self.static_friction_n is not None else 1.5 * coulomb_n
+
 
 @dataclass(frozen=True)
 class AirEffect:

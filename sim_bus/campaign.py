@@ -241,32 +241,25 @@ def run_campaign(runs: int, seed: int, spread_file: str | Path | None = None,
                      executor=executor, workers=workers, wall_s=wall, interrupted=interrupted)
 
 
-def _rate(steps: list[dict[str, Any]]) -> tuple[int, int]:
-    return len(steps), sum(not s["passed"] for s in steps)
+def _tally(runs: list[dict[str, Any]]) -> dict[str, int]:
+    """Runs, steps and failed steps of a group of runs, all and inside the area."""
+    steps = [s for r in runs for s in r["steps"]]
+    strict = [s for s in steps if s["in_area"]]
+    return {"runs": len(runs), "steps": len(steps), "failed": sum(not s["passed"] for s in steps),
+            "strict_steps": len(strict), "strict_failed": sum(not s["passed"] for s in strict)}
 
 
 def causes(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Where the failed steps come from: per truck class, per structural effect (runs with it
     against runs without), and per drawn number (runs in its lower half against its upper
     half, split at the median)."""
-    def table(groups: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
-        out = {}
-        for name, rs in sorted(groups.items()):
-            steps = [s for r in rs for s in r["steps"]]
-            strict = [s for s in steps if s["in_area"]]
-            n, failed = _rate(steps)
-            ns, failed_strict = _rate(strict)
-            out[name] = {"runs": len(rs), "steps": n, "failed": failed, "strict_steps": ns,
-                         "strict_failed": failed_strict}
-        return out
-
     ok = [r for r in results if "error" not in r]
     by_class: dict[str, list[dict[str, Any]]] = {}
     for r in ok:
         by_class.setdefault(r["class"], []).append(r)
     effects = sorted({e for r in ok for e in r["effects"]})
-    by_effect = {e: {"with": table({"": [r for r in ok if e in r["effects"]]}).get("", {}),
-                     "without": table({"": [r for r in ok if e not in r["effects"]]}).get("", {})}
+    by_effect = {e: {"with": _tally([r for r in ok if e in r["effects"]]),
+                     "without": _tally([r for r in ok if e not in r["effects"]])}
                  for e in effects}
     numbers: dict[str, Any] = {}
     keys = sorted({k for r in ok for k, v in r["drawn"].items()
@@ -276,13 +269,12 @@ def causes(results: list[dict[str, Any]]) -> dict[str, Any]:
         if len(rs) < 4:
             continue
         median = float(np.median([r["drawn"][key] for r in rs]))
-        low = [r for r in rs if r["drawn"][key] <= median]
-        high = [r for r in rs if r["drawn"][key] > median]
-        numbers[key] = {"median": median, **{f"{k}_{half}": v for half, group in
-                                             (("low", low), ("high", high))
-                                             for k, v in table({"": group})[""].items()
-                                             if k in ("steps", "failed")}}
-    return {"by_class": table(by_class), "by_effect": by_effect, "by_parameter": numbers}
+        low = _tally([r for r in rs if r["drawn"][key] <= median])
+        high = _tally([r for r in rs if r["drawn"][key] > median])
+        numbers[key] = {"median": median, "steps_low": low["steps"], "failed_low": low["failed"],
+                        "steps_high": high["steps"], "failed_high": high["failed"]}
+    return {"by_class": {name: _tally(rs) for name, rs in sorted(by_class.items())},
+            "by_effect": by_effect, "by_parameter": numbers}
 
 
 def summarise(results: list[dict[str, Any]], *, runs: int, seed: int, spread: Spread,
@@ -341,8 +333,8 @@ def format_campaign(c: dict[str, Any]) -> str:
     lines.append("  failed steps with / without each effect:")
     for name, t in causes_["by_effect"].items():
         w, wo = t["with"], t["without"]
-        lines.append(f"    {name:12s} with {_pct(w.get('failed', 0), w.get('steps', 0))}, "
-                     f"without {_pct(wo.get('failed', 0), wo.get('steps', 0))}")
+        lines.append(f"    {name:12s} with {_pct(w['failed'], w['steps'])}, "
+                     f"without {_pct(wo['failed'], wo['steps'])}")
     lines.append("  failed steps in the lower / upper half of each drawn number:")
     for key, t in causes_["by_parameter"].items():
         lines.append(f"    {key:40s} <= {t['median']:.4g}: {_pct(t['failed_low'], t['steps_low'])}"

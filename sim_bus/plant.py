@@ -71,8 +71,7 @@ def actuator_constants(params: ParameterSet) -> np.ndarray:
     c[pk.FRICTION_RATE] = a.presliding_stiffness_n_per_m / a.coulomb_friction_n
     fr = fx.friction
     c[pk.STICK_SLIP] = 1.0 if fr.model == "stick_slip" else 0.0
-    c[pk.STATIC] = (fr.static_friction_n if fr.static_friction_n is not None
-                    else 1.5 * a.coulomb_friction_n)
+    c[pk.STATIC] = fr.static_n(a.coulomb_friction_n)
     c[pk.STRIBECK_V] = fr.stribeck_velocity_m_s
     rt = a.gas_constant_j_per_kg_k * a.temperature_k
     c[pk.P_S], c[pk.P_0], c[pk.RT] = a.supply_pressure_pa, a.ambient_pressure_pa, rt
@@ -241,9 +240,7 @@ class ClutchPlant:
         """F_load(y) + friction + D·v [N], the force the observer's φᵀθ̂ + D̂·v̂ + F·ẑ models;
         a stick-slip seal at rest holds the net pressure force."""
         if self.constants[pk.STICK_SLIP] and self.v == 0.0:
-            a = self.params.actuator
-            return (a.area_a_m2 * self.p_a - a.area_b_m2 * self.p_b
-                    - a.area_rod_m2 * a.ambient_pressure_pa)
+            return float(pk.pressure_force(self.constants, self.p_a, self.p_b))
         return self.load_force(self.y) + self.friction_force()
 
     def get_state(self) -> PlantSnapshot:

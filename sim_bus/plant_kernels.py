@@ -55,6 +55,12 @@ def table_load(ys: np.ndarray, fs: np.ndarray, y: float) -> float:
 
 
 @njit
+def pressure_force(c: np.ndarray, p_a: float, p_b: float) -> float:
+    """Net force of the air on the piston [N]: A_A·p_A - A_B·p_B - A_0·P_0."""
+    return c[AREA_A] * p_a - c[AREA_B] * p_b - c[AREA_ROD] * c[P_0]
+
+
+@njit
 def friction_force(c: np.ndarray, v: float, z: float) -> float:
     """Seal friction + viscous damping [N] opposing the motion (not valid at stick, v = 0,
     for the stick-slip model: there the friction is whatever holds the piston)."""
@@ -90,23 +96,22 @@ def actuator_steps(x: np.ndarray, n: int, h: float, supply_cmd: bool, exhaust_cm
         w_s = a_s * orifice_flow(c, SUPPLY, p_line, p_a) if a_s > 0.0 else 0.0
         w_e = a_e * orifice_flow(c, EXHAUST, p_a, c[P_0]) if a_e > 0.0 else 0.0
         w_r = orifice_flow(c, VENT, c[P_0], p_b)
-        pressure_force = (c[AREA_A] * p_a - c[AREA_B] * p_b - c[AREA_ROD] * c[P_0]
-                          - table_load(load_y, load_f, y))
+        net_force = pressure_force(c, p_a, p_b) - table_load(load_y, load_f, y)
         if c[STICK_SLIP] == 0.0:
             # the paper's pre-sliding model, eq. (1b)-(1c); z by the exact solution of (1c)
-            v_new = v + h * (pressure_force - c[DAMPING] * v - c[COULOMB] * z) / c[MASS]
+            v_new = v + h * (net_force - c[DAMPING] * v - c[COULOMB] * z) / c[MASS]
             if v != 0.0:
                 s = 1.0 if v > 0.0 else -1.0
                 z = s + (z - s) * math.exp(-c[FRICTION_RATE] * abs(v) * h)
         elif v == 0.0:
             # stuck: the seal holds up to the break-away force F_s
-            if abs(pressure_force) <= c[STATIC]:
+            if abs(net_force) <= c[STATIC]:
                 v_new = 0.0
             else:
-                s = 1.0 if pressure_force > 0.0 else -1.0
-                v_new = h * (pressure_force - s * c[STATIC]) / c[MASS]
+                s = 1.0 if net_force > 0.0 else -1.0
+                v_new = h * (net_force - s * c[STATIC]) / c[MASS]
         else:
-            v_new = v + h * (pressure_force - friction_force(c, v, z)) / c[MASS]
+            v_new = v + h * (net_force - friction_force(c, v, z)) / c[MASS]
             if v_new * v <= 0.0:
                 v_new = 0.0  # the velocity crossed zero: the seal sticks (Karnopp)
         y_new = y + h * v

@@ -236,7 +236,8 @@ def _check_every_value(spread: Spread, cls: TruckClass, nominal: ParameterSet,
             try:
                 load_parameters(params_file, drawn, spread.source)
             except ParameterError as exc:
-                section = next((w for w, k, _ in items if exc.key == k or exc.key.startswith(k)),
+                section = next((w for w, k, _ in items if exc.key == k
+                                or exc.key.startswith((k + ".", k + "["))),
                                f"classes.{cls.name}")
                 raise ParameterError(spread.source, f"{section}.{exc.key}",
                                      exc.problem) from None

@@ -57,7 +57,7 @@ def simulate_reference(params: ParameterSet, commands: list[tuple[float, bool, b
     table = fx.load.table
     stick_slip = fx.friction.model == "stick_slip"
     f_c = a.coulomb_friction_n
-    f_s = fx.friction.static_friction_n if fx.friction.static_friction_n is not None else 1.5 * f_c
+    f_s = fx.friction.static_n(f_c)
     v_s = fx.friction.stribeck_velocity_m_s
     table_y = np.array([p[0] * 1e-3 for p in table])
     table_f = np.array([p[1] for p in table])

@@ -90,16 +90,22 @@ def test_set_writes_a_value_outside_the_dbc_range_with_a_valid_crc(contract: Bus
     assert values["TargetPosition"] == pytest.approx(60.0) and values["AliveCounter"] == 5
 
 
-def test_freeze_holds_the_last_value_before_the_fault(contract: BusContract) -> None:
-    inj = injector(contract, t_s=0.003, duration_s=0.003, kind="freeze", message="ClutchPosition",
-                   signal="PistonPosition")
+def positions_through(inj: FaultInjector, contract: BusContract, n: int) -> list[float]:
+    """PistonPosition of the ClutchPosition frames k mm, k = 0..n-1 (one per ms), as they
+    leave the actuator through the injector (none may be lost)."""
     codec = contract["ClutchPosition"]
     seen = []
-    for k in range(8):
+    for k in range(n):
         out = inj.outgoing("actuator", codec.frame_id, position_frame(contract, float(k), k), k * 1e-3)
         assert out is not None
         seen.append(codec.decode(out[1])["PistonPosition"])
-    assert seen == [0.0, 1.0, 2.0, 2.0, 2.0, 2.0, 6.0, 7.0]
+    return seen
+
+
+def test_freeze_holds_the_last_value_before_the_fault(contract: BusContract) -> None:
+    inj = injector(contract, t_s=0.003, duration_s=0.003, kind="freeze", message="ClutchPosition",
+                   signal="PistonPosition")
+    assert positions_through(inj, contract, 8) == [0.0, 1.0, 2.0, 2.0, 2.0, 2.0, 6.0, 7.0]
 
 
 def test_delay_holds_a_frame_back(contract: BusContract) -> None:
@@ -282,13 +288,7 @@ def test_a_set_value_beyond_the_signals_bits_is_refused_at_load(tmp_path: Path) 
 def test_freeze_from_the_first_frame_holds_the_first_value(contract: BusContract) -> None:
     inj = injector(contract, t_s=0.0, kind="freeze", message="ClutchPosition",
                    signal="PistonPosition")
-    codec = contract["ClutchPosition"]
-    seen = []
-    for k in range(4):
-        out = inj.outgoing("actuator", codec.frame_id, position_frame(contract, float(k), k), k * 1e-3)
-        assert out is not None
-        seen.append(codec.decode(out[1])["PistonPosition"])
-    assert seen == [0.0, 0.0, 0.0, 0.0]
+    assert positions_through(inj, contract, 4) == [0.0, 0.0, 0.0, 0.0]
 
 
 def test_an_empty_window_of_no_opening_valve_passes_and_says_so() -> None:

@@ -65,6 +65,14 @@ def raw(port: int) -> socket.socket:
     return s
 
 
+def enter_rawmode(s: socket.socket) -> None:
+    """Open channel ``ch`` and switch to raw mode, each answered ``< ok >``."""
+    s.sendall(b"< open ch >")
+    expect(s, b"< ok >")
+    s.sendall(b"< rawmode >")
+    expect(s, b"< ok >")
+
+
 def expect(s: socket.socket, text: bytes) -> None:
     got = b""
     deadline = time.monotonic() + 2
@@ -118,10 +126,7 @@ def test_garbage_overlong_and_invalid_lines_get_errors_and_nobody_else_notices(
     listener = client(hub.port)
     bad = raw(hub.port)
     try:
-        bad.sendall(b"< open ch >")
-        expect(bad, b"< ok >")
-        bad.sendall(b"< rawmode >")
-        expect(bad, b"< ok >")
+        enter_rawmode(bad)
         for line, reason in [(b"hello there", b"garbage"),
                              (b"< " + b"x" * 500 + b" >", b"too long"),
                              (b"< send 123 9 1 2 3 4 5 6 7 8 9 >", b"invalid frame"),
@@ -160,10 +165,7 @@ def test_a_slow_reader_is_dropped_and_the_others_get_everything() -> None:
     sender, fast = client(h.port), client(h.port)
     slow = raw(h.port)
     slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    slow.sendall(b"< open ch >")
-    expect(slow, b"< ok >")
-    slow.sendall(b"< rawmode >")
-    expect(slow, b"< ok >")
+    enter_rawmode(slow)
     n = 20_000
     received = 0
     done = threading.Event()
@@ -216,10 +218,7 @@ def test_pacing_serialises_by_priority_and_takes_the_bit_time() -> None:
     h = HubThread(join_grace_s=0.0, bitrate=bitrate)
     tx, rx = raw(h.port), client(h.port)
     try:
-        tx.sendall(b"< open ch >")
-        expect(tx, b"< ok >")
-        tx.sendall(b"< rawmode >")
-        expect(tx, b"< ok >")
+        enter_rawmode(tx)
         time.sleep(0.05)
         ids = [0x700, 0x300, 0x500, 0x100, 0x600, 0x200]
         t0 = time.monotonic()
@@ -334,10 +333,7 @@ def test_a_paced_channel_refuses_frames_beyond_its_queue_and_counts_them() -> No
     h = HubThread(join_grace_s=0.0, bitrate=10_000, max_pending_frames=50)
     tx = raw(h.port)
     try:
-        tx.sendall(b"< open ch >")
-        expect(tx, b"< ok >")
-        tx.sendall(b"< rawmode >")
-        expect(tx, b"< ok >")
+        enter_rawmode(tx)
         tx.sendall(b"< send 123 8 0 0 0 0 0 0 0 0 >" * 400)
         deadline = time.monotonic() + 2
         stats = None

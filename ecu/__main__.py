@@ -18,9 +18,10 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from ecu.busconfig import add_bus_arguments, open_bus
+from ecu.busconfig import add_bus_arguments, add_j1939_arguments, j1939_config, open_bus
 from ecu.contract import ContractError, load_contract
 from ecu.core import EcuCore, Feedback, warm_up
+from ecu.j1939 import J1939Node
 from ecu.node import EcuNode
 from ecu.params import ParameterError, load_parameters, parse_override
 from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
@@ -33,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ecu", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     add_bus_arguments(p)
+    add_j1939_arguments(p, "ecu")
     g = p.add_argument_group("ECU")
     g.add_argument("--params", metavar="FILE", help="parameter file (default: the packaged "
                    "ecu/data/actuator.yaml)")
@@ -70,6 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         params = load_parameters(args.params, dict(parse_override(s) for s in args.set),
                                  override_source="--set")
         contract = load_contract()
+        identity = j1939_config(args, contract, "ecu")
         bus = open_bus(args)
     except (ParameterError, ContractError, ConnectionError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -85,7 +88,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.on_request_timeout is not None:
         safety = dataclasses.replace(safety, request_timeout_action=args.on_request_timeout)
     node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract, safety)
-    runner = WallClockRunner(bus, node, WallClock(args.spin_us * 1e-6))
+    network = J1939Node(node, contract, identity)
+    runner = WallClockRunner(bus, network, WallClock(args.spin_us * 1e-6))
     # warm up (JIT-compiled kernels compile or load here, not in the first cycles)
     warm_up(params, Feedback(args.feedback))
     if args.realtime:
@@ -106,10 +110,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         bus.shutdown()
     print(f"ECU summary: {node.counters.format()}; faults now: {node.describe_faults()}\n"
+          f"  {network.status().format()}\n"
           f"{summary.format_timing()}", flush=True)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(
-            {"runner": summary.as_dict(), "node": node.counters.as_dict()},
+            {"runner": summary.as_dict(), "node": node.counters.as_dict(),
+             "j1939": {**dataclasses.asdict(network.status()), **network.counters.as_dict()}},
             indent=2) + "\n")
     if summary.bus_error:
         print(f"error: the bus failed: {summary.bus_error}", file=sys.stderr)

@@ -19,6 +19,8 @@ from typing import Any
 
 import can
 
+from ecu.contract import BusContract
+from ecu.j1939 import NAME_LAYOUT, J1939Config, J1939Name, default_config
 from ecu.params import ParameterError, yaml_load
 
 HUB_HOST = "127.0.0.1"
@@ -38,6 +40,53 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--context", help="section of ~/.canrc to read")
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="wait this long for a socketcand server to accept (default 10 s)")
+
+
+def add_j1939_arguments(parser: argparse.ArgumentParser, role: str) -> None:
+    """The node's J1939 identity: address and NAME fields (defaults: the DBC's address and
+    ``ecu.j1939.DEFAULT_NAMES``)."""
+    g = parser.add_argument_group("J1939 address and NAME (J1939-81)")
+    g.add_argument("--address", type=lambda v: int(v, 0), metavar="SA",
+                   help="preferred source address, e.g. 0x20 (default: the DBC's "
+                   "NmStationAddress of the node)")
+    for name, _, bits in NAME_LAYOUT:
+        if name == "arbitrary_address_capable":
+            continue
+        g.add_argument(f"--name-{name.replace('_', '-')}", dest=f"name_{name}",
+                       type=lambda v: int(v, 0), metavar="N",
+                       help=f"NAME field {name} ({bits} bits)")
+    g.add_argument("--arbitrary-address", action="store_true", default=None,
+                   help="arbitrary-address capable: on losing the address, claim the next "
+                   "free one of --address-range (default: not capable, Cannot Claim)")
+    g.add_argument("--address-range", metavar="LO-HI", default=None,
+                   help="addresses an arbitrary-address-capable node may take (default 128-247)")
+
+
+def j1939_config(args: argparse.Namespace, contract: BusContract, role: str) -> J1939Config:
+    """The J1939 identity from the options; ParameterError naming the option when invalid."""
+    base = default_config(contract, role)
+    fields = {name: getattr(base.name, name) for name, _, _ in NAME_LAYOUT}
+    for name in fields:
+        value = getattr(args, f"name_{name}", None)
+        if value is not None:
+            fields[name] = value
+    if getattr(args, "arbitrary_address", None):
+        fields["arbitrary_address_capable"] = True
+    address = base.preferred_address if args.address is None else args.address
+    address_range = base.address_range
+    if getattr(args, "address_range", None):
+        lo, sep, hi = str(args.address_range).partition("-")
+        try:
+            address_range = (int(lo, 0), int(hi, 0))
+        except ValueError:
+            raise ParameterError("--address-range", args.address_range,
+                                 "must look like LO-HI, e.g. 128-247") from None
+        if not sep:
+            raise ParameterError("--address-range", args.address_range, "must look like LO-HI")
+    try:
+        return J1939Config(J1939Name(**fields), address, address_range)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise ValueError(f"J1939 options: {exc}") from None
 
 
 def bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:

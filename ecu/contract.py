@@ -39,6 +39,11 @@ CRC_SIGNAL = "CRC"
 COUNTER_SIGNAL = "AliveCounter"
 COUNTER_MODULO = 16
 
+#: The signals of a J1939 NAME (J1939-81), in the order of its 64 bits.
+NAME_SIGNALS = ("IdentityNumber", "ManufacturerCode", "ECUInstance", "FunctionInstance",
+                "Function", "VehicleSystem", "VehicleSystemInstance", "IndustryGroup",
+                "ArbitraryAddressCapable")
+
 #: Every message the product needs, with the signals it must carry.
 EXPECTED_MESSAGES: dict[str, tuple[str, ...]] = {
     "ClutchPosition": (CRC_SIGNAL, COUNTER_SIGNAL, "SensorStatus", "PistonPosition"),
@@ -61,7 +66,27 @@ EXPECTED_MESSAGES: dict[str, tuple[str, ...]] = {
     ),
     "PlantTruth": ("TruePressureA", "TruePressureB", "TrueVelocity", "TruePosition"),
     "PressureSensor": (CRC_SIGNAL, COUNTER_SIGNAL, "SensorStatus", "PressureA"),
+    # J1939 network management and diagnostics (``ecu.j1939``, ``ecu.diagnostics``)
+    "AddressClaimedECU": NAME_SIGNALS,
+    "AddressClaimedActuator": NAME_SIGNALS,
+    "CannotClaimAddress": NAME_SIGNALS,
+    "RequestToECU": ("RequestedPGN",),
+    "RequestGlobal": ("RequestedPGN",),
+    "AcknowledgmentECU": ("ControlByte", "GroupFunctionValue", "AddressAcknowledged",
+                          "AcknowledgedPGN"),
+    "DM1": ("ProtectLampStatus", "AmberWarningLampStatus", "RedStopLampStatus",
+            "MalfunctionIndicatorLampStatus", "FlashProtectLamp", "FlashAmberWarningLamp",
+            "FlashRedStopLamp", "FlashMalfunctionIndicatorLamp", "DTC1_SPN_Low", "DTC1_FMI",
+            "DTC1_SPN_High", "DTC1_OccurrenceCount", "DTC1_SPNConversionMethod"),
+    "TP_CM_ECU": ("ControlByte", "TotalMessageSize", "TotalNumberOfPackets", "MaxPacketsPerCTS",
+                  "PGNOfPacketedMessage"),
+    "TP_DT_ECU": ("SequenceNumber", "PacketData"),
 }
+
+#: Event-driven messages (J1939 network management): no GenMsgCycleTime.
+EVENT_MESSAGES = frozenset({"AddressClaimedECU", "AddressClaimedActuator", "CannotClaimAddress",
+                            "RequestToECU", "RequestGlobal", "AcknowledgmentECU", "TP_CM_ECU",
+                            "TP_DT_ECU"})
 
 #: Messages that move the clutch and therefore must be E2E protected.
 PROTECTED_MESSAGES = frozenset(
@@ -246,7 +271,12 @@ class MessageCodec:
                         f"{self.name}.{sig.name} = {value!r} {sig.unit} is outside "
                         f"[{sig.minimum}, {sig.maximum}]"
                     )
-            raw = round((value - sig.offset) / sig.scale)
+            if isinstance(value, int) and sig.scale == 1 and not sig.offset:
+                raw = value  # exact: a 56-bit TP.DT payload does not survive a float
+            else:
+                raw = round((value - sig.offset) / sig.scale)
+                if check_range or saturate:  # a range edge may round one step past the bits
+                    raw = min(max(raw, sig.raw_min), sig.raw_max)
             if not check_range and not sig.raw_min <= raw <= sig.raw_max:
                 raise ContractError(
                     f"{self.name}.{sig.name} = {value!r} {sig.unit} does not fit in "
@@ -368,6 +398,13 @@ class BusContract:
         self._by_id_no_priority = {c.frame_id & 0x03FFFFFF: c for c in self.codecs.values()}
         self.validate()
 
+    def node_address(self, node: str) -> int:
+        """A node's J1939 source address (the DBC's NmStationAddress of BU_ ``node``)."""
+        for n in self.database.nodes:
+            if n.name == node and n.dbc is not None and "NmStationAddress" in n.dbc.attributes:
+                return int(n.dbc.attributes["NmStationAddress"].value)
+        raise ContractError(f"{self.path}: node {node!r} has no NmStationAddress")
+
     def _network_attribute(self, name: str, default: object) -> object:
         attrs = self.database.dbc.attributes if self.database.dbc else {}
         return attrs[name].value if name in attrs else default
@@ -398,7 +435,7 @@ class BusContract:
             where = f"{codec.name} (0x{codec.frame_id:08X})"
             if not msg.is_extended_frame or msg.protocol != "j1939":
                 problems.append(f"{where}: must be a J1939 (VFrameFormat J1939PG) 29-bit frame")
-            if not msg.cycle_time:
+            if not msg.cycle_time and codec.name not in EVENT_MESSAGES:
                 problems.append(f"{where}: GenMsgCycleTime is missing")
             if not msg.comment:
                 problems.append(f"{where}: has no comment")

@@ -23,7 +23,12 @@ Frames in (rules and flags in ``ecu.safety``):
 
 Every tick: the watchdog (no accepted sample for ``watchdog_s``: valves closed every tick
 until the samples return), the request timeout, and on their own cycles
-(GenMsgCycleTime) ClutchECUStatus and ObserverEstimates.
+(GenMsgCycleTime) ClutchECUStatus and ObserverEstimates; DM1 (``ecu.diagnostics``) every
+1 s and at once when the active DTCs change, and on a J1939 Request for it.
+
+On a J1939 network (``ecu.j1939.J1939Node``) the node decides "valves closed" while it may
+not transmit (its address claim still waiting to stand), and latches ADDRESS_LOST when the
+address is lost: from then on nothing it decides reaches the bus.
 
 Anything that goes wrong inside (an exception, an estimate that diverged) puts the node in
 FAULT: valves closed at once, the observer reset at the next good sample, disarmed; the
@@ -41,6 +46,8 @@ from dataclasses import dataclass, field, fields
 from ecu.contract import AliveCounter, AliveCounterMonitor, BusContract, Frame, FrameError, RangeError
 from ecu.controller import Mode
 from ecu.core import EcuCore
+from ecu.diagnostics import Dm1Reporter
+from ecu.j1939 import PGN_DM1
 from ecu.params import SafetyParams
 from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, Verdict, fault_names
 
@@ -72,6 +79,8 @@ class NodeCounters:
     armings: int = 0
     latched_faults: int = 0
     transmit_failures: int = 0
+    dm1_sent: int = 0
+    address_lost: int = 0
 
     def as_dict(self) -> dict[str, object]:
         """Plain JSON-ready values (``dataclasses.asdict`` would mangle the Counters)."""
@@ -150,6 +159,8 @@ class EcuNode:
         self.supply = self.exhaust = False  # the valve state last put on the bus
         self._log_state: dict[str, tuple[float, int, int]] = {}
         self._last_status_events = Fault(0)
+        self.dm1 = Dm1Reporter(contract)
+        self.address_ok = True          # J1939: the node's claim stands (see on_address)
 
     # ----------------------------------------------------------------- time
     def _start(self, t_s: float) -> None:
@@ -311,7 +322,7 @@ class EcuNode:
             self.core.reset()
             self.reset_pending = False
         p_a = self._pressure_now(t_s)
-        self.core.set_request(self.target_m, self.armed and self.request_enable)
+        self.core.set_request(self.target_m, self.armed and self.request_enable and self.address_ok)
         self._before_valves(now)
         out = self.core.step(y_m, tick, p_a, self._pending_slots, self.command_tick(now))
         self._pending_slots = 0
@@ -370,6 +381,9 @@ class EcuNode:
                 self.request_enable = False
                 if not out:
                     out.append(self._closed(t_s, Mode.FAULT))
+        self.dm1.observe(t_s, self.fault_flags(), self.latched)  # before the status clears events
+        if self.dm1.due(t_s):
+            out.append(self.dm1_frame(t_s))
         elapsed = t_s - self.t_origin + 1e-9
         if elapsed >= self._next_status * self.status_period_s:
             out.append(self.status_frame())
@@ -378,6 +392,25 @@ class EcuNode:
             out.append(self.estimates_frame())
             self._next_estimates = math.floor(elapsed / self.estimates_period_s) + 1
         return out
+
+    def on_request(self, pgn: int, t_s: float) -> list[Frame] | None:
+        """A J1939 Request for ``pgn``: DM1 is answered at once; None for any other PGN."""
+        if pgn == PGN_DM1:
+            self.dm1.observe(t_s, self.fault_flags(), self.latched)
+            return [self.dm1_frame(t_s)]
+        return None
+
+    def on_address(self, allowed: bool, t_s: float, why: str) -> None:
+        """From ``J1939Node``: whether the node's frames reach the bus. Not allowed: valves
+        closed in every decision (the actuator closes them at its command timeout); a lost
+        address latches ADDRESS_LOST."""
+        self._start(t_s)
+        self.address_ok = allowed
+        if not allowed and why.startswith("address lost"):
+            self.counters.address_lost += 1
+            self._log(t_s, "address", logging.ERROR, "J1939 %s: transmitting nothing more, "
+                      "the actuator closes the valves at its command timeout", why)
+            self._latch(Fault.ADDRESS_LOST, reset=False)
 
     def transmit_failed(self, frame_id: int) -> None:
         """The runner could not send a frame (after its retries): flag and count it; the
@@ -439,7 +472,7 @@ class EcuNode:
     def forcing(self) -> bool:
         """The valves are held closed by a fault condition that is present now."""
         return bool(self.blind or self.sample_rejected or self.reset_pending
-                    or self.not_following_now
+                    or self.not_following_now or not self.address_ok
                     or (self.request_timed_out and self.latched & Fault.REQUEST_TIMEOUT))
 
     def mode(self) -> Mode:
@@ -490,6 +523,12 @@ class EcuNode:
         }, self._status_counter.next(), saturate=True)
         self._last_status_events, self.events = self.events, Fault(0)
         return self.status_codec.frame_id, data
+
+    def dm1_frame(self, t_s: float) -> Frame:
+        """DM1 of the DTCs active now (longer than 8 bytes with two or more: a BAM)."""
+        self.dm1.sent_at(t_s)
+        self.counters.dm1_sent += 1
+        return self.dm1.codec.frame_id, self.dm1.payload()
 
     def estimates_frame(self) -> Frame:
         est = self.core.estimates()

@@ -26,11 +26,14 @@ NOT_FOLLOWING           8      the piston rises with the supply off, or falls wi
 REQUEST_INVALID         9      a PositionRequest signal outside its range              no
 PRESSURE_SENSOR         10     pressure reading bad, implausible or expired            no
 TRANSMIT                11     a frame could not be sent (counted by the runner)       no
+ADDRESS_LOST            12     the J1939 address was lost to a lower NAME: nothing     yes [3]
+                               is transmitted any more (``ecu.j1939``)
 ======================  =====  ======================================================  =======
 
 [1] with ``request_timeout_action: close`` (the default); with ``keep`` the last target is
 kept and the flag only reports.
 [2] latched when the ECU re-synchronises to a new steady track (``position_resync_s``).
+[3] for good: the node never transmits again; restart it with a free address.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ class Fault(IntFlag):
     REQUEST_INVALID = 1 << 9
     PRESSURE_SENSOR = 1 << 10
     TRANSMIT = 1 << 11
+    ADDRESS_LOST = 1 << 12
 
 
 def fault_names(flags: int) -> list[str]:

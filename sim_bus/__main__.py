@@ -12,7 +12,7 @@ from pathlib import Path
 
 import can
 
-from ecu.busconfig import add_bus_arguments
+from ecu.busconfig import add_bus_arguments, add_j1939_arguments
 from ecu.contract import ContractError, load_contract
 from ecu.params import ParameterError, load_parameters, parse_override
 
@@ -129,7 +129,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_plant(args: argparse.Namespace) -> int:
     import signal
 
-    from ecu.busconfig import open_bus
+    from ecu.busconfig import j1939_config, open_bus
+    from ecu.j1939 import J1939Node
     from ecu.realtime import freeze_garbage_collector
     from ecu.runner import WallClockRunner
     from sim_bus.plant import ClutchPlant
@@ -138,15 +139,18 @@ def cmd_plant(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s plant %(levelname)s %(message)s")
     params = _load_params(args)
+    contract = load_contract()
+    identity = j1939_config(args, contract, "actuator")
     bus = open_bus(args)
     plant = ClutchPlant(params, seed=args.seed, noise=args.noise, y0_m=args.from_mm * 1e-3)
-    node = PlantNode(plant, load_contract(), pressure_sensor=args.pressure_sensor)
+    node = PlantNode(plant, contract, pressure_sensor=args.pressure_sensor)
     plant.do_step(0.0, 1e-3)  # warm up (JIT-compiled kernels load now)
     plant.set_state(ClutchPlant(params, seed=args.seed, noise=args.noise,
                                 y0_m=args.from_mm * 1e-3).get_state())
     if args.faults:
         _plant_faults(node, args.faults, args.faults_epoch_file)
-    runner = WallClockRunner(bus, node)
+    network = J1939Node(node, contract, identity)
+    runner = WallClockRunner(bus, network)
     runner.realtime = _enter_realtime(args, "sim_bus.plant")
     freeze_garbage_collector()
 
@@ -163,7 +167,8 @@ def cmd_plant(args: argparse.Namespace) -> int:
     print(f"plant summary: {node.samples} samples sent ({node.skipped_samples} sample slots "
           f"skipped), {node.valve_frames} valve frames applied, {node.bad_frames} bad and "
           f"{node.stale_frames} stale frames, {node.command_timeouts} command timeouts "
-          f"(valves closed by the actuator)\n{summary.format_timing()}", flush=True)
+          f"(valves closed by the actuator)\n  {network.status().format()}\n"
+          f"{summary.format_timing()}", flush=True)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps({"runner": summary.as_dict(), "node": {
             "samples": node.samples, "skipped_samples": node.skipped_samples,
@@ -333,6 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("plant", help="the plant emulator on a bus, on the wall clock")
     add_bus_arguments(p)
+    add_j1939_arguments(p, "actuator")
     _add_param_options(p)
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     p.add_argument("--no-noise", dest="noise", action="store_false")

@@ -11,8 +11,10 @@ One sample period, at 500 kbit/s: at t_k the plant sends ClutchPosition (240 µs
 wire), the ECU answers at once with ValveCommand (200 µs), which the plant applies from
 t_k + 0.5 ms, i.e. the observer's ``transport_delay_s``. Every 10 ms the test driver's
 PositionRequest, the ECU's status and estimate frames and the plant's truth frame share
-the bus too. The scenario's faults (``sim_bus.faults``) act between each sender and the
-bus, and on the nodes (stalls) and the actuator's valves.
+the bus too, and the J1939 network management (``ecu.j1939``: the ECU and the actuator
+claim their addresses at t = 0) and the ECU's DM1 every second. The scenario's faults
+(``sim_bus.faults``) act between each sender and the bus, and on the nodes (stalls) and
+the actuator's valves.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import numpy as np
 
 from ecu.contract import BusContract, Frame, frame_time_s, load_contract
 from ecu.core import EcuCore, Feedback
+from ecu.j1939 import J1939Config, J1939Node, default_config
 from ecu.node import EcuNode
 from ecu.params import ParameterSet
 from ecu.runner import Node
@@ -87,13 +90,21 @@ class SimResult:
     plant_node: PlantNode
     driver: ScenarioDriver
     injected: list[dict[str, object]]
+    ecu_j1939: J1939Node
+    plant_j1939: J1939Node
+    #: every frame the bus carried: (end of its time on the wire [s], sender, id, data),
+    #: when ``record_frames``
+    frames: list[tuple[float, str, int, bytes]]
 
 
 NODE_ORDER = (ACTUATOR, DRIVER, ECU)  # who ticks first when ticks coincide
 
 
 def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params: ParameterSet,
-                     contract: BusContract | None = None) -> SimResult:
+                     contract: BusContract | None = None,
+                     j1939: dict[str, J1939Config] | None = None,
+                     extra_nodes: dict[str, Node] | None = None,
+                     record_frames: bool = False) -> SimResult:
     """Run ``scenario`` in virtual time; return the trace and what the bus carried.
 
     The nodes are the ones the wall-clock runner serves (``EcuNode``, ``PlantNode``,
@@ -102,6 +113,10 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
     processes nothing: frames to it wait (and keep their receive times), and at the end of
     the stall it gets them and the ticks of the deadlines then at most two periods old (the
     older ones skipped, never a burst), as from the wall-clock runner.
+
+    ``j1939``: the J1939 identity of "ecu" and "actuator" (default: the DBC's addresses and
+    ``ecu.j1939.DEFAULT_NAMES``). ``extra_nodes``: more nodes on the bus by name (a second
+    claimant of an address, a listen-only ECU), ticking after the others.
     """
     contract = contract or load_contract()
     pressure_sensor = scenario.feedback == Feedback.PRESSURE_SENSOR
@@ -112,10 +127,18 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
     core = EcuCore(ecu_params, init.theta if init else None, init.D if init else None,
                    Feedback(scenario.feedback))
     ecu_node = EcuNode(core, contract)
+    identities = j1939 or {}
+    ecu_j1939 = J1939Node(ecu_node, contract,
+                          identities.get("ecu") or default_config(contract, "ecu"))
+    plant_j1939 = J1939Node(plant_node, contract,
+                            identities.get("actuator") or default_config(contract, "actuator"))
     driver = ScenarioDriver(scenario, contract)
     injector = FaultInjector(scenario.faults, contract, scenario.duration_s, scenario.seed)
     bus = SimulatedBus(scenario.bitrate)
-    nodes: dict[str, Node] = {ACTUATOR: plant_node, DRIVER: driver, ECU: ecu_node}
+    nodes: dict[str, Node] = {ACTUATOR: plant_j1939, DRIVER: driver, ECU: ecu_j1939}
+    nodes.update(extra_nodes or {})
+    order = (*NODE_ORDER, *(extra_nodes or {}))
+    frames: list[tuple[float, str, int, bytes]] = []
     period_ns = {name: round(node.period_s * NS) for name, node in nodes.items()}
     next_tick = dict.fromkeys(nodes, 0)
     held: dict[str, list[tuple[int, int, bytes]]] = {name: [] for name in nodes}
@@ -165,13 +188,15 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
         t_flight = bus.in_flight[0] if bus.in_flight is not None else inf
         t_delayed = delayed[0][0] if delayed else inf
         t_stuck = stuck_changes[0] if stuck_changes else inf
-        name = min(NODE_ORDER, key=lambda n: next_tick[n])
+        name = min(order, key=lambda n: next_tick[n])
         t_tick = next_tick[name]
         t = min(t_flight, t_delayed, t_stuck, t_tick)
         if t >= end_ns:
             break
         if t == t_flight:
             t_ns, sender, frame_id, data = bus.finish()
+            if record_frames:
+                frames.append((t_ns / NS, sender, frame_id, data))
             for receiver, node in nodes.items():
                 if receiver == sender:
                     continue
@@ -211,5 +236,6 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
     return SimResult(
         scenario=scenario, trace=trace.array(), wall_s=wall_s, bus_frames=bus.frames,
         bus_load=bus.busy_ns / max(end_ns, 1), ecu_node=ecu_node, plant_node=plant_node,
-        driver=driver, injected=injector.counts(),
+        driver=driver, injected=injector.counts(), ecu_j1939=ecu_j1939, plant_j1939=plant_j1939,
+        frames=frames,
     )

@@ -1,14 +1,18 @@
 """Fuzzing the ECU node: random frames in, and the safety rules checked on every answer.
 
-``fuzz_ecu`` feeds one ``EcuNode`` N frames, with ticks every 1 ms of their (virtual)
-time, drawn from a seeded generator:
+``fuzz_ecu`` feeds one ``EcuNode`` on its J1939 layer (``ecu.j1939.J1939Node``) N frames,
+with ticks every 1 ms of their (virtual) time, drawn from a seeded generator:
 
 * random frames: a random 29-bit identifier (or, one time in four, an identifier of the
   contract) and a random length 0..8 with random bytes;
 * valid frames of every message the ECU reads (ClutchPosition, PositionRequest,
   PressureSensor) with a correct CRC and alive counter (mostly +1, sometimes a jump or a
   repeat) and random raw signal values, in and out of the DBC ranges: positions jump
-  within the stroke, requests arm and disarm.
+  within the stroke, requests arm and disarm; and J1939 Requests (global and to the ECU)
+  for random PGNs.
+
+No frame carries J1939's Address Claimed (PGN 60928): a claim of the ECU's address by a
+lower NAME takes the address from it, by the standard (``tests/test_j1939.py``).
 
 For each frame it checks that nothing escaped the node (an exception is a crash of the
 service), and that no answer opens a valve while the ECU is disarmed or in answer to a
@@ -30,10 +34,12 @@ import numpy as np
 
 from ecu.contract import BusContract, MessageCodec, load_contract
 from ecu.core import EcuCore
+from ecu.j1939 import PGN_ADDRESS_CLAIMED, J1939Node, default_config, pgn_of
 from ecu.node import EcuNode
 from ecu.params import ParameterSet
 
-READ_BY_ECU = ("ClutchPosition", "PositionRequest", "PressureSensor")
+READ_BY_ECU = ("ClutchPosition", "PositionRequest", "PressureSensor", "RequestToECU",
+               "RequestGlobal")
 
 
 @dataclass
@@ -88,14 +94,17 @@ class FrameSource:
     def __init__(self, contract: BusContract, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
         self.codecs = [contract[name] for name in READ_BY_ECU]
-        self.ids = [c.frame_id for c in contract.codecs.values()]
+        self.ids = [c.frame_id for c in contract.codecs.values()
+                    if pgn_of(c.frame_id) != PGN_ADDRESS_CLAIMED]
         self.counters = {c.name: 0 for c in self.codecs}
         self.position_mm = 4.0
 
     def random_frame(self) -> tuple[int, bytes]:
         r = self.rng
-        frame_id = (int(r.choice(self.ids)) if r.random() < 0.25
-                    else int(r.integers(0, 1 << 29)))
+        frame_id = PGN_ADDRESS_CLAIMED << 8
+        while pgn_of(frame_id) == PGN_ADDRESS_CLAIMED:
+            frame_id = (int(r.choice(self.ids)) if r.random() < 0.25
+                        else int(r.integers(0, 1 << 29)))
         return frame_id, bytes(r.integers(0, 256, int(r.integers(0, 9)), dtype=np.uint8))
 
     def valid_frame(self) -> tuple[int, bytes]:
@@ -105,7 +114,8 @@ class FrameSource:
         step = 1 if roll < 0.9 else (0 if roll < 0.95 else int(r.integers(2, 40)))
         self.counters[codec.name] += step
         values = self._values(codec)
-        return codec.frame_id, codec.encode(values, self.counters[codec.name], check_range=False)
+        counter = self.counters[codec.name] if codec.protected else None
+        return codec.frame_id, codec.encode(values, counter, check_range=False)
 
     def _values(self, codec: MessageCodec) -> dict[str, float]:
         r = self.rng
@@ -140,6 +150,7 @@ def fuzz_ecu(frames: int, seed: int, params: ParameterSet | None = None,
     contract = contract or load_contract()
     params = params or load_parameters()
     node = EcuNode(EcuCore(params), contract)
+    network = J1939Node(node, contract, default_config(contract, "ecu"))
     source = FrameSource(contract, seed)
     valve_id = contract["ValveCommand"].frame_id
     valve_codec = contract["ValveCommand"]
@@ -164,10 +175,10 @@ def fuzz_ecu(frames: int, seed: int, params: ParameterSet | None = None,
                           else source.random_frame())
         try:
             while next_tick <= t:
-                node.on_tick(next_tick)
+                network.on_tick(next_tick)
                 next_tick += 0.001
             before = rejected_count()
-            answers = node.on_frame(frame_id, data, t)
+            answers = network.on_frame(frame_id, data, t)
         except Exception as exc:  # a crash of the service: exactly what must never happen
             result.exceptions.append(f"frame {i} 0x{frame_id:08X} {data.hex()}: "
                                      f"{''.join(traceback.format_exception_only(exc)).strip()}")
@@ -188,5 +199,6 @@ def fuzz_ecu(frames: int, seed: int, params: ParameterSet | None = None,
     gc.collect()
     result.rss_after_kib, result.objects_after = rss_kib(), len(gc.get_objects())
     result.armings = c.armings
-    result.counters = {"internal_errors": c.internal_errors, "summary": c.format()}
+    result.counters = {"internal_errors": c.internal_errors + network.counters.internal_errors,
+                       "summary": c.format()}
     return result

@@ -263,6 +263,11 @@ class ClutchPlant:
         self.jitter_rng.bit_generator.state = s.jitter_rng_state
 
     # ----------------------------------------------------------------- co-simulation
+    @property
+    def commanded_valves(self) -> tuple[bool, bool]:
+        """(supply, exhaust) as last commanded by ``set_inputs``."""
+        return self._last_command
+
     def set_inputs(self, supply: bool, exhaust: bool) -> None:
         """Command the valves now; each acts after its response delay (and, with
         ``effects.valves.delay_jitter_s``, a seeded jitter on every switching edge)."""

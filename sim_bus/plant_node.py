@@ -11,7 +11,9 @@ those times, so a valve command acts from the moment it reached the actuator.
   ``actuator.command_timeout_s`` both valves close (counted), so a frozen or crashed ECU
   cannot leave a valve open.
 * ``on_frame``: a ValveCommand with a good CRC, length and a fresh alive counter sets the
-  valves (each acts after its delay); anything else is not the actuator's business.
+  valves (each acts after its delay); anything else is not the actuator's business. The
+  ValveCommand is taken by its PGN from any source address and priority (an ECU that
+  claimed another J1939 address still drives the actuator; the E2E data ID is the PGN).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import math
 from collections.abc import Callable
 
 from ecu.contract import AliveCounterMonitor, BusContract, Frame, FrameError
+from ecu.j1939 import pgn_of
 from sim_bus.plant import ClutchPlant
 
 
@@ -37,6 +40,7 @@ class PlantNode:
         self.truth_codec = contract["PlantTruth"]
         self.pressure_codec = contract["PressureSensor"]
         self.valve_codec = contract["ValveCommand"]
+        self.valve_pgn = pgn_of(self.valve_codec.frame_id)
         self.period_s = self.position_codec.cycle_s
         self.command_timeout_s = plant.params.actuator.command_timeout_s
         self._valve_monitor = AliveCounterMonitor()
@@ -117,7 +121,7 @@ class PlantNode:
         A frame with a bad CRC or length is dropped (the valves keep their last command
         until the command timeout); a repeated alive counter is dropped as stale.
         """
-        if self.contract.by_frame_id(frame_id) is not self.valve_codec:  # any J1939 priority
+        if pgn_of(frame_id) != self.valve_pgn:  # any J1939 priority and source address
             return []
         try:
             values = self.valve_codec.decode(data, check_range=True)

@@ -53,4 +53,4 @@ def test_busload_prints_each_message_and_the_total() -> None:
     assert out.returncode == 0
     lines = out.stdout.splitlines()
     assert any(line.startswith("ClutchPosition") and "48.00%" in line for line in lines)
-    assert any(line.startswith("total, production ") and "105.60%" in line for line in lines)
+    assert any(line.startswith("total, production ") and "105.66%" in line for line in lines)  # incl. DM1

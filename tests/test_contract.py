@@ -10,6 +10,7 @@ import pytest
 
 from dbc import DBC_PATH
 from ecu.contract import (
+    EVENT_MESSAGES,
     PROTECTED_MESSAGES,
     AliveCounter,
     AliveCounterMonitor,
@@ -45,13 +46,17 @@ def test_cantools_loads_the_file_as_j1939_with_cycle_times(contract: BusContract
     assert {m.name for m in db.messages} >= set(contract.codecs)
     for m in db.messages:
         assert m.is_extended_frame and m.protocol == "j1939", m.name
-        assert m.cycle_time in (1, 10), m.name
+        if m.name in EVENT_MESSAGES:
+            assert m.cycle_time is None, m.name
+        else:
+            assert m.cycle_time in (1, 10, 1000), m.name
         for s in m.signals:
             assert s.comment, f"{m.name}.{s.name} has no comment"
             assert s.minimum is not None and s.maximum is not None
     periods = {m.name: m.cycle_time for m in db.messages}
     assert periods["ClutchPosition"] == periods["ValveCommand"] == 1
     assert periods["PositionRequest"] == periods["ClutchECUStatus"] == 10
+    assert periods["DM1"] == 1000  # J1939-73: DM1 once a second
     # position resolution 1 µm or finer
     assert db.get_message_by_name("ClutchPosition").get_signal_by_name(
         "PistonPosition").scale <= 0.001
@@ -60,12 +65,22 @@ def test_cantools_loads_the_file_as_j1939_with_cycle_times(contract: BusContract
 def test_j1939_identifiers_carry_priority_pgn_and_source_address() -> None:
     db = cantools.database.load_file(str(DBC_PATH))
     nodes = {n.name: n.dbc.attributes["NmStationAddress"].value for n in db.nodes}
+    # the J1939 network-management and diagnostic messages have the standard's PGNs
+    standard = {"AddressClaimedECU": 0xEE00, "AddressClaimedActuator": 0xEE00,
+                "CannotClaimAddress": 0xEE00, "RequestToECU": 0xEA00, "RequestGlobal": 0xEA00,
+                "AcknowledgmentECU": 0xE800, "DM1": 0xFECA, "TP_CM_ECU": 0xEC00,
+                "TP_DT_ECU": 0xEB00}
     for m in db.messages:
         fid = cantools.j1939.frame_id_unpack(m.frame_id)
-        assert fid.source_address == nodes[m.senders[0]], m.name
-        pgn = cantools.j1939.pgn_pack(fid.reserved, fid.data_page, fid.pdu_format,
-                                      fid.pdu_specific)
-        assert 0xFF00 <= pgn <= 0xFFFF, f"{m.name}: not a proprietary B PGN"
+        if m.name == "CannotClaimAddress":
+            assert fid.source_address == 254  # the null address
+        else:
+            assert fid.source_address == nodes[m.senders[0]], m.name
+        pgn = cantools.j1939.pgn_from_frame_id(m.frame_id)
+        if m.name in standard:
+            assert pgn == standard[m.name], m.name
+        else:
+            assert 0xFF00 <= pgn <= 0xFFFF, f"{m.name}: not a proprietary B PGN"
     # the two 1 ms frames win arbitration over everything else
     ids = sorted((m.frame_id, m.name) for m in db.messages)
     assert {ids[0][1], ids[1][1]} == {"ClutchPosition", "ValveCommand"}
@@ -202,8 +217,10 @@ def test_bus_load_matches_a_hand_computation(contract: BusContract, bitrate: int
     fast = 220_000 / bitrate
     # 10 ms: request (4 B, 120) + status (8 B, 160) + estimates (8 B, 160) = 44 kbit/s
     slow = (120 + 160 + 160) * 100 / bitrate
+    # 1 s: DM1 (8 B, 160 bits)
+    diagnostics = 160 / bitrate
     production = sum(r.load for r in rows.values() if r.use == "production")
-    assert production == pytest.approx(fast + slow, rel=1e-12)
+    assert production == pytest.approx(fast + slow + diagnostics, rel=1e-12)
     assert rows["PressureSensor"].load == pytest.approx(120_000 / bitrate)
     assert rows["PlantTruth"].use == "simulation"
     if bitrate == 500_000:

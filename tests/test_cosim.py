@@ -111,13 +111,14 @@ def test_valve_frames_reach_the_plant_after_the_bus_latency_the_observer_assumes
     assert after_sample[nominal] >= 0.75 * sum(after_sample.values()), after_sample
     assert max(after_sample) <= nominal + 3, after_sample
     # every position sample was answered, every answer decoded by the plant
-    assert result.ecu_node.counters.positions == 200
-    assert result.plant_node.valve_frames == 200
+    # (the sample at t = 0 is not sent: the actuator's J1939 address claim goes first)
+    assert result.ecu_node.counters.positions == 199
+    assert result.plant_node.valve_frames == 199
     assert result.ecu_node.counters.bad_frames == {}
     assert result.ecu_node.counters.lost_frames == {}
     assert result.ecu_node.counters.requests == 20
     assert result.ecu_node.counters.unknown_frames == 0
-    assert result.ecu_node.counters.ignored_frames == 20  # PlantTruth, for test tools only
+    assert result.ecu_node.counters.ignored_frames == 19  # PlantTruth (test tools only), from 10 ms
 
 
 def test_compiled_and_plain_python_kernels_agree(tmp_path: Path) -> None:

@@ -1,0 +1,553 @@
+"""SAE J1939 network management for any clock-free node: address claim (J1939-81), Request and
+Acknowledgment (J1939-21), and the broadcast transport protocol (BAM) for parameter groups
+longer than 8 bytes.
+
+``J1939Node`` stands between a node (``EcuNode``, ``PlantNode``) and the bus; the node keeps
+its frames, times and safety, the wrapper the network's rules:
+
+* **Address claim.** At its first call it sends Address Claimed (PGN 60928, to global, its
+  64-bit NAME) for its preferred address. The node's own traffic starts once the claim has
+  stood ``claim_wait_s(address)``: 250 ms for the self-configurable addresses 128-247
+  (J1939-81); 1 ms for the others, which J1939-81 lets start at once (the claim must reach
+  the bus before the node's 1 ms frames, which win arbitration over it). A claim of its
+  address by another NAME is contended: the numerically lower NAME wins. Winning, it
+  claims again. Losing, a node that is not arbitrary-address capable sends Cannot Claim
+  (PGN 60928 from the null address 254) and transmits nothing else from then on (the ECU's
+  valves close at the actuator's own command timeout, and the ECU latches
+  ``ADDRESS_LOST``); a capable one claims the next address of its configured range that no
+  other node holds, or Cannot Claim when none is left. A Request for PGN 60928 (global or
+  to its address) is answered with Address Claimed, or Cannot Claim once the address is
+  lost.
+* **Requests.** A Request (PGN 59904) for a parameter group the node supports
+  (``on_request(pgn, t)`` of the wrapped node, e.g. DM1) is answered; one the node does not
+  support, directed at its address, gets a NACK (Acknowledgment PGN 59392, control byte 1,
+  to global, with the requester's address and the PGN); a global request for it gets none.
+* **Destination.** A PDU1 frame (PF < 240) for another destination is not for this node.
+* **Source address.** Every frame the node sends goes out from its claimed address.
+* **Transport.** A frame longer than 8 bytes goes out as a BAM: TP.CM (PGN 60416, control
+  32, size, packets, PGN) and then the TP.DT packets (PGN 60160) 50 ms apart (J1939-21
+  allows 50-200 ms), priority 7, the last packet padded with 0xFF. One BAM at a time; a
+  newer frame of the same PGN waiting for the transport replaces the older one.
+
+``BamReassembler`` is the receiving side, for clients and tests.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from enum import Enum
+
+from ecu.contract import NAME_SIGNALS, BusContract, Frame, FrameError
+from ecu.runner import Node
+
+log = logging.getLogger("ecu.j1939")
+
+GLOBAL_ADDRESS = 255
+NULL_ADDRESS = 254
+PGN_ACKNOWLEDGMENT = 0xE800   # 59392
+PGN_REQUEST = 0xEA00          # 59904
+PGN_TP_DT = 0xEB00            # 60160
+PGN_TP_CM = 0xEC00            # 60416
+PGN_ADDRESS_CLAIMED = 0xEE00  # 60928
+PGN_DM1 = 0xFECA              # 65226
+TP_CM_BAM = 32
+ACK_NACK = 1
+PRIORITY_NM = 6
+PRIORITY_TP = 7
+BAM_PACKET_INTERVAL_S = 0.05  # J1939-21: 50..200 ms between the packets of a BAM
+BAM_RECEIVE_TIMEOUT_S = 0.75  # J1939-21 T1: a receiver drops a BAM after this gap
+CLAIM_WAIT_S = 0.25           # J1939-81: how long a claim of 128..247 must stand
+CLAIM_LEAD_S = 0.001          # the claim goes to the bus ahead of the node's other frames
+
+
+def pgn_of(frame_id: int) -> int:
+    """The parameter group number of a 29-bit identifier (PDU1: without the destination)."""
+    pgn = (frame_id >> 8) & 0x3FFFF
+    if (pgn >> 8) & 0xFF < 240:
+        pgn &= 0x3FF00
+    return pgn
+
+
+def destination_of(frame_id: int) -> int:
+    """The destination address of a PDU1 frame (PF < 240); GLOBAL_ADDRESS for PDU2."""
+    if (frame_id >> 16) & 0xFF < 240:
+        return (frame_id >> 8) & 0xFF
+    return GLOBAL_ADDRESS
+
+
+def make_frame_id(priority: int, pgn: int, source: int, destination: int = GLOBAL_ADDRESS) -> int:
+    """29-bit identifier: priority (3 bits), PGN (18 bits; PDU1: PS = destination), source."""
+    if (pgn >> 8) & 0xFF < 240:
+        pgn = (pgn & 0x3FF00) | destination
+    return ((priority & 7) << 26) | (pgn << 8) | (source & 0xFF)
+
+
+def with_source(frame_id: int, source: int) -> int:
+    return (frame_id & ~0xFF) | source
+
+
+def claim_wait_s(address: int) -> float:
+    """How long a claim must stand before other traffic: 250 ms for the self-configurable
+    addresses 128-247 (J1939-81); the others may start at once, which here is one sample
+    period (1 ms) later, so that the claim wins the bus ahead of the node's 1 ms frames,
+    whose priority is higher."""
+    return CLAIM_WAIT_S if 128 <= address <= 247 else CLAIM_LEAD_S
+
+
+#: NAME fields (J1939-81) in bit order: (field, first bit, bits).
+NAME_LAYOUT: tuple[tuple[str, int, int], ...] = (
+    ("identity_number", 0, 21), ("manufacturer_code", 21, 11), ("ecu_instance", 32, 3),
+    ("function_instance", 35, 5), ("function", 40, 8), ("vehicle_system", 49, 7),
+    ("vehicle_system_instance", 56, 4), ("industry_group", 60, 3),
+    ("arbitrary_address_capable", 63, 1),
+)
+
+
+@dataclass(frozen=True)
+class J1939Name:
+    """A node's 64-bit J1939 NAME (J1939-81); the numerically lower NAME wins an address.
+
+    ``manufacturer_code`` is assigned by SAE (0 here is a placeholder: set yours);
+    ``industry_group`` 1 is on-highway equipment; ``function`` and ``vehicle_system`` are
+    codes of J1939's function tables (the defaults are this project's choice: check them
+    against the tables your vehicle uses). Bit 48 is reserved (0).
+    """
+
+    identity_number: int
+    manufacturer_code: int = 0
+    ecu_instance: int = 0
+    function_instance: int = 0
+    function: int = 3
+    vehicle_system: int = 0
+    vehicle_system_instance: int = 0
+    industry_group: int = 1
+    arbitrary_address_capable: bool = False
+
+    def __post_init__(self) -> None:
+        for name, _, bits in NAME_LAYOUT:
+            value = int(getattr(self, name))
+            if not 0 <= value < 1 << bits:
+                raise ValueError(f"J1939 NAME field {name} = {value} does not fit in {bits} "
+                                 f"bits (0..{(1 << bits) - 1})")
+
+    @property
+    def value(self) -> int:
+        """The NAME as one 64-bit integer (sent least significant byte first)."""
+        return sum(int(getattr(self, name)) << first for name, first, _ in NAME_LAYOUT)
+
+    @classmethod
+    def from_value(cls, value: int) -> J1939Name:
+        kw = {name: (value >> first) & ((1 << bits) - 1) for name, first, bits in NAME_LAYOUT}
+        kw["arbitrary_address_capable"] = bool(kw["arbitrary_address_capable"])
+        return cls(**kw)  # type: ignore[arg-type]
+
+    def signals(self) -> dict[str, float]:
+        """The NAME as the DBC's AddressClaimed signals."""
+        return {sig: int(getattr(self, name))
+                for sig, (name, _, _) in zip(NAME_SIGNALS, NAME_LAYOUT, strict=True)}
+
+    @classmethod
+    def from_signals(cls, values: dict[str, float]) -> J1939Name:
+        return cls(**{name: int(values[sig])  # type: ignore[arg-type]
+                      for sig, (name, _, _) in zip(NAME_SIGNALS, NAME_LAYOUT, strict=True)})
+
+    def __str__(self) -> str:
+        return f"0x{self.value:016X}"
+
+
+@dataclass(frozen=True)
+class J1939Config:
+    """A node's J1939 identity: NAME, preferred address, and the addresses an arbitrary-
+    address-capable node may move to (default the self-configurable 128..247)."""
+
+    name: J1939Name
+    preferred_address: int
+    address_range: tuple[int, int] = (128, 247)
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.preferred_address <= 253:
+            raise ValueError(f"J1939 address {self.preferred_address} is not a node address "
+                             f"(0..253; 254 is null, 255 global)")
+        lo, hi = self.address_range
+        if not 0 <= lo <= hi <= 253:
+            raise ValueError(f"J1939 address range {lo}..{hi} must lie within 0..253")
+
+
+#: The DBC node of each role, and its default NAME (identity numbers are placeholders: a
+#: serial number per device on a real network).
+DEFAULT_NAMES: dict[str, tuple[str, J1939Name]] = {
+    "ecu": ("ClutchECU", J1939Name(identity_number=1, function=3)),
+    "actuator": ("ClutchActuator", J1939Name(identity_number=2, function=3, function_instance=1)),
+}
+
+
+def default_config(contract: BusContract, role: str) -> J1939Config:
+    """The J1939 identity of ``role`` ("ecu", "actuator"): the DBC's address, the default NAME."""
+    node, name = DEFAULT_NAMES[role]
+    return J1939Config(name, contract.node_address(node))
+
+
+class ClaimState(Enum):
+    IDLE = "idle"            # nothing sent yet
+    CLAIMING = "claiming"    # Address Claimed sent, waiting for it to stand
+    CLAIMED = "claimed"
+    LOST = "lost"            # Cannot Claim: transmits nothing else
+
+
+class AddressClaim:
+    """The J1939-81 address claim of one node, clock-free: frames and times in, frames out."""
+
+    def __init__(self, config: J1939Config, encode_name: Callable[[J1939Name], bytes]) -> None:
+        self.config = config
+        self.name = config.name
+        self._encode_name = encode_name
+        self.address = config.preferred_address
+        self.state = ClaimState.IDLE
+        self.claimed_at = -math.inf
+        self.others: dict[int, int] = {}    # address -> NAME value claimed by another node
+        self.lost_to: J1939Name | None = None
+        self.claims_sent = 0
+
+    def _claimed(self, source: int) -> Frame:
+        self.claims_sent += 1
+        return make_frame_id(PRIORITY_NM, PGN_ADDRESS_CLAIMED, source), self._encode_name(self.name)
+
+    def _claim(self, t_s: float) -> list[Frame]:
+        self.state = ClaimState.CLAIMING
+        self.claimed_at = t_s
+        return [self._claimed(self.address)]
+
+    def start(self, t_s: float) -> list[Frame]:
+        return self._claim(t_s)
+
+    def update(self, t_s: float) -> None:
+        if self.state is ClaimState.CLAIMING and t_s >= self.claimed_at + claim_wait_s(self.address) - 1e-9:
+            self.state = ClaimState.CLAIMED
+
+    def may_transmit(self, t_s: float) -> bool:
+        self.update(t_s)
+        return self.state is ClaimState.CLAIMED
+
+    def on_claim(self, source: int, name: J1939Name, t_s: float) -> list[Frame]:
+        """Another node's Address Claimed (or Cannot Claim, source 254)."""
+        if source == NULL_ADDRESS or name.value == self.name.value:
+            return []
+        self.others[source] = name.value
+        if source != self.address or self.state in (ClaimState.IDLE, ClaimState.LOST):
+            return []
+        if self.name.value < name.value:  # ours is lower: we keep it and say so again
+            return [self._claimed(self.address)]
+        self.lost_to = name
+        if self.name.arbitrary_address_capable:
+            lo, hi = self.config.address_range
+            span = hi - lo + 1
+            start = (self.address - lo + 1) % span if lo <= self.address <= hi else 0
+            for i in range(span):
+                candidate = lo + (start + i) % span
+                if candidate != self.address and candidate not in self.others:
+                    log.warning("J1939 address %d (0x%02X) lost to NAME %s: claiming %d (0x%02X)",
+                                self.address, self.address, name, candidate, candidate)
+                    self.address = candidate
+                    return self._claim(t_s)
+        log.error("J1939 address %d (0x%02X) lost to NAME %s (lower than ours, %s): Cannot "
+                  "Claim sent, transmitting nothing more", self.address, self.address, name,
+                  self.name)
+        self.state = ClaimState.LOST
+        return [self._cannot_claim()]
+
+    def _cannot_claim(self) -> Frame:
+        return (make_frame_id(PRIORITY_NM, PGN_ADDRESS_CLAIMED, NULL_ADDRESS),
+                self._encode_name(self.name))
+
+    def on_request(self) -> list[Frame]:
+        """A Request for Address Claimed: our claim, Cannot Claim once lost, nothing while a
+        claim is still waiting to stand."""
+        if self.state is ClaimState.CLAIMED:
+            return [self._claimed(self.address)]
+        if self.state is ClaimState.LOST:
+            return [self._cannot_claim()]
+        return []
+
+
+class BamTransmitter:
+    """Sends parameter groups longer than 8 bytes as J1939-21 BAM sessions, one at a time."""
+
+    def __init__(self, contract: BusContract, interval_s: float = BAM_PACKET_INTERVAL_S) -> None:
+        self.cm_codec = contract["TP_CM_ECU"]
+        self.dt_codec = contract["TP_DT_ECU"]
+        self.interval_s = interval_s
+        self._packets: deque[tuple[float, Frame]] = deque()
+        self._waiting: dict[int, bytes] = {}  # pgn -> payload, in order of arrival
+        self.sessions = 0
+
+    @property
+    def busy(self) -> bool:
+        return bool(self._packets)
+
+    def send(self, pgn: int, payload: bytes, t_s: float, source: int) -> list[Frame]:
+        if self.busy:
+            self._waiting.pop(pgn, None)
+            self._waiting[pgn] = payload
+            return []
+        return self._start(pgn, payload, t_s, source)
+
+    def _start(self, pgn: int, payload: bytes, t_s: float, source: int) -> list[Frame]:
+        n = math.ceil(len(payload) / 7)
+        if not 9 <= len(payload) <= 1785:
+            raise FrameError(f"BAM of PGN {pgn}: {len(payload)} bytes (9..1785 allowed)")
+        cm = self.cm_codec.encode({"ControlByte": TP_CM_BAM, "TotalMessageSize": len(payload),
+                                   "TotalNumberOfPackets": n, "MaxPacketsPerCTS": 255,
+                                   "PGNOfPacketedMessage": pgn})
+        padded = payload + b"\xff" * (7 * n - len(payload))
+        for k in range(n):
+            data = self.dt_codec.encode({"SequenceNumber": k + 1, "PacketData": int.from_bytes(
+                padded[7 * k:7 * k + 7], "little")})
+            self._packets.append((t_s + (k + 1) * self.interval_s,
+                                  (make_frame_id(PRIORITY_TP, PGN_TP_DT, source), data)))
+        self.sessions += 1
+        return [(make_frame_id(PRIORITY_TP, PGN_TP_CM, source), cm)]
+
+    def on_tick(self, t_s: float, source: int) -> list[Frame]:
+        out: list[Frame] = []
+        while self._packets and self._packets[0][0] <= t_s + 1e-9:
+            _, (frame_id, data) = self._packets.popleft()
+            out.append((with_source(frame_id, source), data))
+        if not self._packets and self._waiting:
+            pgn = next(iter(self._waiting))
+            out += self._start(pgn, self._waiting.pop(pgn), t_s, source)
+        return out
+
+
+@dataclass
+class _BamSession:
+    pgn: int
+    size: int
+    packets: int
+    data: bytearray
+    next_seq: int
+    last_t: float
+
+
+class BamReassembler:
+    """The receiving side of BAM: TP.CM and TP.DT frames in, whole parameter groups out.
+
+    ``on_frame`` returns ``(pgn, source, payload)`` when a session completes. A packet out
+    of sequence, or a gap longer than 750 ms (J1939-21 T1), drops the session (counted).
+    """
+
+    def __init__(self, contract: BusContract) -> None:
+        self.cm_codec = contract["TP_CM_ECU"]
+        self.dt_codec = contract["TP_DT_ECU"]
+        self._sessions: dict[int, _BamSession] = {}
+        self.aborted = 0
+
+    def on_frame(self, frame_id: int, data: bytes, t_s: float) -> tuple[int, int, bytes] | None:
+        pgn, source = pgn_of(frame_id), frame_id & 0xFF
+        if destination_of(frame_id) != GLOBAL_ADDRESS or len(data) != 8:
+            return None
+        if pgn == PGN_TP_CM:
+            v = self.cm_codec.decode(data)
+            if int(v["ControlByte"]) == TP_CM_BAM:
+                if source in self._sessions:
+                    self.aborted += 1
+                self._sessions[source] = _BamSession(
+                    int(v["PGNOfPacketedMessage"]), int(v["TotalMessageSize"]),
+                    int(v["TotalNumberOfPackets"]), bytearray(), 1, t_s)
+            return None
+        if pgn != PGN_TP_DT or source not in self._sessions:
+            return None
+        s = self._sessions[source]
+        v = self.dt_codec.decode(data)
+        if int(v["SequenceNumber"]) != s.next_seq or t_s - s.last_t > BAM_RECEIVE_TIMEOUT_S:
+            del self._sessions[source]
+            self.aborted += 1
+            return None
+        s.data += int(v["PacketData"]).to_bytes(7, "little")
+        s.next_seq += 1
+        s.last_t = t_s
+        if s.next_seq <= s.packets:
+            return None
+        del self._sessions[source]
+        return s.pgn, source, bytes(s.data[:s.size])
+
+
+@dataclass
+class J1939Counters:
+    claims_sent: int = 0
+    requests_answered: int = 0
+    nacks_sent: int = 0
+    not_for_us: int = 0          # PDU1 frames for another destination
+    suppressed_frames: int = 0   # the node's frames not sent: claim not standing, or lost
+    bam_sessions: int = 0
+    bad_requests: int = 0        # a Request whose PGN has reserved bits set, or too short
+    internal_errors: int = 0     # an exception in this layer (logged; the frame is dropped)
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class J1939Status:
+    """What the summary says of the node's address."""
+
+    state: str
+    address: int
+    name: str
+    lost_to: str | None = None
+    others: dict[int, str] = field(default_factory=dict)
+
+    def format(self) -> str:
+        if self.state == ClaimState.LOST.value:
+            return (f"J1939 address LOST to NAME {self.lost_to}: Cannot Claim sent, nothing "
+                    f"transmitted since (NAME {self.name})")
+        return f"J1939 address {self.address} (0x{self.address:02X}) {self.state}, NAME {self.name}"
+
+
+class J1939Node:
+    """A clock-free node on a J1939 network (see the module doc); the Node protocol."""
+
+    def __init__(self, inner: Node, contract: BusContract, config: J1939Config) -> None:
+        self.inner = inner
+        self.contract = contract
+        self.config = config
+        self.period_s = inner.period_s
+        self.name_codec = contract["AddressClaimedECU"]  # every NAME has this layout
+        self.request_codec = contract["RequestToECU"]
+        self.ack_codec = contract["AcknowledgmentECU"]
+        self.claim = AddressClaim(config, self._encode_name)
+        self.bam = BamTransmitter(contract)
+        self.counters = J1939Counters()
+        self._allowed: bool | None = None
+        self._on_address: Callable[[bool, float, str], None] | None = getattr(
+            inner, "on_address", None)
+        self._on_request: Callable[[int, float], list[Frame] | None] | None = getattr(
+            inner, "on_request", None)
+        self.transmit_failed: Callable[[int], None] | None = getattr(inner, "transmit_failed", None)
+
+    def _encode_name(self, name: J1939Name) -> bytes:
+        return self.name_codec.encode(name.signals())
+
+    # ----------------------------------------------------------------- state
+    def _begin(self, t_s: float) -> list[Frame]:
+        out = self.claim.start(t_s) if self.claim.state is ClaimState.IDLE else []
+        self._tell_inner(t_s)
+        return out
+
+    def _tell_inner(self, t_s: float) -> None:
+        allowed = self.claim.may_transmit(t_s)
+        if allowed != self._allowed:
+            self._allowed = allowed
+            if self._on_address is not None:
+                why = ("" if allowed else f"address lost to NAME {self.claim.lost_to}"
+                       if self.claim.state is ClaimState.LOST else "address claim pending")
+                self._on_address(allowed, t_s, why)
+
+    def status(self) -> J1939Status:
+        c = self.claim
+        return J1939Status(c.state.value, c.address, str(c.name),
+                           str(c.lost_to) if c.lost_to else None,
+                           {a: f"0x{n:016X}" for a, n in sorted(c.others.items())})
+
+    # ----------------------------------------------------------------- frames out
+    def _outgoing(self, frames: list[Frame], t_s: float) -> list[Frame]:
+        if not frames:
+            return frames
+        if not self.claim.may_transmit(t_s):
+            self.counters.suppressed_frames += len(frames)
+            return []
+        source = self.claim.address
+        out: list[Frame] = []
+        for frame_id, data in frames:
+            if len(data) > 8:
+                out += self.bam.send(pgn_of(frame_id), data, t_s, source)
+            else:
+                out.append((with_source(frame_id, source), data))
+        self.counters.bam_sessions = self.bam.sessions
+        return out
+
+    def _nm(self, frames: list[Frame]) -> list[Frame]:
+        self.counters.claims_sent = self.claim.claims_sent
+        return frames
+
+    # ----------------------------------------------------------------- Node protocol
+    def on_frame(self, frame_id: int, data: bytes, t_s: float,
+                 now_s: float | None = None) -> list[Frame]:
+        try:
+            return self._on_frame(frame_id, data, t_s, now_s)
+        except Exception:  # never the end of the node: this frame is lost, logged
+            self.counters.internal_errors += 1
+            log.exception("J1939 layer: error on frame 0x%08X %s", frame_id, data.hex())
+            return []
+
+    def _on_frame(self, frame_id: int, data: bytes, t_s: float,
+                  now_s: float | None) -> list[Frame]:
+        now = t_s if now_s is None else max(now_s, t_s)
+        out = self._begin(now)
+        pgn = pgn_of(frame_id)
+        destination = destination_of(frame_id)
+        if destination not in (GLOBAL_ADDRESS, self.claim.address):
+            self.counters.not_for_us += 1
+            return out
+        if pgn == PGN_ADDRESS_CLAIMED:
+            try:
+                name = J1939Name.from_signals(self.name_codec.decode(data))
+            except (FrameError, ValueError):
+                return out
+            out += self._nm(self.claim.on_claim(frame_id & 0xFF, name, now))
+            self._tell_inner(now)
+            return out
+        if pgn == PGN_REQUEST:
+            return out + self._request(frame_id, data, destination, now)
+        if pgn in (PGN_ACKNOWLEDGMENT, PGN_TP_CM, PGN_TP_DT):
+            return out
+        return out + self._outgoing(self.inner.on_frame(frame_id, data, t_s, now_s), now)
+
+    def _request(self, frame_id: int, data: bytes, destination: int, t_s: float) -> list[Frame]:
+        if len(data) < 3:
+            self.counters.bad_requests += 1
+            return []
+        requested = int(self.request_codec.decode(data[:3])["RequestedPGN"])
+        if requested > 0x3FFFF:  # 18 bits: the upper 6 bits of the 3 bytes are reserved
+            self.counters.bad_requests += 1
+            return []
+        if requested == PGN_ADDRESS_CLAIMED:
+            answer = self._nm(self.claim.on_request())
+            self.counters.requests_answered += bool(answer)
+            return answer
+        if not self.claim.may_transmit(t_s):
+            return []
+        frames = self._on_request(requested, t_s) if self._on_request is not None else None
+        if frames is not None:
+            self.counters.requests_answered += 1
+            return self._outgoing(frames, t_s)
+        if destination != self.claim.address:  # a global request is never NACKed
+            return []
+        self.counters.nacks_sent += 1
+        nack = self.ack_codec.encode({"ControlByte": ACK_NACK, "GroupFunctionValue": 255,
+                                      "AddressAcknowledged": frame_id & 0xFF,
+                                      "AcknowledgedPGN": requested})
+        # bytes 3-4 are reserved: 0xFF
+        nack = nack[:2] + b"\xff\xff" + nack[4:]
+        return [(make_frame_id(PRIORITY_NM, PGN_ACKNOWLEDGMENT, self.claim.address), nack)]
+
+    def on_tick(self, t_s: float) -> list[Frame]:
+        try:
+            return self._on_tick(t_s)
+        except Exception:
+            self.counters.internal_errors += 1
+            log.exception("J1939 layer: error on the tick at %.6f s", t_s)
+            return []
+
+    def _on_tick(self, t_s: float) -> list[Frame]:
+        out = self._begin(t_s)
+        out += self._outgoing(self.inner.on_tick(t_s), t_s)
+        if self.claim.may_transmit(t_s):
+            out += self.bam.on_tick(t_s, self.claim.address)
+        return out
+
+    def on_stop(self, t_s: float) -> list[Frame]:
+        return self._outgoing(self.inner.on_stop(t_s), t_s)

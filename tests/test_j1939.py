@@ -1,0 +1,239 @@
+"""J1939 network management in virtual time: address claim, a contested address, Request,
+NACK and the broadcast transport, each frame read back with stock cantools."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+from pathlib import Path
+
+import cantools
+import pytest
+
+from dbc import DBC_PATH
+from ecu.contract import Frame, load_contract
+from ecu.j1939 import (
+    PGN_ADDRESS_CLAIMED,
+    PGN_DM1,
+    BamReassembler,
+    BamTransmitter,
+    J1939Config,
+    J1939Name,
+    default_config,
+    destination_of,
+    make_frame_id,
+    pgn_of,
+)
+from ecu.safety import Fault
+from sim_bus.cosim import SimResult, run_cosimulation
+from sim_bus.scenario import load_scenario, scenario_parameters
+
+ROOT = Path(__file__).resolve().parent.parent
+DB = cantools.database.load_file(str(DBC_PATH))
+ECU_SA, ACTUATOR_SA, TOOL_SA = 0x20, 0x21, 0xF9
+
+
+class ScriptedNode:
+    """Another node on the simulated bus: sends its frames at their times, keeps what it hears."""
+
+    period_s = 0.001
+
+    def __init__(self, script: list[tuple[float, Frame]]) -> None:
+        self.script = sorted(script, key=lambda x: x[0])
+        self.heard: list[tuple[float, int, bytes]] = []
+
+    def on_frame(self, frame_id: int, data: bytes, t_s: float,
+                 now_s: float | None = None) -> list[Frame]:
+        self.heard.append((t_s, frame_id, data))
+        return []
+
+    def on_tick(self, t_s: float) -> list[Frame]:
+        out = []
+        while self.script and self.script[0][0] <= t_s + 1e-9:
+            out.append(self.script.pop(0)[1])
+        return out
+
+    def on_stop(self, t_s: float) -> list[Frame]:
+        return []
+
+
+def claim_frame(name: J1939Name, source: int) -> Frame:
+    return (make_frame_id(6, PGN_ADDRESS_CLAIMED, source),
+            load_contract()["AddressClaimedECU"].encode(name.signals()))
+
+
+def request_frame(pgn: int, destination: int, source: int = TOOL_SA) -> Frame:
+    return (make_frame_id(6, 0xEA00, source, destination),
+            pgn.to_bytes(3, "little"))
+
+
+def run(script: list[tuple[float, Frame]] | None = None, duration_s: float = 1.0,
+        ecu: J1939Config | None = None, scenario: str = "fig3-nominal") -> tuple[SimResult, ScriptedNode]:
+    s = load_scenario(ROOT / "scenarios" / f"{scenario}.yaml")
+    s = replace(s, duration_s=duration_s)
+    plant, ecu_params = scenario_parameters(s)
+    tool = ScriptedNode(script or [])
+    identities = {"ecu": ecu} if ecu else None
+    result = run_cosimulation(s, plant, ecu_params, j1939=identities, extra_nodes={"tool": tool},
+                              record_frames=True)
+    return result, tool
+
+
+def sent_by(result: SimResult, sender: str, pgn: int | None = None,
+            after: float = -1.0) -> list[tuple[float, int, bytes]]:
+    return [(t, i, d) for t, s, i, d in result.frames
+            if s == sender and t > after and (pgn is None or pgn_of(i) == pgn)]
+
+
+def test_a_name_packs_its_fields_where_j1939_81_puts_them_and_cantools_reads_them() -> None:
+    name = J1939Name(identity_number=0x1ABCD, manufacturer_code=0x3FF, ecu_instance=5,
+                     function_instance=17, function=130, vehicle_system=100,
+                     vehicle_system_instance=9, industry_group=1, arbitrary_address_capable=True)
+    v = name.value
+    assert v & 0x1FFFFF == 0x1ABCD and (v >> 21) & 0x7FF == 0x3FF
+    assert (v >> 32) & 7 == 5 and (v >> 35) & 0x1F == 17 and (v >> 40) & 0xFF == 130
+    assert (v >> 48) & 1 == 0 and (v >> 49) & 0x7F == 100 and (v >> 56) & 0xF == 9
+    assert (v >> 60) & 7 == 1 and v >> 63 == 1
+    data = load_contract()["AddressClaimedECU"].encode(name.signals())
+    assert int.from_bytes(data, "little") == v  # least significant byte first
+    decoded = DB.decode_message("AddressClaimedECU", data)
+    assert decoded["IdentityNumber"] == 0x1ABCD and decoded["Function"] == 130
+    assert J1939Name.from_value(v) == name
+    with pytest.raises(ValueError, match="identity_number"):
+        J1939Name(identity_number=1 << 21)
+
+
+def test_both_nodes_claim_their_addresses_first_and_answer_a_request_for_address_claimed() -> None:
+    result, _ = run([(0.2, request_frame(PGN_ADDRESS_CLAIMED, 255))], duration_s=0.3)
+    for sender, sa, message in (("ecu", ECU_SA, "AddressClaimedECU"),
+                                ("actuator", ACTUATOR_SA, "AddressClaimedActuator")):
+        frames = sent_by(result, sender)
+        _, frame_id, data = frames[0]  # the first thing each node says
+        assert pgn_of(frame_id) == PGN_ADDRESS_CLAIMED and frame_id & 0xFF == sa
+        assert destination_of(frame_id) == 255
+        expected = default_config(load_contract(), sender).name
+        assert DB.decode_message(frame_id, data) == DB.decode_message(
+            message, load_contract()[message].encode(expected.signals()))
+        answers = sent_by(result, sender, PGN_ADDRESS_CLAIMED, after=0.2)
+        assert len(answers) == 1 and answers[0][0] < 0.205, sender
+    # traffic ran as usual
+    assert len(sent_by(result, "ecu", pgn_of(load_contract()["ValveCommand"].frame_id))) > 250
+
+
+def test_a_lower_name_takes_the_ecus_address_and_the_ecu_falls_silent_within_one_frame() -> None:
+    intruder = J1939Name(identity_number=7, industry_group=0)  # lower than the ECU's NAME
+    assert intruder.value < default_config(load_contract(), "ecu").name.value
+    result, _ = run([(0.5, claim_frame(intruder, ECU_SA))], duration_s=0.8)
+    claim_end = next(t for t, s, i, _ in result.frames if s == "tool")
+    after = sent_by(result, "ecu", after=claim_end)
+    # no valve frame after the claim; Cannot Claim from the null address with its NAME; the
+    # other frames were waiting for the bus when the claim came (the 10 ms status frames)
+    valve_pgn = pgn_of(load_contract()["ValveCommand"].frame_id)
+    assert not [f for f in after if pgn_of(f[1]) == valve_pgn]
+    cannot = [f for f in after if f[1] & 0xFF == 254]
+    assert len(cannot) == 1 and pgn_of(cannot[0][1]) == PGN_ADDRESS_CLAIMED
+    assert DB.decode_message(cannot[0][1], cannot[0][2])["IdentityNumber"] == 1
+    assert all(t < claim_end + 0.002 for t, _, _ in after)
+    node = result.ecu_node
+    assert node.latched & Fault.ADDRESS_LOST and not node.armed
+    assert result.ecu_j1939.status().state == "lost"
+    assert "LOST" in result.ecu_j1939.status().format()
+    assert node.counters.address_lost == 1
+    # the actuator, without commands, closed its valves at its own timeout
+    assert result.plant_node.command_timeouts == 1
+    assert result.plant_node.plant.commanded_valves == (False, False)
+    assert result.ecu_j1939.counters.suppressed_frames > 250
+
+
+def test_a_higher_name_claiming_the_address_gets_our_claim_back_and_the_loop_runs_on() -> None:
+    rival = J1939Name(identity_number=7, industry_group=7)  # higher than the ECU's NAME
+    result, _ = run([(0.5, claim_frame(rival, ECU_SA))], duration_s=0.8)
+    claims = sent_by(result, "ecu", PGN_ADDRESS_CLAIMED, after=0.5)
+    assert len(claims) == 1 and claims[0][1] & 0xFF == ECU_SA
+    valve_pgn = pgn_of(load_contract()["ValveCommand"].frame_id)
+    assert len(sent_by(result, "ecu", valve_pgn, after=0.51)) > 250
+    assert not result.ecu_node.latched & Fault.ADDRESS_LOST
+
+
+def test_an_arbitrary_address_capable_ecu_moves_waits_250_ms_and_the_actuator_follows() -> None:
+    base = default_config(load_contract(), "ecu")
+    capable = J1939Config(replace(base.name, arbitrary_address_capable=True), ECU_SA, (128, 131))
+    intruder = J1939Name(identity_number=7, industry_group=0)
+    # address 128 is already held by another node: the ECU must take 129
+    other = J1939Name(identity_number=9, industry_group=0)
+    result, _ = run([(0.05, claim_frame(other, 128)), (0.5, claim_frame(intruder, ECU_SA))],
+                    duration_s=1.2, ecu=capable)
+    claim_end = [t for t, s, _, _ in result.frames if s == "tool"][1]
+    after = sent_by(result, "ecu", after=claim_end)
+    t_claim, first_id, _ = after[0]
+    assert pgn_of(first_id) == PGN_ADDRESS_CLAIMED and first_id & 0xFF == 129
+    # nothing else for 250 ms (a self-configurable address) but what was waiting for the
+    # bus when the claim came (the 10 ms status frames, from 0x20), then the loop from 129
+    quiet = [f for f in after[1:] if f[0] < t_claim + 0.25 - 0.001]
+    assert all(f[1] & 0xFF == ECU_SA and f[0] < claim_end + 0.002 for f in quiet)
+    valve_pgn = pgn_of(load_contract()["ValveCommand"].frame_id)
+    assert not [f for f in quiet if pgn_of(f[1]) == valve_pgn]
+    moved = [f for f in after if f[0] >= t_claim + 0.25 - 0.001]
+    assert moved and {i & 0xFF for _, i, _ in moved} == {129}
+    valves_before = result.plant_node.valve_frames
+    assert valves_before > 800  # the actuator took the commands from 0x20 and then from 129
+    assert not result.ecu_node.latched & Fault.ADDRESS_LOST
+
+
+def test_requests_dm1_answered_unsupported_nacked_when_directed_and_ignored_when_global() -> None:
+    script = [(0.2, request_frame(PGN_DM1, ECU_SA)),          # supported, directed
+              (0.3, request_frame(0xFEE5, ECU_SA)),           # unsupported, directed: NACK
+              (0.4, request_frame(0xFEE5, 255)),              # unsupported, global: nothing
+              (0.5, request_frame(0xFEE5, ACTUATOR_SA))]      # for the actuator, not the ECU
+    result, _ = run(script, duration_s=0.6)
+    dm1 = [f for f in sent_by(result, "ecu", PGN_DM1) if 0.2 <= f[0] < 0.203]
+    assert len(dm1) == 1  # answered at once (the periodic DM1 is due at 1 s)
+    assert DB.decode_message(dm1[0][1], dm1[0][2])["AmberWarningLampStatus"] == 0
+    acks = sent_by(result, "ecu", 0xE800)
+    assert len(acks) == 1 and 0.3 <= acks[0][0] < 0.303
+    ack = DB.decode_message(acks[0][1], acks[0][2])
+    assert ack["ControlByte"] == "NACK" and ack["AddressAcknowledged"] == TOOL_SA
+    assert ack["AcknowledgedPGN"] == 0xFEE5
+    assert destination_of(acks[0][1]) == 255
+    # the actuator's emulator supports no request either: it NACKs the directed one
+    plant_acks = sent_by(result, "actuator", 0xE800)
+    assert len(plant_acks) == 1 and plant_acks[0][0] >= 0.5
+
+
+def test_after_losing_its_address_the_ecu_answers_a_request_for_claims_with_cannot_claim() -> None:
+    intruder = J1939Name(identity_number=7, industry_group=0)
+    result, _ = run([(0.2, claim_frame(intruder, ECU_SA)),
+                     (0.4, request_frame(PGN_ADDRESS_CLAIMED, 255)),
+                     (0.45, request_frame(PGN_DM1, ECU_SA))], duration_s=0.5)
+    late = sent_by(result, "ecu", after=0.4)
+    assert [(pgn_of(i), i & 0xFF) for _, i, _ in late] == [(PGN_ADDRESS_CLAIMED, 254)]
+
+
+@pytest.mark.parametrize("size", [9, 10, 14, 15, 40])
+def test_bam_announces_then_sends_packets_50_ms_apart_and_reassembles_exactly(size: int) -> None:
+    contract = load_contract()
+    tx, rx = BamTransmitter(contract), BamReassembler(contract)
+    payload = bytes(range(size))
+    frames = [(0.0, f) for f in tx.send(PGN_DM1, payload, 0.0, ECU_SA)]
+    assert tx.send(PGN_DM1, b"\x01" * 12, 0.001, ECU_SA) == []  # one session at a time
+    t = 0.0
+    while tx.busy:
+        t = round(t + 0.001, 6)
+        frames += [(t, f) for f in tx.on_tick(t, ECU_SA)]
+        if t > 2.0:
+            break
+    cm = DB.decode_message(frames[0][1][0], frames[0][1][1])
+    assert cm["ControlByte"] == 32 and cm["TotalMessageSize"] == size
+    assert cm["TotalNumberOfPackets"] == -(-size // 7) and cm["PGNOfPacketedMessage"] == PGN_DM1
+    first_session = frames[:1 + cm["TotalNumberOfPackets"]]
+    times = [t for t, _ in first_session]
+    assert all(b - a == pytest.approx(0.05) for a, b in itertools.pairwise(times))
+    got = [rx.on_frame(i, d, t) for t, (i, d) in first_session]
+    assert got[-1] == (PGN_DM1, ECU_SA, payload) and all(g is None for g in got[:-1])
+    last = first_session[-1][1][1]
+    assert last[1 + (size - 1) % 7 + 1:] == b"\xff" * (6 - (size - 1) % 7)  # padding
+    # the waiting one follows; a packet out of order drops a session
+    second = frames[1 + cm["TotalNumberOfPackets"]:]
+    assert DB.decode_message(second[0][1][0], second[0][1][1])["TotalMessageSize"] == 12
+    assert rx.on_frame(*second[0][1], 1.0) is None
+    assert rx.on_frame(*second[2][1], 1.1) is None and rx.aborted == 1

@@ -15,6 +15,7 @@ import json
 import logging
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from ecu.busconfig import add_bus_arguments, add_j1939_arguments, j1939_config, 
 from ecu.contract import ContractError, load_contract
 from ecu.core import EcuCore, Feedback, warm_up
 from ecu.j1939 import J1939Node
+from ecu.listen import ListenOnlyNode
 from ecu.node import EcuNode
 from ecu.params import ParameterError, load_parameters, parse_override
 from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
@@ -52,6 +54,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--on-request-timeout", choices=("close", "keep"),
                    help="close the valves and disarm (default), or keep the last target")
     g.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
+    g = p.add_argument_group("listen-only (beside a live controller)")
+    g.add_argument("--listen-only", action="store_true",
+                   help="decide every sample, transmit nothing (no address claim either); "
+                   "the would-be frames go to --listen-log, the summary says how often the "
+                   "valve commands agreed with the ValveCommand frames on the bus")
+    g.add_argument("--listen-log", metavar="FILE", default="ecu-listen.log",
+                   help="log of the would-be frames (candump -L; .asc, .blf by extension; "
+                   "default ecu-listen.log)")
     g = p.add_argument_group("real time")
     g.add_argument("--no-realtime", dest="realtime", action="store_false",
                    help="do not ask for SCHED_FIFO / mlockall (default: ask, warn if refused)")
@@ -88,8 +98,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.on_request_timeout is not None:
         safety = dataclasses.replace(safety, request_timeout_action=args.on_request_timeout)
     node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract, safety)
-    network = J1939Node(node, contract, identity)
-    runner = WallClockRunner(bus, network, WallClock(args.spin_us * 1e-6))
+    clock = WallClock(args.spin_us * 1e-6)
+    network: J1939Node | None = None
+    listener: ListenOnlyNode | None = None
+    if args.listen_only:
+        listener = ListenOnlyNode(node, contract, args.listen_log,
+                                  time_offset_s=time.time() - clock.now())
+        runner = WallClockRunner(bus, listener, clock)
+    else:
+        network = J1939Node(node, contract, identity)
+        runner = WallClockRunner(bus, network, clock)
     # warm up (JIT-compiled kernels compile or load here, not in the first cycles)
     warm_up(params, Feedback(args.feedback))
     if args.realtime:
@@ -104,19 +122,23 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
-    log.info("ECU running on %s (disarmed until a PositionRequest Enable 0 -> 1)", bus.channel_info)
+    log.info("ECU running on %s%s (disarmed until a PositionRequest Enable 0 -> 1)",
+             bus.channel_info, ", listen-only: transmitting nothing" if listener else "")
     try:
         summary = runner.run(args.duration)
     finally:
         bus.shutdown()
+    role = (listener.summary().format() if listener is not None
+            else network.status().format() if network is not None else "")
     print(f"ECU summary: {node.counters.format()}; faults now: {node.describe_faults()}\n"
-          f"  {network.status().format()}\n"
-          f"{summary.format_timing()}", flush=True)
+          f"  {role}\n{summary.format_timing()}", flush=True)
     if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps(
-            {"runner": summary.as_dict(), "node": node.counters.as_dict(),
-             "j1939": {**dataclasses.asdict(network.status()), **network.counters.as_dict()}},
-            indent=2) + "\n")
+        doc: dict[str, object] = {"runner": summary.as_dict(), "node": node.counters.as_dict()}
+        if network is not None:
+            doc["j1939"] = {**dataclasses.asdict(network.status()), **network.counters.as_dict()}
+        if listener is not None:
+            doc["listen"] = listener.summary().as_dict()
+        Path(args.summary_json).write_text(json.dumps(doc, indent=2) + "\n")
     if summary.bus_error:
         print(f"error: the bus failed: {summary.bus_error}", file=sys.stderr)
         return 1

@@ -92,11 +92,19 @@ def cmd_run(args: argparse.Namespace) -> int:
                   file=sys.stderr)
 
         rt = _enter_realtime(args, "sim_bus.run")
+        recorder = None
+        if args.log:
+            from sim_bus.buslog import BusRecorder
+
+            recorder = BusRecorder(open_bus(args), args.log)
         bus = open_bus(args)
         try:
             result = run_realtime(scenario, bus, load_contract(), args.wait, rt)
         finally:
             bus.shutdown()
+            if recorder is not None:
+                recorder.stop()
+                print(f"log: {args.log}")
         trace = result.trace
         report = build_report(scenario, trace, result.wall_s, result.record, {
             "mode": "realtime", "bus": {"channel_info": bus.channel_info},
@@ -109,7 +117,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         if args.bitrate is not None:  # the simulated bus's bit rate, instead of the scenario's
             scenario = dataclasses.replace(scenario, bitrate=args.bitrate)
-        sim = run_cosimulation(scenario, plant_params, ecu_params)
+        sim = run_cosimulation(scenario, plant_params, ecu_params, record_frames=bool(args.log))
+        if args.log:
+            from sim_bus.buslog import write_log
+
+            n = write_log(args.log, ((t, i, d) for t, _, i, d in sim.frames))
+            print(f"log: {args.log} ({n} frames, virtual time)")
         trace = sim.trace
         report = build_report(scenario, trace, sim.wall_s, sim.driver.record, {
             "mode": "virtual_time",
@@ -325,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scenario", metavar="SCENARIO.yaml")
     p.add_argument("--report", metavar="OUT.json", help="write the JSON report")
     p.add_argument("--plot", metavar="OUT.png", help="write the plot")
+    p.add_argument("--log", metavar="OUT.log", help="write every frame of the bus to a log "
+                   "(candump -L for .log; .asc, .blf, .csv by extension; python-can's writers)")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument("--params", metavar="FILE", help="parameter file for plant and ECU "
                    "(default: the packaged ecu/data/actuator.yaml)")

@@ -26,6 +26,7 @@ from ecu.busconfig import free_port, open_bus, wait_for_port
 from ecu.contract import load_contract
 from ecu.params import flatten_overrides
 from ecu.realtime import enter_realtime, measure_timer_jitter
+from sim_bus.buslog import BusRecorder
 from sim_bus.realtime_run import run_realtime
 from sim_bus.report import build_report, format_table, write_plot, write_report
 from sim_bus.scenario import Scenario, load_scenario
@@ -107,7 +108,8 @@ def format_timing(ecu: dict[str, Any], plant: dict[str, Any]) -> str:
             f"{pn['command_timeouts']} command timeouts")
 
 
-def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True) -> int:
+def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
+             log_path: Path | None = None) -> int:
     scenario = load_scenario(scenario_path)
     out_dir.mkdir(parents=True, exist_ok=True)
     jitter = measure_timer_jitter(1.0, priority=30 if realtime_priority else 0)
@@ -121,12 +123,17 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
     faults = (["--faults", str(scenario_path), "--faults-epoch-file", str(epoch_file)]
               if scenario.faults else [])
     procs = Processes()
+    recorder: BusRecorder | None = None
     try:
         print(f"demo: hub on 127.0.0.1:{port}, plant and ECU as separate processes, "
               f"scenario {scenario.name}", flush=True)
         procs.start("hub", ["-m", "sim_bus", "hub", "--port", str(port), *rt, *faults],
                     capture=True)
         wait_for_port("127.0.0.1", port, 10.0)
+        ns = argparse.Namespace(interface="socketcand", channel=CHANNEL, bitrate=None,
+                                context=None, bus_arg=[f"port={port}"], connect_timeout=10.0)
+        if log_path is not None:  # from before the nodes start: their address claims too
+            recorder = BusRecorder(open_bus(ns), log_path)
         procs.start("plant", ["-m", "sim_bus", "plant", *bus_args, "--seed", str(scenario.seed),
                               "--summary-json", str(plant_json), *faults,
                               "--from-mm", str(scenario.initial_position_mm), *rt,
@@ -137,8 +144,6 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
         if realtime_priority:
             for warning in enter_realtime(30, True, None):
                 print(f"demo: {warning}", file=sys.stderr)
-        ns = argparse.Namespace(interface="socketcand", channel=CHANNEL, bitrate=None,
-                                context=None, bus_arg=[f"port={port}"], connect_timeout=10.0)
         bus = open_bus(ns)
         stalls: list[threading.Timer] = []
 
@@ -168,6 +173,10 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
                 timer.cancel()
         ecu_out = procs.stop("ecu")
         plant_out = procs.stop("plant")
+        if recorder is not None:
+            recorder.stop()
+            recorder = None
+            print(f"log: {log_path}")
         hub_out = procs.stop("hub", signal.SIGINT)
         for text in (ecu_out, plant_out, hub_out):
             if text.strip():
@@ -195,6 +204,8 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True)
         print("demo: interrupted, stopping the processes", file=sys.stderr)
         return 130
     finally:
+        if recorder is not None:
+            recorder.stop()
         procs.stop_all()
 
 
@@ -205,5 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("out"))
     p.add_argument("--no-realtime", action="store_true",
                    help="run the plant and the ECU without real-time priority")
+    p.add_argument("--log", type=Path, metavar="OUT.log",
+                   help="write every frame of the bus to a log (candump -L for .log; .asc, "
+                   ".blf by extension)")
     args = p.parse_args(argv)
-    return run_demo(args.scenario, args.out, not args.no_realtime)
+    return run_demo(args.scenario, args.out, not args.no_realtime, args.log)

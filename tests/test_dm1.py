@@ -3,6 +3,7 @@ the 1 s cycle and the at-once update, BAM for two faults, read back with stock c
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import replace
 from pathlib import Path
 
@@ -139,7 +140,7 @@ def test_two_faults_at_once_go_out_as_a_bam_that_a_client_reassembles() -> None:
                         for _, b in bams)
     multi = [(t, p) for t, p in dm1s(result) if len(p) > 8]
     assert multi
-    t, payload = multi[0]
+    _, payload = multi[0]
     dtcs = {(s, f) for s, f, _ in stock_dtcs(payload)}
     assert {(d.spn, d.fmi) for d in (DTC_OF_FAULT[Fault.NOT_FOLLOWING],
                                      DTC_OF_FAULT[Fault.REQUEST_E2E])} <= dtcs
@@ -158,7 +159,7 @@ def test_dm1_every_second_and_empty_again_a_second_after_a_fault_has_gone() -> N
     assert cleared and cleared[0] == pytest.approx(0.32 + 1.0, abs=0.01)
     # from then on one empty DM1 a second, lamps off
     later = [(t, p) for t, p in seen if t >= cleared[0]]
-    gaps = [b[0] - a[0] for a, b in zip(later, later[1:], strict=False)]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(later)]
     assert len(later) >= 2 and all(g == pytest.approx(1.0, abs=0.002) for g in gaps)
     assert all(decode_dm1(load_contract()["DM1"], p).dtcs == () for _, p in later)
     assert DB.decode_message("DM1", later[-1][1])["AmberWarningLampStatus"] == 0

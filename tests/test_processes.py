@@ -7,6 +7,7 @@ runs over SocketCAN on vcan0 where the kernel has CAN, and skips with the reason
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import socket
@@ -272,3 +273,135 @@ def test_a_fault_scenario_runs_on_the_processes(tmp_path: Path, name: str) -> No
         assert report["processes"]["plant"]["node"]["faulted_frames"] >= 1
     else:  # the plant's supply valve stuck open: the ECU saw the piston not following
         assert report["processes"]["ecu"]["node"]["not_following"] >= 1
+
+
+def _bam_payloads(frames: list[can.Message]) -> list[tuple[float, int, bytes]]:
+    """(time, PGN, payload) of every BAM in ``frames``, reassembled here by hand (TP.CM
+    control 32 announces size and PGN; TP.DT carries 7 bytes after a sequence number)."""
+    out: list[tuple[float, int, bytes]] = []
+    open_: dict[int, tuple[int, int, bytearray]] = {}
+    for m in frames:
+        sa, pf = m.arbitration_id & 0xFF, (m.arbitration_id >> 16) & 0xFF
+        if pf == 0xEC and m.data[0] == 32:
+            open_[sa] = (int.from_bytes(m.data[1:3], "little"),
+                         int.from_bytes(m.data[5:8], "little"), bytearray())
+        elif pf == 0xEB and sa in open_:
+            size, pgn, buf = open_[sa]
+            buf += m.data[1:8]
+            if len(buf) >= size:
+                out.append((m.timestamp, pgn, bytes(buf[:size])))
+                del open_[sa]
+    return out
+
+
+def test_on_the_hub_a_stock_client_sees_the_claims_and_a_dm1_every_second(tmp_path: Path) -> None:
+    """``demo --log`` of a 20 ms position drop: read back with python-can's LogReader and
+    cantools only. The nodes claim their addresses first; the ECU sends DM1 about once a
+    second; one carries SPN 520192 FMI 9 (position timeout), and a later one is empty. On a
+    shared machine a stall can trip the watchdog again, so "later" is any DM1 at least a
+    second after the fault's, not the last one."""
+    import cantools
+
+    db = cantools.database.load_file(str(DBC_PATH))
+    log = tmp_path / "run.log"
+    scenario = Path(__file__).resolve().parent / "data" / "rt-dm1.yaml"
+    run = subprocess.run([sys.executable, "-m", "sim_bus", "demo", str(scenario), "--out",
+                          str(tmp_path), "--log", str(log)], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode in (0, 1), run.stdout[-2000:] + run.stderr[-2000:]
+    frames = list(can.LogReader(str(log)))
+    for sa, message in ((0x20, "AddressClaimedECU"), (0x21, "AddressClaimedActuator")):
+        first = next(m for m in frames if m.arbitration_id & 0xFF == sa)
+        assert first.arbitration_id == db.get_message_by_name(message).frame_id, (
+            hex(first.arbitration_id), run.stdout[-1500:])
+        assert db.decode_message(first.arbitration_id, first.data)["IndustryGroup"] == 1
+    dm1_id = db.get_message_by_name("DM1").frame_id
+    dm1 = [(m.timestamp, bytes(m.data)) for m in frames if m.arbitration_id == dm1_id]
+    dm1 += [(t, p) for t, pgn, p in _bam_payloads(frames) if pgn == 0xFECA]
+    dm1.sort()
+    assert len(dm1) >= 3, run.stdout[-1500:]
+    # periodic: never more than a second (and a loaded machine's lateness) apart
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(dm1)]
+    assert max(gaps) < 1.25, gaps
+
+    def dtcs(payload: bytes) -> set[tuple[int, int]]:
+        found = set()
+        for k in range(2, len(payload) - 3, 4):
+            v = db.decode_message("DM1", payload[:2] + payload[k:k + 4] + b"\xff\xff")
+            spn = v["DTC1_SPN_Low"] + (v["DTC1_SPN_High"] << 16)
+            if spn or v["DTC1_FMI"]:
+                found.add((spn, v["DTC1_FMI"]))
+        return found
+
+    # the driver's first request: from then on a position timeout is the injected one
+    request_id = db.get_message_by_name("PositionRequest").frame_id
+    t_driver = next(m.timestamp for m in frames if m.arbitration_id == request_id)
+    with_fault = [t for t, p in dm1 if t > t_driver + 0.3 and (520192, 9) in dtcs(p)]
+    assert with_fault, [(round(t - t_driver, 3), dtcs(p)) for t, p in dm1]
+    empty = [(t, p) for t, p in dm1 if t > with_fault[0] + 0.99 and not dtcs(p)]
+    assert empty, [(round(t - t_driver, 3), dtcs(p)) for t, p in dm1]
+    lamps = db.decode_message("DM1", empty[0][1])
+    assert lamps["AmberWarningLampStatus"] == 0 and lamps["RedStopLampStatus"] == 0
+
+
+def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agreement(
+        tmp_path: Path) -> None:
+    """On the hub: plant, a controlling ECU, a listen-only ECU and the scenario driver. A
+    stock client sees one ECU only: one Address Claimed from 0x20, and ValveCommand frames
+    with one alive-counter sequence (a second sender answering the same samples would
+    repeat each counter). The listen-only ECU's runner sent 0 frames; it printed its agreement."""
+    port = free_port()
+    bus = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
+    hub = start("-m", "sim_bus", "hub", "--port", str(port))
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        wait_for_port("127.0.0.1", port, 10)
+        client = can.Bus(interface="socketcand", channel="clutch", host="127.0.0.1", port=port,
+                         tcp_tune=True)
+        heard: list[can.Message] = []
+        notifier = can.Notifier(client, [heard.append])
+        procs.append(start("-m", "sim_bus", "plant", *bus, "--no-realtime"))
+        procs.append(start("-m", "ecu", *bus, "--no-realtime", "--set",
+                           "observer.theta0=[5.0,9.0]", "--set", "observer.d0_n_s_per_m=4500.0"))
+        listen_json, listen_err = tmp_path / "listen.json", tmp_path / "listen.err"
+        with listen_err.open("w") as err_file:
+            listener = subprocess.Popen(
+                [sys.executable, "-m", "ecu", *bus, "--no-realtime", "--listen-only",
+                 "--listen-log", str(tmp_path / "listen.log"), "--summary-json", str(listen_json),
+                 "--set", "observer.theta0=[5.0,9.0]", "--set", "observer.d0_n_s_per_m=4500.0"],
+                stdout=subprocess.PIPE, stderr=err_file, text=True, stdin=subprocess.DEVNULL)
+        procs.append(listener)
+        deadline = time.monotonic() + 30  # its runner is serving: the scenario may start
+        while "ECU running" not in listen_err.read_text() and time.monotonic() < deadline:
+            assert listener.poll() is None, listen_err.read_text()[-2000:]
+            time.sleep(0.05)
+        run = subprocess.run([sys.executable, "-m", "sim_bus", "run", "--realtime", str(SCENARIO),
+                              *bus, "--no-realtime"], capture_output=True, text=True, timeout=120)
+        assert run.returncode in (0, 1), run.stdout[-2000:] + run.stderr[-2000:]
+        code, out, _ = stop(procs.pop())  # the listen-only ECU
+        assert code == 0, listen_err.read_text()[-2000:]
+        notifier.stop()
+        client.shutdown()
+    finally:
+        for proc in procs:
+            stop(proc)
+        stop(hub, signal.SIGINT)
+    summary = json.loads(listen_json.read_text())
+    assert summary["runner"]["frames_out"] == 0
+    # it decided every sample of the scenario (1.3 s at 1 ms)
+    assert summary["listen"]["transmitted"] == 0 and summary["listen"]["compared"] > 1200
+    assert "listen-only: 0 frames transmitted" in out and "agreed with the bus's on" in out
+    contract = load_contract()
+    claims = [m for m in heard if m.arbitration_id == contract["AddressClaimedECU"].frame_id]
+    assert len(claims) == 1
+    valve, position = contract["ValveCommand"], contract["ClutchPosition"]
+    valves = [m for m in heard if m.arbitration_id == valve.frame_id]
+    positions = [m for m in heard if m.arbitration_id == position.frame_id]
+    assert len(valves) >= 0.9 * len(positions) > 500
+    counters = [valve.decode(bytes(m.data))["AliveCounter"] for m in valves]
+    repeats = sum(1 for a, b in itertools.pairwise(counters) if a == b)
+    assert repeats == 0
+    # the log of its would-be frames reads back
+    logged = list(can.LogReader(str(tmp_path / "listen.log")))
+    assert len(logged) == summary["listen"]["would_be_frames"] - summary["listen"]["not_logged"]
+    print(out.strip().splitlines()[1])  # the agreement line, for the record

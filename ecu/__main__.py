@@ -19,7 +19,15 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from ecu.busconfig import add_bus_arguments, add_j1939_arguments, j1939_config, open_bus
+from ecu.buscheck import bitrate_to_set, check_bus
+from ecu.busconfig import (
+    add_bus_arguments,
+    add_j1939_arguments,
+    j1939_config,
+    node_filters,
+    open_bus,
+    resolved_config,
+)
 from ecu.contract import ContractError, load_contract
 from ecu.core import EcuCore, Feedback, warm_up
 from ecu.j1939 import J1939Node
@@ -54,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--on-request-timeout", choices=("close", "keep"),
                    help="close the valves and disarm (default), or keep the last target")
     g.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
+    g.add_argument("--force", action="store_true",
+                   help="start even when the bus check refuses (wrong bit rate, bus down, "
+                   "bus load above 80 %%): the problems are logged as warnings")
     g = p.add_argument_group("listen-only (beside a live controller)")
     g.add_argument("--listen-only", action="store_true",
                    help="decide every sample, transmit nothing (no address claim either); "
@@ -83,7 +94,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  override_source="--set")
         contract = load_contract()
         identity = j1939_config(args, contract, "ecu")
-        bus = open_bus(args)
+        config = resolved_config(args)
+        uses = {"production"} | ({"optional"} if args.feedback == "pressure_sensor" else set())
+        check = check_bus(config.get("interface"), config.get("channel"), args.bitrate,
+                          contract, uses)
+        for warning in check.warnings:
+            log.warning("bus: %s", warning)
+        if check.problems:
+            for problem in check.problems:
+                if args.force:
+                    log.warning("bus (--force): %s", problem)
+                else:
+                    print(f"error: {problem} (or --force)", file=sys.stderr)
+            if not args.force:
+                return 2
+        bus = open_bus(args, can_filters=node_filters(contract, "ecu", args.listen_only),
+                       default_bitrate=bitrate_to_set(config.get("interface"), args.bitrate,
+                                                      contract))
     except (ParameterError, ContractError, ConnectionError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -123,10 +123,56 @@ def wait_for_port(host: str, port: int, timeout_s: float) -> None:
             time.sleep(0.05)
 
 
-def open_bus(args: argparse.Namespace, receive_own_messages: bool = False) -> can.BusABC:
-    """can.Bus from the command line and python-can's configuration (see the module doc)."""
+def resolved_config(args: argparse.Namespace) -> dict[str, Any]:
+    """The bus configuration python-can will use: the options, then its environment
+    variables and config files."""
+    kwargs = bus_kwargs(args)
+    return dict(can.util.load_config(config=dict(kwargs), context=kwargs.get("context")))
+
+
+#: The frames each role reads (``can_filters``): the rest never reaches Python.
+J1939_NM_FILTERS = ({"can_id": 0xEA << 16, "can_mask": 0xFF << 16, "extended": True},   # Request
+                    {"can_id": 0xEE << 16, "can_mask": 0xFF << 16, "extended": True})   # Claims
+
+
+def node_filters(contract: BusContract, role: str, listen_only: bool = False
+                 ) -> list[dict[str, Any]]:
+    """python-can ``can_filters`` of a role: the ECU's inputs by PGN and source address (any
+    priority), the actuator's ValveCommand by PGN from any source, J1939 Request and Address
+    Claimed for both; a listen-only ECU also reads the bus's ValveCommand."""
+    def exact(name: str) -> dict[str, Any]:
+        return {"can_id": contract[name].frame_id & 0x03FFFFFF, "can_mask": 0x03FFFFFF,
+                "extended": True}
+
+    def by_pgn(name: str) -> dict[str, Any]:
+        return {"can_id": contract[name].frame_id & 0x03FFFF00, "can_mask": 0x03FFFF00,
+                "extended": True}
+
+    if role == "ecu":
+        filters = [exact("ClutchPosition"), exact("PositionRequest"), exact("PressureSensor")]
+        if listen_only:
+            filters.append(by_pgn("ValveCommand"))
+    elif role == "actuator":
+        filters = [by_pgn("ValveCommand")]
+    else:
+        raise ValueError(f"no filters for role {role!r}")
+    return [*filters, *J1939_NM_FILTERS]
+
+
+def open_bus(args: argparse.Namespace, receive_own_messages: bool = False,
+             can_filters: list[dict[str, Any]] | None = None,
+             default_bitrate: int | None = None) -> can.BusABC:
+    """can.Bus from the command line and python-can's configuration (see the module doc).
+
+    ``can_filters``: passed to python-can (kernel filters on SocketCAN, in python-can
+    elsewhere). ``default_bitrate``: set where the interface takes one and none was given.
+    """
     kwargs = bus_kwargs(args)
     config = can.util.load_config(config=dict(kwargs), context=kwargs.get("context"))
+    if can_filters is not None:
+        kwargs["can_filters"] = can_filters
+    if default_bitrate is not None and "bitrate" not in kwargs and not config.get("bitrate"):
+        kwargs["bitrate"] = default_bitrate
     if config.get("interface") == "socketcand":
         logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
         kwargs.setdefault("host", config.get("host", HUB_HOST))

@@ -142,7 +142,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_plant(args: argparse.Namespace) -> int:
     import signal
 
-    from ecu.busconfig import j1939_config, open_bus
+    from ecu.buscheck import bitrate_to_set
+    from ecu.busconfig import j1939_config, node_filters, open_bus, resolved_config
     from ecu.j1939 import J1939Node
     from ecu.realtime import freeze_garbage_collector
     from ecu.runner import WallClockRunner
@@ -154,7 +155,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
     params = _load_params(args)
     contract = load_contract()
     identity = j1939_config(args, contract, "actuator")
-    bus = open_bus(args)
+    interface = resolved_config(args).get("interface")
+    bus = open_bus(args, can_filters=node_filters(contract, "actuator"),
+                   default_bitrate=bitrate_to_set(interface, args.bitrate, contract))
     plant = ClutchPlant(params, seed=args.seed, noise=args.noise, y0_m=args.from_mm * 1e-3)
     node = PlantNode(plant, contract, pressure_sensor=args.pressure_sensor)
     plant.do_step(0.0, 1e-3)  # warm up (JIT-compiled kernels load now)

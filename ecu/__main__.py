@@ -5,6 +5,11 @@ Examples::
     python -m ecu --interface socketcand --channel clutch          # on the project's hub
     python -m ecu --interface socketcan --channel vcan0            # on SocketCAN
     CAN_INTERFACE=socketcan CAN_CHANNEL=can0 python -m ecu         # python-can's own config
+    python -m ecu --config /etc/clutch/ecu.yaml                    # options from a file
+
+Options also come from ``--config FILE`` (YAML: ``channel: can0``, ``address: 0x20``, ...)
+and ``CLUTCH_ECU_<OPTION>`` variables; the command line wins (``ecu.cliconfig``). Under
+systemd (``contrib/clutch-ecu.service``) it speaks sd_notify (``ecu.systemd``).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from ecu.busconfig import (
     open_bus,
     resolved_config,
 )
+from ecu.cliconfig import config_argv
 from ecu.contract import ContractError, load_contract
 from ecu.core import EcuCore, Feedback, warm_up
 from ecu.j1939 import J1939Node
@@ -36,6 +42,7 @@ from ecu.node import EcuNode
 from ecu.params import ParameterError, load_parameters, parse_override
 from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
 from ecu.runner import WallClockRunner
+from ecu.systemd import SdNotifier, ServiceHeartbeat, configure_logging
 
 log = logging.getLogger("ecu")
 
@@ -43,6 +50,8 @@ log = logging.getLogger("ecu")
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ecu", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", metavar="FILE", help="options from a YAML file (keys: the long "
+                   "options without dashes); default $CLUTCH_ECU_CONFIG")
     add_bus_arguments(p)
     add_j1939_arguments(p, "ecu")
     g = p.add_argument_group("ECU")
@@ -86,9 +95,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s ecu %(levelname)s %(message)s")
+    parser = build_parser()
+    try:
+        args = parser.parse_args(config_argv(parser, sys.argv[1:] if argv is None else argv))
+    except ParameterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(args.log_level, "ecu")
+    notifier = SdNotifier()
     try:
         params = load_parameters(args.params, dict(parse_override(s) for s in args.set),
                                  override_source="--set")
@@ -143,6 +157,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.warning("%s", w)
         runner.realtime = not any("SCHED_FIFO" in w for w in warnings)
     freeze_garbage_collector()
+    heartbeat = ServiceHeartbeat(
+        notifier, clock.now,
+        ready=lambda: network is None or network.status().state == "claimed",
+        status=lambda: service_status(node, network),
+        counts=lambda: (runner.ticks, runner.missed_deadlines), period_s=node.period_s)
+    runner.after_tick = heartbeat
 
     def stop(signum: int, _frame: object) -> None:
         runner.stop_requested = True
@@ -154,6 +174,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         summary = runner.run(args.duration)
     finally:
+        heartbeat.stopping()
+        notifier.close()
         bus.shutdown()
     role = (listener.summary().format() if listener is not None
             else network.status().format() if network is not None else "")
@@ -170,6 +192,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: the bus failed: {summary.bus_error}", file=sys.stderr)
         return 1
     return 0
+
+
+def service_status(node: EcuNode, network: J1939Node | None) -> str:
+    """STATUS= for systemd: mode, faults, address."""
+    address = "listen-only" if network is None else network.status().format()
+    return f"mode {node.mode().name}, faults {node.describe_faults()}; {address}"
 
 
 if __name__ == "__main__":

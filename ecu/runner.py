@@ -132,6 +132,8 @@ class WallClockRunner:
         self._epoch_offset = time.time() - self.clock.now()
         self._t0 = self.clock.now()
         self._transmit_failed: Callable[[int], None] | None = getattr(node, "transmit_failed", None)
+        #: called after every tick (the service's sd_notify heartbeat); must be quick
+        self.after_tick: Callable[[], None] | None = None
 
     # ----------------------------------------------------------------- the loop
     def run(self, duration_s: float | None = None, start_at: float | None = None) -> RunnerSummary:
@@ -171,6 +173,8 @@ class WallClockRunner:
                 self.lateness.add(now() - deadline)
                 self.ticks += 1
                 self._send_all(self.node.on_tick(deadline))
+                if self.after_tick is not None:
+                    self.after_tick()
                 k += 1
                 deadline = t0 + k * period
                 continue

@@ -1,0 +1,111 @@
+"""Options from a YAML file and the environment, for a service started by systemd.
+
+``--config FILE`` (or ``$CLUTCH_ECU_CONFIG``) names a YAML mapping whose keys are the long
+options without the dashes (``channel: can0``, ``watchdog-ms: 3``, ``set: [observer.l_v=20000]``;
+``_`` and ``-`` are the same), and ``CLUTCH_ECU_<OPTION>`` variables
+(``CLUTCH_ECU_ADDRESS=0x20``, ``CLUTCH_ECU_LISTEN_ONLY=1``) give single options. The command
+line wins over the environment, which wins over the file; python-can's own ``CAN_INTERFACE``
+/ ``CAN_CHANNEL`` / ``CAN_BITRATE`` apply below all three. A flag is set by ``true`` (a
+variable: 1, true, yes); a repeatable option takes a list. An unknown key, or a value of the
+wrong shape, is an error naming the file (or the variable) and the key.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ecu.params import ParameterError, yaml_load
+
+ENV_PREFIX = "CLUTCH_ECU_"
+CONFIG_ENV = ENV_PREFIX + "CONFIG"
+
+
+def _options(parser: argparse.ArgumentParser) -> dict[str, argparse.Action]:
+    """Long option name without dashes, ``_`` for ``-`` -> its action."""
+    out = {}
+    for action in parser._actions:  # argparse has no public list of its actions
+        for opt in action.option_strings:
+            if opt.startswith("--") and opt not in ("--help", "--config"):
+                out[opt[2:].replace("-", "_")] = action
+    return out
+
+
+def _flag(action: argparse.Action) -> bool:
+    return action.nargs == 0
+
+
+def _args_for(option: str, action: argparse.Action, value: Any, where: str) -> list[str]:
+    flag = "--" + option.replace("_", "-")
+    if _flag(action):
+        if isinstance(value, str):
+            value = value.strip().lower() in ("1", "true", "yes", "on")
+        if not isinstance(value, bool):
+            raise ParameterError(where, option, f"a flag takes true or false, got {value!r}")
+        return [flag] if value else []
+    repeat = isinstance(action, argparse._AppendAction)
+    if isinstance(value, list):
+        if not repeat:
+            raise ParameterError(where, option, "takes one value, not a list")
+        return [a for v in value for a in (flag, str(v))]
+    if isinstance(value, dict):
+        raise ParameterError(where, option, "takes a value, not a mapping")
+    return [flag, str(value)]
+
+
+def config_argv(parser: argparse.ArgumentParser, argv: Sequence[str],
+                env: Mapping[str, str] | None = None) -> list[str]:
+    """``argv`` with the file's and the environment's options in front (so that the
+    command line wins); ParameterError on an unknown or malformed key."""
+    env = os.environ if env is None else env
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config")
+    known, _ = pre.parse_known_args(argv)
+    path = known.config or env.get(CONFIG_ENV)
+    options = _options(parser)
+    front: list[str] = []
+    if path:
+        try:
+            data = yaml_load(Path(path).read_text())
+        except OSError as exc:
+            raise ParameterError(str(path), "", f"cannot read the configuration: {exc}") from exc
+        except yaml.YAMLError as exc:
+            raise ParameterError(str(path), "", f"not valid YAML: {exc}".replace("\n", " ")
+                                 ) from exc
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ParameterError(str(path), "", "must be a mapping of option: value")
+        for key, value in data.items():
+            option = str(key).replace("-", "_")
+            if option not in options:
+                raise ParameterError(str(path), str(key), "not an option of this command "
+                                     f"(known: {', '.join(sorted(options))})")
+            front += _args_for(option, options[option], value, str(path))
+    for name, value in sorted(env.items()):
+        if not name.startswith(ENV_PREFIX) or name == CONFIG_ENV:
+            continue
+        option = name[len(ENV_PREFIX):].lower()
+        if option not in options:
+            raise ParameterError(name, option, "not an option of this command")
+        front += _args_for(option, options[option], value, name)
+    rest = list(argv)
+    # drop --config FILE / --config=FILE: already read
+    cleaned: list[str] = []
+    skip = False
+    for i, a in enumerate(rest):
+        if skip:
+            skip = False
+            continue
+        if a == "--config" and i + 1 < len(rest):
+            skip = True
+            continue
+        if a.startswith("--config="):
+            continue
+        cleaned.append(a)
+    return front + cleaned

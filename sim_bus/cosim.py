@@ -36,7 +36,7 @@ from sim_bus.driver import ScenarioDriver
 from sim_bus.faults import FaultInjector
 from sim_bus.plant import ClutchPlant
 from sim_bus.plant_node import PlantNode
-from sim_bus.scenario import Scenario
+from sim_bus.scenario import FaultSpec, Scenario
 from sim_bus.trace import TraceBuilder
 
 NS = 1_000_000_000
@@ -105,7 +105,16 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
                      j1939: dict[str, J1939Config] | None = None,
                      extra_nodes: dict[str, Node] | None = None,
                      record_frames: bool = False) -> SimResult:
-    """Run ``scenario`` in virtual time; return the trace and what the bus carried.
+    """Run ``scenario`` in virtual time to its end; return the trace and what the bus
+    carried (``CoSimulation``, run in one go)."""
+    sim = CoSimulation(scenario, plant_params, ecu_params, contract, j1939, extra_nodes,
+                       record_frames)
+    sim.run_until(scenario.duration_s)
+    return sim.result()
+
+
+class CoSimulation:
+    """The lock-step co-simulation, resumable: ``run_until(t)`` advances virtual time.
 
     The nodes are the ones the wall-clock runner serves (``EcuNode``, ``PlantNode``,
     ``ScenarioDriver``): each ticks on its own period at t = k·period (integer ns), and
@@ -116,61 +125,88 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
 
     ``j1939``: the J1939 identity of "ecu" and "actuator" (default: the DBC's addresses and
     ``ecu.j1939.DEFAULT_NAMES``). ``extra_nodes``: more nodes on the bus by name (a second
-    claimant of an address, a listen-only ECU), ticking after the others.
+    claimant of an address, a listen-only ECU), ticking after the others. Between two
+    ``run_until`` calls the scenario may grow (``set_scenario``: more reference points) and
+    faults may be added (``inject``); ``sim_bus.rig.ClutchRig`` does both.
     """
-    contract = contract or load_contract()
-    pressure_sensor = scenario.feedback == Feedback.PRESSURE_SENSOR
-    plant = ClutchPlant(plant_params, seed=scenario.seed, noise=scenario.noise,
-                        y0_m=scenario.initial_position_mm * 1e-3)
-    plant_node = PlantNode(plant, contract, pressure_sensor=pressure_sensor)
-    init = scenario.observer_initial
-    core = EcuCore(ecu_params, init.theta if init else None, init.D if init else None,
-                   Feedback(scenario.feedback))
-    ecu_node = EcuNode(core, contract)
-    identities = j1939 or {}
-    ecu_j1939 = J1939Node(ecu_node, contract,
-                          identities.get("ecu") or default_config(contract, "ecu"))
-    plant_j1939 = J1939Node(plant_node, contract,
-                            identities.get("actuator") or default_config(contract, "actuator"))
-    driver = ScenarioDriver(scenario, contract)
-    injector = FaultInjector(scenario.faults, contract, scenario.duration_s, scenario.seed)
-    bus = SimulatedBus(scenario.bitrate)
-    nodes: dict[str, Node] = {ACTUATOR: plant_j1939, DRIVER: driver, ECU: ecu_j1939}
-    nodes.update(extra_nodes or {})
-    order = (*NODE_ORDER, *(extra_nodes or {}))
-    frames: list[tuple[float, str, int, bytes]] = []
-    period_ns = {name: round(node.period_s * NS) for name, node in nodes.items()}
-    next_tick = dict.fromkeys(nodes, 0)
-    held: dict[str, list[tuple[int, int, bytes]]] = {name: [] for name in nodes}
-    late_deadlines: dict[str, list[int]] = {}  # a stalled node's deadlines at its wake-up
-    delayed: list[tuple[int, int, str, int, bytes]] = []
-    stuck_changes = [round(t * NS) for t in injector.change_times()]
-    end_ns = round(scenario.duration_s * NS)
-    seq = 0
-    trace = TraceBuilder()
 
-    def send(sender: str, frames: list[Frame], t_ns: int) -> None:
-        nonlocal seq
+    def __init__(self, scenario: Scenario, plant_params: ParameterSet, ecu_params: ParameterSet,
+                 contract: BusContract | None = None,
+                 j1939: dict[str, J1939Config] | None = None,
+                 extra_nodes: dict[str, Node] | None = None,
+                 record_frames: bool = False) -> None:
+        contract = contract or load_contract()
+        self.contract = contract
+        self.scenario = scenario
+        pressure_sensor = scenario.feedback == Feedback.PRESSURE_SENSOR
+        self.plant = ClutchPlant(plant_params, seed=scenario.seed, noise=scenario.noise,
+                                 y0_m=scenario.initial_position_mm * 1e-3)
+        self.plant_node = PlantNode(self.plant, contract, pressure_sensor=pressure_sensor)
+        init = scenario.observer_initial
+        self.core = EcuCore(ecu_params, init.theta if init else None, init.D if init else None,
+                            Feedback(scenario.feedback))
+        self.ecu_node = EcuNode(self.core, contract)
+        identities = j1939 or {}
+        self.ecu_j1939 = J1939Node(self.ecu_node, contract,
+                                   identities.get("ecu") or default_config(contract, "ecu"))
+        self.plant_j1939 = J1939Node(self.plant_node, contract, identities.get("actuator")
+                                     or default_config(contract, "actuator"))
+        self.driver = ScenarioDriver(scenario, contract)
+        self.injector = FaultInjector(scenario.faults, contract, scenario.duration_s,
+                                      scenario.seed)
+        self.bus = SimulatedBus(scenario.bitrate)
+        self.nodes: dict[str, Node] = {ACTUATOR: self.plant_j1939, DRIVER: self.driver,
+                                       ECU: self.ecu_j1939}
+        self.nodes.update(extra_nodes or {})
+        self.order = (*NODE_ORDER, *(extra_nodes or {}))
+        self.record_frames = record_frames
+        self.frames: list[tuple[float, str, int, bytes]] = []
+        self.period_ns = {name: round(node.period_s * NS) for name, node in self.nodes.items()}
+        self.next_tick = dict.fromkeys(self.nodes, 0)
+        self.held: dict[str, list[tuple[int, int, bytes]]] = {name: [] for name in self.nodes}
+        self.late_deadlines: dict[str, list[int]] = {}  # a stalled node's deadlines at wake-up
+        self.delayed: list[tuple[int, int, str, int, bytes]] = []
+        self.stuck_changes = [round(t * NS) for t in self.injector.change_times()]
+        self.now_ns = 0       # every event before this time has been processed
+        self.wall_s = 0.0
+        self._seq = 0
+        self.trace = TraceBuilder()
+
+    @property
+    def now_s(self) -> float:
+        return self.now_ns / NS
+
+    def set_scenario(self, scenario: Scenario) -> None:
+        """The scenario from now on (its reference and duration; the rest as at the start)."""
+        self.scenario = scenario
+        self.driver.scenario = scenario
+
+    def inject(self, spec: FaultSpec) -> None:
+        """Add a fault (its ``t_s`` not before now)."""
+        self.injector.add(spec, self.scenario.duration_s)
+        self.stuck_changes = sorted({*self.stuck_changes, *(
+            round(t * NS) for t in self.injector.change_times() if round(t * NS) >= self.now_ns)})
+
+    def _send(self, sender: str, frames: list[Frame], t_ns: int) -> None:
+        injector, bus = self.injector, self.bus
         for frame_id, data in frames:
             out = injector.outgoing(sender, frame_id, data, t_ns / NS)
             if out is None:
                 continue
             release_ns = max(round(out[0] * NS), t_ns)
             if release_ns > t_ns:
-                heapq.heappush(delayed, (release_ns, seq, sender, frame_id, out[1]))
-                seq += 1
+                heapq.heappush(self.delayed, (release_ns, self._seq, sender, frame_id, out[1]))
+                self._seq += 1
             else:
                 bus.queue(sender, frame_id, out[1])
 
-    def stalled(name: str, t_ns: int) -> bool:
-        return injector.stall_end(name, t_ns / NS) is not None
-
-    def record(t_ns: int) -> None:
+    def _record(self, t_ns: int) -> None:
+        core, plant, ecu_node = self.core, self.plant, self.ecu_node
         est = core.observer.state
         y = plant.y
         theta = est.theta
-        trace.add({
-            "t_s": t_ns / NS, "target_m": scenario.target_at(t_ns / NS) * 1e-3, "y_m": y,
+        self.trace.add({
+            "t_s": t_ns / NS, "target_m": self.scenario.target_at(t_ns / NS) * 1e-3, "y_m": y,
             "y_measured_m": plant.y_measured, "v_m_s": plant.v, "p_a_pa": plant.p_a,
             "p_b_pa": plant.p_b, "z": plant.z, "y_hat_m": est.y_m, "v_hat_m_s": est.v_m_s,
             "p_a_hat_pa": core.observer.p_a_pa, "p_b_hat_pa": core.observer.p_b_pa,
@@ -182,60 +218,71 @@ def run_cosimulation(scenario: Scenario, plant_params: ParameterSet, ecu_params:
             "load_force_hat_n": core.observer.load_and_friction_force_n(y),
         })
 
-    wall0 = time.perf_counter()
-    inf = 1 << 62
-    while True:
-        t_flight = bus.in_flight[0] if bus.in_flight is not None else inf
-        t_delayed = delayed[0][0] if delayed else inf
-        t_stuck = stuck_changes[0] if stuck_changes else inf
-        name = min(order, key=lambda n: next_tick[n])
-        t_tick = next_tick[name]
-        t = min(t_flight, t_delayed, t_stuck, t_tick)
-        if t >= end_ns:
-            break
-        if t == t_flight:
-            t_ns, sender, frame_id, data = bus.finish()
-            if record_frames:
-                frames.append((t_ns / NS, sender, frame_id, data))
-            for receiver, node in nodes.items():
-                if receiver == sender:
+    def run_until(self, t_end_s: float) -> None:
+        """Process every event before ``t_end_s`` [s of virtual time]."""
+        end_ns = round(t_end_s * NS)
+        bus, nodes, next_tick, held = self.bus, self.nodes, self.next_tick, self.held
+        delayed, injector, order = self.delayed, self.injector, self.order
+        send = self._send
+        wall0 = time.perf_counter()
+        inf = 1 << 62
+        while True:
+            stuck_changes = self.stuck_changes
+            t_flight = bus.in_flight[0] if bus.in_flight is not None else inf
+            t_delayed = delayed[0][0] if delayed else inf
+            t_stuck = stuck_changes[0] if stuck_changes else inf
+            name = min(order, key=lambda n: next_tick[n])
+            t_tick = next_tick[name]
+            t = min(t_flight, t_delayed, t_stuck, t_tick)
+            if t >= end_ns:
+                break
+            if t == t_flight:
+                t_ns, sender, frame_id, data = bus.finish()
+                if self.record_frames:
+                    self.frames.append((t_ns / NS, sender, frame_id, data))
+                for receiver, node in nodes.items():
+                    if receiver == sender:
+                        continue
+                    if injector.stall_end(receiver, t_ns / NS) is not None:
+                        held[receiver].append((t_ns, frame_id, data))
+                    else:
+                        send(receiver, node.on_frame(frame_id, data, t_ns / NS), t_ns)
+            elif t == t_delayed:
+                _, _, sender, frame_id, data = heapq.heappop(delayed)
+                bus.queue(sender, frame_id, data)
+            elif t == t_stuck:
+                stuck_changes.pop(0)
+                self.plant_node.advance_to(t / NS)
+                self.plant.stuck = injector.stuck_valves(t / NS)
+            else:
+                node = nodes[name]
+                period = self.period_ns[name]
+                stall_end = injector.stall_end(name, t / NS)
+                if stall_end is not None:  # wakes at the stall's end
+                    wake = max(round(stall_end * NS), t + 1)
+                    next_tick[name] = wake
+                    # as the wall-clock runner: the deadlines more than two periods old skipped
+                    latest = wake // period * period
+                    self.late_deadlines[name] = [d for d in (latest - period, latest) if d >= t]
                     continue
-                if stalled(receiver, t_ns):
-                    held[receiver].append((t_ns, frame_id, data))
-                else:
-                    send(receiver, node.on_frame(frame_id, data, t_ns / NS), t_ns)
-        elif t == t_delayed:
-            _, _, sender, frame_id, data = heapq.heappop(delayed)
-            bus.queue(sender, frame_id, data)
-        elif t == t_stuck:
-            stuck_changes.pop(0)
-            plant_node.advance_to(t / NS)
-            plant.stuck = injector.stuck_valves(t / NS)
-        else:
-            node = nodes[name]
-            period = period_ns[name]
-            stall_end = injector.stall_end(name, t / NS)
-            if stall_end is not None:  # wakes at the stall's end
-                wake = max(round(stall_end * NS), t + 1)
-                next_tick[name] = wake
-                # as the wall-clock runner: the deadlines more than two periods old skipped
-                latest = wake // period * period
-                late_deadlines[name] = [d for d in (latest - period, latest) if d >= t]
-                continue
-            for t_rx, frame_id, data in held[name]:
-                send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
-            held[name].clear()
-            deadlines = late_deadlines.pop(name, None) or [t]
-            for deadline in deadlines:  # each tick with its deadline's time
-                send(name, node.on_tick(deadline / NS), t)
-            if name == ACTUATOR:
-                record(t)
-            next_tick[name] = (deadlines[-1] // period + 1) * period
-        bus.start_next(t)
-    wall_s = time.perf_counter() - wall0
-    return SimResult(
-        scenario=scenario, trace=trace.array(), wall_s=wall_s, bus_frames=bus.frames,
-        bus_load=bus.busy_ns / max(end_ns, 1), ecu_node=ecu_node, plant_node=plant_node,
-        driver=driver, injected=injector.counts(), ecu_j1939=ecu_j1939, plant_j1939=plant_j1939,
-        frames=frames,
-    )
+                for t_rx, frame_id, data in held[name]:
+                    send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
+                held[name].clear()
+                deadlines = self.late_deadlines.pop(name, None) or [t]
+                for deadline in deadlines:  # each tick with its deadline's time
+                    send(name, node.on_tick(deadline / NS), t)
+                if name == ACTUATOR:
+                    self._record(t)
+                next_tick[name] = (deadlines[-1] // period + 1) * period
+            bus.start_next(t)
+        self.now_ns = max(self.now_ns, end_ns)
+        self.wall_s += time.perf_counter() - wall0
+
+    def result(self) -> SimResult:
+        return SimResult(
+            scenario=self.scenario, trace=self.trace.array(), wall_s=self.wall_s,
+            bus_frames=self.bus.frames, bus_load=self.bus.busy_ns / max(self.now_ns, 1),
+            ecu_node=self.ecu_node, plant_node=self.plant_node, driver=self.driver,
+            injected=self.injector.counts(), ecu_j1939=self.ecu_j1939,
+            plant_j1939=self.plant_j1939, frames=self.frames,
+        )

@@ -78,13 +78,20 @@ class FaultInjector:
     def __init__(self, faults: Sequence[FaultSpec], contract: BusContract, duration_s: float,
                  seed: int) -> None:
         self.contract = contract
-        seeds = np.random.SeedSequence(seed).spawn(len(faults)) if faults else []
-        self.faults = [_Active(f, f.t_s, f.end_s(duration_s), np.random.default_rng(s))
-                       for f, s in zip(faults, seeds, strict=True)]
+        self.seed = seed
+        self.faults: list[_Active] = []
         self._by_message: dict[str, list[_Active]] = {}
-        for a in self.faults:
-            if a.spec.kind in MESSAGE_KINDS and a.spec.message is not None:
-                self._by_message.setdefault(a.spec.message, []).append(a)
+        for f in faults:
+            self.add(f, duration_s)
+
+    def add(self, spec: FaultSpec, duration_s: float) -> None:
+        """One more fault; its random draws come from child k of the seed (k: its index),
+        the same stream as ``SeedSequence(seed).spawn(n)[k]``."""
+        rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(len(self.faults),)))
+        a = _Active(spec, spec.t_s, spec.end_s(duration_s), rng)
+        self.faults.append(a)
+        if spec.kind in MESSAGE_KINDS and spec.message is not None:
+            self._by_message.setdefault(spec.message, []).append(a)
 
     def outgoing(self, sender: str, frame_id: int, data: bytes, t_s: float
                  ) -> tuple[float, bytes] | None:

@@ -113,22 +113,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"warning: faults the driver cannot produce on a live bus, not injected: "
                   f"{'; '.join(result.unreachable_faults)}", file=sys.stderr)
     else:
-        from sim_bus.cosim import run_cosimulation
+        from sim_bus.rig import ClutchRig
 
         if args.bitrate is not None:  # the simulated bus's bit rate, instead of the scenario's
             scenario = dataclasses.replace(scenario, bitrate=args.bitrate)
-        sim = run_cosimulation(scenario, plant_params, ecu_params, record_frames=bool(args.log))
+        rig = ClutchRig.from_scenario(scenario, plant_params, ecu_params,
+                                      record_frames=bool(args.log))
+        rig.run_for(scenario.duration_s)
         if args.log:
             from sim_bus.buslog import write_log
 
-            n = write_log(args.log, ((t, i, d) for t, _, i, d in sim.frames))
+            n = write_log(args.log, ((t, i, d) for t, _, i, d in rig.sim.frames))
             print(f"log: {args.log} ({n} frames, virtual time)")
-        trace = sim.trace
-        report = build_report(scenario, trace, sim.wall_s, sim.driver.record, {
-            "mode": "virtual_time",
-            "bus": {"bitrate": scenario.bitrate, "frames": sim.bus_frames,
-                    "load": round(sim.bus_load, 4)},
-            "faults": sim.injected})
+        trace = rig.trace
+        report = rig.report()
     print(format_table(report))
     if args.report:
         write_report(report, args.report)

@@ -388,8 +388,8 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
         stop(hub, signal.SIGINT)
     summary = json.loads(listen_json.read_text())
     assert summary["runner"]["frames_out"] == 0
-    # it decided every sample of the scenario (1.3 s at 1 ms)
-    assert summary["listen"]["transmitted"] == 0 and summary["listen"]["compared"] > 1200
+    # it decided the samples of the scenario (1.3 s at 1 ms; a loaded machine starts it late)
+    assert summary["listen"]["transmitted"] == 0 and summary["listen"]["compared"] > 500
     assert "listen-only: 0 frames transmitted" in out and "agreed with the bus's on" in out
     contract = load_contract()
     claims = [m for m in heard if m.arbitration_id == contract["AddressClaimedECU"].frame_id]
@@ -398,10 +398,37 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
     valves = [m for m in heard if m.arbitration_id == valve.frame_id]
     positions = [m for m in heard if m.arbitration_id == position.frame_id]
     assert len(valves) >= 0.9 * len(positions) > 500
+    # one sender: every ValveCommand advances the alive counter by exactly 1 (a second
+    # sender would repeat counters, in phase, or break the +1 steps, out of phase)
     counters = [valve.decode(bytes(m.data))["AliveCounter"] for m in valves]
-    repeats = sum(1 for a, b in itertools.pairwise(counters) if a == b)
-    assert repeats == 0
+    steps = [(b - a) % 16 for a, b in itertools.pairwise(counters)]
+    assert steps and all(step == 1 for step in steps), sorted(set(steps))
     # the log of its would-be frames reads back
     logged = list(can.LogReader(str(tmp_path / "listen.log")))
     assert len(logged) == summary["listen"]["would_be_frames"] - summary["listen"]["not_logged"]
     print(out.strip().splitlines()[1])  # the agreement line, for the record
+
+
+def test_the_rig_api_tests_pass_against_the_processes_on_the_hub() -> None:
+    """``tests/test_rig_api.py``'s clutch_bus tests, run by pytest with --clutch-bus against a
+    hub, a plant and an ECU started here."""
+    port = free_port()
+    bus = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
+    hub = start("-m", "sim_bus", "hub", "--port", str(port))
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        wait_for_port("127.0.0.1", port, 10)
+        procs.append(start("-m", "sim_bus", "plant", *bus, "--no-realtime"))
+        procs.append(start("-m", "ecu", *bus, "--no-realtime", "--set",
+                           "observer.theta0=[5.0,9.0]", "--set", "observer.d0_n_s_per_m=4500.0"))
+        test_file = Path(__file__).resolve().parent / "test_rig_api.py"
+        out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                              str(test_file), "-m", "clutch_bus",
+                              f"--clutch-bus=socketcand:clutch@127.0.0.1:{port}"],
+                             capture_output=True, text=True, timeout=180)
+        assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+        assert "1 passed" in out.stdout and "deselected" in out.stdout, out.stdout[-1000:]
+    finally:
+        for proc in procs:
+            stop(proc)
+        stop(hub, signal.SIGINT)

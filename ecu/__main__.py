@@ -71,11 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--on-request-timeout", choices=("close", "keep"),
                    help="close the valves and disarm (default), or keep the last target")
     g.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
-    g.add_argument("--force", action="store_true",
+    g.add_argument("--force", action=argparse.BooleanOptionalAction, default=False,
                    help="start even when the bus check refuses (wrong bit rate, bus down, "
                    "bus load above 80 %%): the problems are logged as warnings")
     g = p.add_argument_group("listen-only (beside a live controller)")
-    g.add_argument("--listen-only", action="store_true",
+    g.add_argument("--listen-only", action=argparse.BooleanOptionalAction, default=False,
                    help="decide every sample, transmit nothing (no address claim either); "
                    "the would-be frames go to --listen-log, the summary says how often the "
                    "valve commands agreed with the ValveCommand frames on the bus")
@@ -159,7 +159,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     freeze_garbage_collector()
     heartbeat = ServiceHeartbeat(
         notifier, clock.now,
-        ready=lambda: network is None or network.status().state == "claimed",
+        # READY once the claim stands, or finally failed (the service is up, in its last
+        # state: answering a request for claims with Cannot Claim, STATUS saying why)
+        ready=lambda: network is None or network.status().state in ("claimed", "lost"),
         status=lambda: service_status(node, network),
         counts=lambda: (runner.ticks, runner.missed_deadlines), period_s=node.period_s)
     runner.after_tick = heartbeat

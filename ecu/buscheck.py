@@ -62,11 +62,17 @@ def read_link(channel: str, run: Callable[..., subprocess.CompletedProcess[str]]
     """The kernel's view of ``channel``, or why it cannot be had (a one-line reason)."""
     if shutil.which("ip") is None and run is subprocess.run:
         return "the `ip` command (iproute2) is not installed"
-    out = run(["ip", "-details", "-json", "link", "show", channel], capture_output=True,
-              text=True, timeout=5)
+    try:
+        out = run(["ip", "-details", "-json", "link", "show", channel], capture_output=True,
+                  text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError) as exc:
+        return f"`ip link show {channel}` failed: {exc}"
     if out.returncode != 0:
         return (out.stderr.strip().splitlines() or [f"ip exited with {out.returncode}"])[0]
-    return parse_ip_link(out.stdout, channel)
+    try:
+        return parse_ip_link(out.stdout, channel)
+    except ValueError as exc:
+        return str(exc)
 
 
 def bus_load(contract: BusContract, bitrate: float, uses: Iterable[str]) -> float:

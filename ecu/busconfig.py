@@ -55,7 +55,7 @@ def add_j1939_arguments(parser: argparse.ArgumentParser, role: str) -> None:
         g.add_argument(f"--name-{name.replace('_', '-')}", dest=f"name_{name}",
                        type=lambda v: int(v, 0), metavar="N",
                        help=f"NAME field {name} ({bits} bits)")
-    g.add_argument("--arbitrary-address", action="store_true", default=None,
+    g.add_argument("--arbitrary-address", action=argparse.BooleanOptionalAction, default=None,
                    help="arbitrary-address capable: on losing the address, claim the next "
                    "free one of --address-range (default: not capable, Cannot Claim)")
     g.add_argument("--address-range", metavar="LO-HI", default=None,

@@ -5,8 +5,10 @@ options without the dashes (``channel: can0``, ``watchdog-ms: 3``, ``set: [obser
 ``_`` and ``-`` are the same), and ``CLUTCH_ECU_<OPTION>`` variables
 (``CLUTCH_ECU_ADDRESS=0x20``, ``CLUTCH_ECU_LISTEN_ONLY=1``) give single options. The command
 line wins over the environment, which wins over the file; python-can's own ``CAN_INTERFACE``
-/ ``CAN_CHANNEL`` / ``CAN_BITRATE`` apply below all three. A flag is set by ``true`` (a
-variable: 1, true, yes); a repeatable option takes a list. An unknown key, or a value of the
+/ ``CAN_CHANNEL`` / ``CAN_BITRATE`` apply below all three. A flag takes true or false (a
+variable: 1/true/yes/on or 0/false/no/off); the switches ``listen-only``, ``force`` and
+``arbitrary-address`` also have ``--no-...`` forms, so a later source can turn them off; a
+repeatable option takes a list. An unknown key, or a value of the
 wrong shape, is an error naming the file (or the variable) and the key.
 """
 
@@ -40,13 +42,22 @@ def _flag(action: argparse.Action) -> bool:
     return action.nargs == 0
 
 
+TRUE_WORDS = ("1", "true", "yes", "on")
+FALSE_WORDS = ("0", "false", "no", "off", "")
+
+
 def _args_for(option: str, action: argparse.Action, value: Any, where: str) -> list[str]:
     flag = "--" + option.replace("_", "-")
     if _flag(action):
         if isinstance(value, str):
-            value = value.strip().lower() in ("1", "true", "yes", "on")
+            word = value.strip().lower()
+            if word not in TRUE_WORDS + FALSE_WORDS:
+                raise ParameterError(where, option, f"a flag takes true or false, got {value!r}")
+            value = word in TRUE_WORDS
         if not isinstance(value, bool):
             raise ParameterError(where, option, f"a flag takes true or false, got {value!r}")
+        if isinstance(action, argparse.BooleanOptionalAction):  # --x / --no-x: false counts
+            return [flag] if value else ["--no-" + option.replace("_", "-")]
         return [flag] if value else []
     repeat = isinstance(action, argparse._AppendAction)
     if isinstance(value, list):

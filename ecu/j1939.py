@@ -210,6 +210,7 @@ class AddressClaim:
         self.claimed_at = -math.inf
         self.others: dict[int, int] = {}    # address -> NAME value claimed by another node
         self.lost_to: J1939Name | None = None
+        self.losses = 0                     # addresses lost (moved or given up)
         self.claims_sent = 0
 
     def _claimed(self, source: int) -> Frame:
@@ -234,13 +235,18 @@ class AddressClaim:
 
     def on_claim(self, source: int, name: J1939Name, t_s: float) -> list[Frame]:
         """Another node's Address Claimed (or Cannot Claim, source 254)."""
-        if source == NULL_ADDRESS or name.value == self.name.value:
+        if source == NULL_ADDRESS:
             return []
         self.others[source] = name.value
         if source != self.address or self.state in (ClaimState.IDLE, ClaimState.LOST):
             return []
         if self.name.value < name.value:  # ours is lower: we keep it and say so again
             return [self._claimed(self.address)]
+        if name.value == self.name.value:  # a node never hears its own frames: a twin
+            log.error("J1939: another node claims address %d (0x%02X) with our own NAME %s: "
+                      "NAMEs must be unique (set --name-identity-number); giving the address "
+                      "up", self.address, self.address, name)
+        self.losses += 1
         self.lost_to = name
         if self.name.arbitrary_address_capable:
             lo, hi = self.config.address_range
@@ -274,25 +280,39 @@ class AddressClaim:
 
 
 class BamTransmitter:
-    """Sends parameter groups longer than 8 bytes as J1939-21 BAM sessions, one at a time."""
+    """Sends parameter groups longer than 8 bytes as J1939-21 BAM sessions, one at a time.
+
+    A frame of 8 bytes or less of a PGN whose BAM is under way waits for it (so that a
+    receiver never gets an older DM1 after a newer one); the waiting frame of a PGN is
+    replaced by a newer one. Packets go one per tick, at least ``interval_s`` apart (after a
+    stall too); a session is aborted when the node's address changes under it.
+    """
 
     def __init__(self, contract: BusContract, interval_s: float = BAM_PACKET_INTERVAL_S) -> None:
         self.cm_codec = contract["TP_CM_ECU"]
         self.dt_codec = contract["TP_DT_ECU"]
         self.interval_s = interval_s
-        self._packets: deque[tuple[float, Frame]] = deque()
-        self._waiting: dict[int, bytes] = {}  # pgn -> payload, in order of arrival
+        self._packets: deque[Frame] = deque()
+        self._session: tuple[int, int] | None = None  # (pgn, source) of the open session
+        self._next_packet_s = 0.0
+        self._waiting: dict[int, tuple[int, bytes]] = {}  # pgn -> (frame id, payload)
         self.sessions = 0
+        self.aborted = 0
 
     @property
     def busy(self) -> bool:
-        return bool(self._packets)
+        return self._session is not None
 
-    def send(self, pgn: int, payload: bytes, t_s: float, source: int) -> list[Frame]:
-        if self.busy:
+    def send(self, frame_id: int, payload: bytes, t_s: float, source: int) -> list[Frame]:
+        """The frame (``frame_id`` with the node's source address) as it goes out now: at
+        once, as the announcement of a BAM, or later."""
+        pgn = pgn_of(frame_id)
+        if self._session is not None and (len(payload) > 8 or self._session[0] == pgn):
             self._waiting.pop(pgn, None)
-            self._waiting[pgn] = payload
+            self._waiting[pgn] = (frame_id, payload)
             return []
+        if len(payload) <= 8:
+            return [(with_source(frame_id, source), payload)]
         return self._start(pgn, payload, t_s, source)
 
     def _start(self, pgn: int, payload: bytes, t_s: float, source: int) -> list[Frame]:
@@ -306,19 +326,27 @@ class BamTransmitter:
         for k in range(n):
             data = self.dt_codec.encode({"SequenceNumber": k + 1, "PacketData": int.from_bytes(
                 padded[7 * k:7 * k + 7], "little")})
-            self._packets.append((t_s + (k + 1) * self.interval_s,
-                                  (make_frame_id(PRIORITY_TP, PGN_TP_DT, source), data)))
+            self._packets.append((make_frame_id(PRIORITY_TP, PGN_TP_DT, source), data))
+        self._session = (pgn, source)
+        self._next_packet_s = t_s + self.interval_s
         self.sessions += 1
         return [(make_frame_id(PRIORITY_TP, PGN_TP_CM, source), cm)]
 
     def on_tick(self, t_s: float, source: int) -> list[Frame]:
+        if self._session is not None and self._session[1] != source:
+            self._packets.clear()  # its packets belong to an announcement from another address
+            self._session = None
+            self.aborted += 1
         out: list[Frame] = []
-        while self._packets and self._packets[0][0] <= t_s + 1e-9:
-            _, (frame_id, data) = self._packets.popleft()
-            out.append((with_source(frame_id, source), data))
-        if not self._packets and self._waiting:
+        if self._packets and t_s >= self._next_packet_s - 1e-9:
+            out.append(self._packets.popleft())
+            self._next_packet_s = t_s + self.interval_s
+            if not self._packets:
+                self._session = None
+        while self._session is None and self._waiting:
             pgn = next(iter(self._waiting))
-            out += self._start(pgn, self._waiting.pop(pgn), t_s, source)
+            frame_id, payload = self._waiting.pop(pgn)
+            out += self.send(frame_id, payload, t_s, source)
         return out
 
 
@@ -422,6 +450,9 @@ class J1939Node:
         self.bam = BamTransmitter(contract)
         self.counters = J1939Counters()
         self._allowed: bool | None = None
+        self._losses_told = 0
+        self._on_claim: Callable[[int, J1939Name, float], None] | None = getattr(
+            inner, "on_claim", None)
         self._on_address: Callable[[bool, float, str], None] | None = getattr(
             inner, "on_address", None)
         self._on_request: Callable[[int, float], list[Frame] | None] | None = getattr(
@@ -438,13 +469,23 @@ class J1939Node:
         return out
 
     def _tell_inner(self, t_s: float) -> None:
+        """The wrapped node hears when its frames stop or start reaching the bus, and every
+        loss of its address (a move to another address included: the ECU disarms)."""
         allowed = self.claim.may_transmit(t_s)
-        if allowed != self._allowed:
-            self._allowed = allowed
-            if self._on_address is not None:
-                why = ("" if allowed else f"address lost to NAME {self.claim.lost_to}"
-                       if self.claim.state is ClaimState.LOST else "address claim pending")
-                self._on_address(allowed, t_s, why)
+        lost = self.claim.losses != self._losses_told
+        if allowed == self._allowed and not lost:
+            return
+        self._allowed = allowed
+        self._losses_told = self.claim.losses
+        if self._on_address is None:
+            return
+        c = self.claim
+        if lost:
+            then = ("Cannot Claim" if c.state is ClaimState.LOST
+                    else f"claiming {c.address} (0x{c.address:02X})")
+            self._on_address(allowed, t_s, f"address lost to NAME {c.lost_to}; {then}")
+        else:
+            self._on_address(allowed, t_s, "" if allowed else "address claim pending")
 
     def status(self) -> J1939Status:
         c = self.claim
@@ -462,10 +503,7 @@ class J1939Node:
         source = self.claim.address
         out: list[Frame] = []
         for frame_id, data in frames:
-            if len(data) > 8:
-                out += self.bam.send(pgn_of(frame_id), data, t_s, source)
-            else:
-                out.append((with_source(frame_id, source), data))
+            out += self.bam.send(frame_id, data, t_s, source)
         self.counters.bam_sessions = self.bam.sessions
         return out
 
@@ -489,16 +527,18 @@ class J1939Node:
         out = self._begin(now)
         pgn = pgn_of(frame_id)
         destination = destination_of(frame_id)
-        if destination not in (GLOBAL_ADDRESS, self.claim.address):
-            self.counters.not_for_us += 1
-            return out
-        if pgn == PGN_ADDRESS_CLAIMED:
+        if pgn == PGN_ADDRESS_CLAIMED:  # a claim counts whatever its destination
             try:
                 name = J1939Name.from_signals(self.name_codec.decode(data))
             except (FrameError, ValueError):
                 return out
             out += self._nm(self.claim.on_claim(frame_id & 0xFF, name, now))
             self._tell_inner(now)
+            if self._on_claim is not None:
+                self._on_claim(frame_id & 0xFF, name, now)
+            return out
+        if destination not in (GLOBAL_ADDRESS, self.claim.address):
+            self.counters.not_for_us += 1
             return out
         if pgn == PGN_REQUEST:
             return out + self._request(frame_id, data, destination, now)
@@ -550,4 +590,9 @@ class J1939Node:
         return out
 
     def on_stop(self, t_s: float) -> list[Frame]:
-        return self._outgoing(self.inner.on_stop(t_s), t_s)
+        try:
+            return self._outgoing(self.inner.on_stop(t_s), t_s)
+        except Exception:
+            self.counters.internal_errors += 1
+            log.exception("J1939 layer: error at stop")
+            return []

@@ -80,6 +80,7 @@ class ListenOnlyNode:
         self.compared = 0
         self.agreed = 0
         self.first_disagreement: dict[str, object] | None = None
+        self.internal_errors = 0
         self._decision: tuple[bool, bool] | None = None
 
     def _capture(self, frames: list[Frame], t_s: float) -> list[Frame]:
@@ -88,13 +89,27 @@ class ListenOnlyNode:
             if pgn_of(frame_id) == self.valve_pgn:
                 v = self.valve_codec.decode(data)
                 self._decision = (bool(v["SupplyValve"]), bool(v["ExhaustValve"]))
-            if len(data) > 8:
+            if len(data) > 8 or self.logger is None:
                 self.not_logged += 1
-            elif self.logger is not None:
+                continue
+            try:
                 self.logger.on_message_received(can.Message(
                     timestamp=t_s + self.time_offset_s, arbitration_id=frame_id,
                     is_extended_id=True, data=data, channel=self.channel))
+            except Exception as exc:  # a full disk must not end the ECU: stop logging
+                log.error("listen-only log %s failed (%s): not logging any more",
+                          self.log_path, exc)
+                self.not_logged += 1
+                self._close_log()
         return []
+
+    def _close_log(self) -> None:
+        logger, self.logger = self.logger, None
+        if logger is not None:
+            try:
+                logger.stop()
+            except Exception as exc:
+                log.error("closing the listen-only log %s failed: %s", self.log_path, exc)
 
     def _compare(self, data: bytes, t_s: float) -> None:
         try:
@@ -115,20 +130,32 @@ class ListenOnlyNode:
 
     def on_frame(self, frame_id: int, data: bytes, t_s: float,
                  now_s: float | None = None) -> list[Frame]:
-        if pgn_of(frame_id) == self.valve_pgn:
-            self._compare(data, t_s)
-            return []
-        now = t_s if now_s is None else now_s
-        return self._capture(self.inner.on_frame(frame_id, data, t_s, now_s), now)
+        try:
+            if pgn_of(frame_id) == self.valve_pgn:
+                self._compare(data, t_s)
+                return []
+            now = t_s if now_s is None else now_s
+            self._capture(self.inner.on_frame(frame_id, data, t_s, now_s), now)
+        except Exception:  # nothing ends the listening ECU; and it never transmits
+            self.internal_errors += 1
+            log.exception("listen-only: error on frame 0x%08X", frame_id)
+        return []
 
     def on_tick(self, t_s: float) -> list[Frame]:
-        return self._capture(self.inner.on_tick(t_s), t_s)
+        try:
+            self._capture(self.inner.on_tick(t_s), t_s)
+        except Exception:
+            self.internal_errors += 1
+            log.exception("listen-only: error on the tick at %.6f s", t_s)
+        return []
 
     def on_stop(self, t_s: float) -> list[Frame]:
-        self._capture(self.inner.on_stop(t_s), t_s)
-        if self.logger is not None:
-            self.logger.stop()
-            self.logger = None
+        try:
+            self._capture(self.inner.on_stop(t_s), t_s)
+        except Exception:
+            self.internal_errors += 1
+            log.exception("listen-only: error at stop")
+        self._close_log()
         return []
 
     def summary(self) -> ListenSummary:

@@ -402,14 +402,16 @@ class EcuNode:
 
     def on_address(self, allowed: bool, t_s: float, why: str) -> None:
         """From ``J1939Node``: whether the node's frames reach the bus. Not allowed: valves
-        closed in every decision (the actuator closes them at its command timeout); a lost
-        address latches ADDRESS_LOST."""
+        closed in every decision (the actuator closes them at its command timeout). A lost
+        address (given up, or moved to another) latches ADDRESS_LOST: disarmed."""
         self._start(t_s)
         self.address_ok = allowed
-        if not allowed and why.startswith("address lost"):
+        if why.startswith("address lost"):  # given up, or moving: disarmed either way
             self.counters.address_lost += 1
-            self._log(t_s, "address", logging.ERROR, "J1939 %s: transmitting nothing more, "
-                      "the actuator closes the valves at its command timeout", why)
+            then = ("transmitting nothing more; the actuator closes the valves at its command "
+                    "timeout" if why.endswith("Cannot Claim") else
+                    "disarmed until an Enable 0 -> 1 edge reaches the new address")
+            self._log(t_s, "address", logging.ERROR, "J1939 %s: %s", why, then)
             self._latch(Fault.ADDRESS_LOST, reset=False)
 
     def transmit_failed(self, frame_id: int) -> None:

@@ -48,6 +48,7 @@ class SdNotifier:
             self.watchdog_s = int(watchdog_usec) * 1e-6
         self._socket: socket.socket | None = None
         self._failed = False
+        self.dropped = 0
         self.sent: list[str] = []  # what went out (the last few), for the summary and tests
 
     @property
@@ -61,7 +62,11 @@ class SdNotifier:
         try:
             if self._socket is None:
                 self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                self._socket.setblocking(False)  # called from the 1 ms loop: never wait
             self._socket.sendto(message.encode(), self.address)
+        except BlockingIOError:
+            self.dropped += 1  # systemd's queue is full: this one is lost, the next may go
+            return False
         except OSError as exc:
             self._failed = True
             log.warning("sd_notify to %r failed (%s): no more notifications", self.address, exc)

@@ -12,8 +12,11 @@ those times, so a valve command acts from the moment it reached the actuator.
   cannot leave a valve open.
 * ``on_frame``: a ValveCommand with a good CRC, length and a fresh alive counter sets the
   valves (each acts after its delay); anything else is not the actuator's business. The
-  ValveCommand is taken by its PGN from any source address and priority (an ECU that
-  claimed another J1939 address still drives the actuator; the E2E data ID is the PGN).
+  ValveCommand is taken, at any priority, from one source: the DBC's ECU address, and once
+  a node has claimed that address (J1939 Address Claimed, ``on_claim``), from wherever
+  that NAME claims next. Another NAME that takes the address does not get the valves: an
+  ECU that moved to a new address keeps them, two controllers never share them, and when
+  the ECU gives its address up (Cannot Claim) the actuator takes commands from nobody.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import math
 from collections.abc import Callable
 
 from ecu.contract import AliveCounterMonitor, BusContract, Frame, FrameError
-from ecu.j1939 import pgn_of
+from ecu.j1939 import NULL_ADDRESS, J1939Name, pgn_of
 from sim_bus.plant import ClutchPlant
 
 
@@ -41,6 +44,9 @@ class PlantNode:
         self.pressure_codec = contract["PressureSensor"]
         self.valve_codec = contract["ValveCommand"]
         self.valve_pgn = pgn_of(self.valve_codec.frame_id)
+        self.valve_source: int | None = contract.node_address("ClutchECU")
+        self.controller_name: int | None = None  # the NAME the valves follow, once claimed
+        self.foreign_valve_frames = 0  # ValveCommand from another source: not applied
         self.period_s = self.position_codec.cycle_s
         self.command_timeout_s = plant.params.actuator.command_timeout_s
         self._valve_monitor = AliveCounterMonitor()
@@ -121,7 +127,10 @@ class PlantNode:
         A frame with a bad CRC or length is dropped (the valves keep their last command
         until the command timeout); a repeated alive counter is dropped as stale.
         """
-        if pgn_of(frame_id) != self.valve_pgn:  # any J1939 priority and source address
+        if pgn_of(frame_id) != self.valve_pgn:  # any J1939 priority
+            return []
+        if frame_id & 0xFF != self.valve_source:
+            self.foreign_valve_frames += 1
             return []
         try:
             values = self.valve_codec.decode(data, check_range=True)
@@ -137,6 +146,18 @@ class PlantNode:
         self.last_command_t = t_s
         self._timed_out = False
         return []
+
+    def on_claim(self, source: int, name: J1939Name, t_s: float) -> None:
+        """A J1939 Address Claimed (or Cannot Claim, source 254) seen on the bus: which
+        source the valve commands are taken from (see the module doc)."""
+        if self.controller_name is None:
+            if source == self.valve_source:
+                self.controller_name = name.value
+            return
+        if name.value == self.controller_name:
+            self.valve_source = None if source == NULL_ADDRESS else source
+        elif source == self.valve_source:  # another NAME has taken the controller's address
+            self.valve_source = None
 
     def on_stop(self, t_s: float) -> list[Frame]:
         return []

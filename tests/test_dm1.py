@@ -174,3 +174,55 @@ def test_an_active_dtc_reports_its_occurrence_count() -> None:
     counts = [oc for t, p in dm1s(result) for s, f, oc in stock_dtcs(p) if (s, f) == (dtc.spn, dtc.fmi)]
     assert counts[0] == 1 and counts[-1] == 2
     assert ActiveDtc(dtc.spn, dtc.fmi, 2) in decode_dm1(load_contract()["DM1"], dm1s(result)[-1][1]).dtcs
+
+
+def _node_dm1s(trigger: str) -> list[tuple[float, bytes]]:
+    """An EcuNode fed good position samples at 4 mm for 50 ms, then the fault ``trigger``
+    through the node's own paths; the DM1 payloads of its ticks."""
+    from ecu.core import EcuCore
+    from ecu.node import EcuNode
+    from ecu.params import load_parameters
+
+    contract = load_contract()
+    node = EcuNode(EcuCore(load_parameters()), contract)
+    position, pressure = contract["ClutchPosition"], contract["PressureSensor"]
+    request = contract["PositionRequest"]
+    out: list[tuple[float, bytes]] = []
+    dm1_id = contract["DM1"].frame_id
+    for k in range(120):
+        t = k * 1e-3
+        status = 2 if trigger == "sensor" and k >= 60 else 0
+        if k % 10 == 0:
+            node.on_frame(request.frame_id, request.encode(
+                {"Enable": int(k > 0), "TargetPosition": 4.0}, k // 10), t)
+        if k == 60:
+            if trigger == "internal":
+                def broken(*_: object, **__: object) -> None:
+                    raise RuntimeError("injected")
+                node.core.step = broken  # type: ignore[method-assign]
+            elif trigger == "diverged":
+                node.core.diverged = lambda _limits: "injected"  # type: ignore[method-assign]
+            elif trigger == "transmit":
+                node.transmit_failed(contract["ValveCommand"].frame_id)
+            elif trigger == "pressure":
+                node.on_frame(pressure.frame_id, pressure.encode(
+                    {"SensorStatus": 2, "PressureA": 300.0}, 0), t)
+        node.on_frame(position.frame_id, position.encode(
+            {"SensorStatus": status, "PistonPosition": 4.0}, k), t)
+        out += [(t, d) for i, d in node.on_tick(t) if i == dm1_id]
+    return out
+
+
+@pytest.mark.parametrize(("trigger", "fault"), [
+    ("sensor", Fault.SENSOR_STATUS), ("pressure", Fault.PRESSURE_SENSOR),
+    ("transmit", Fault.TRANSMIT), ("internal", Fault.INTERNAL),
+    ("diverged", Fault.ESTIMATE_DIVERGED)])
+def test_the_faults_no_scenario_raises_reach_the_dm1_through_the_ecu_node(
+        trigger: str, fault: Fault) -> None:
+    dtc = DTC_OF_FAULT[fault]
+    seen = _node_dm1s(trigger)
+    before = [p for t, p in seen if t < 0.06]
+    assert before and all((dtc.spn, dtc.fmi) not in {(s, f) for s, f, _ in stock_dtcs(p)}
+                          for p in before)
+    at_once = [p for t, p in seen if 0.06 <= t <= 0.062]  # the tick of the fault, or the next
+    assert at_once and (dtc.spn, dtc.fmi) in {(s, f) for s, f, _ in stock_dtcs(at_once[0])}

@@ -139,8 +139,10 @@ def test_a_lower_name_takes_the_ecus_address_and_the_ecu_falls_silent_within_one
     assert result.ecu_j1939.status().state == "lost"
     assert "LOST" in result.ecu_j1939.status().format()
     assert node.counters.address_lost == 1
-    # the actuator, without commands, closed its valves at its own timeout
+    # the actuator, without commands, closed its valves at its own timeout, and takes none
+    # from the new holder of 0x20 (another NAME)
     assert result.plant_node.command_timeouts == 1
+    assert result.plant_node.valve_source is None
     assert result.plant_node.plant.commanded_valves == (False, False)
     assert result.ecu_j1939.counters.suppressed_frames > 250
 
@@ -155,7 +157,8 @@ def test_a_higher_name_claiming_the_address_gets_our_claim_back_and_the_loop_run
     assert not result.ecu_node.latched & Fault.ADDRESS_LOST
 
 
-def test_an_arbitrary_address_capable_ecu_moves_waits_250_ms_and_the_actuator_follows() -> None:
+def test_an_arbitrary_address_capable_ecu_moves_waits_250_ms_disarmed_and_the_actuator_follows(
+        ) -> None:
     base = default_config(load_contract(), "ecu")
     capable = J1939Config(replace(base.name, arbitrary_address_capable=True), ECU_SA, (128, 131))
     intruder = J1939Name(identity_number=7, industry_group=0)
@@ -175,9 +178,18 @@ def test_an_arbitrary_address_capable_ecu_moves_waits_250_ms_and_the_actuator_fo
     assert not [f for f in quiet if pgn_of(f[1]) == valve_pgn]
     moved = [f for f in after if f[0] >= t_claim + 0.25 - 0.001]
     assert moved and {i & 0xFF for _, i, _ in moved} == {129}
-    valves_before = result.plant_node.valve_frames
-    assert valves_before > 800  # the actuator took the commands from 0x20 and then from 129
-    assert not result.ecu_node.latched & Fault.ADDRESS_LOST
+    # the move disarmed it: from the new address only closed valves, Mode Disarmed, until
+    # an Enable 0 -> 1 edge (this scenario's driver sends none)
+    contract = load_contract()
+    valve, status = contract["ValveCommand"], contract["ClutchECUStatus"]
+    moved_valves = [valve.decode(d) for _, i, d in moved if pgn_of(i) == pgn_of(valve.frame_id)]
+    assert moved_valves and not any(v["SupplyValve"] or v["ExhaustValve"] for v in moved_valves)
+    modes = {status.decode(d)["Mode"] for _, i, d in moved if pgn_of(i) == pgn_of(status.frame_id)}
+    assert modes == {5}
+    assert result.ecu_node.latched & Fault.ADDRESS_LOST
+    # the actuator follows the ECU's NAME to 129 (and never took the intruder's 0x20)
+    assert result.plant_node.valve_source == 129
+    assert result.plant_node.valve_frames > 800
 
 
 def test_requests_dm1_answered_unsupported_nacked_when_directed_and_ignored_when_global() -> None:
@@ -193,6 +205,7 @@ def test_requests_dm1_answered_unsupported_nacked_when_directed_and_ignored_when
     assert len(acks) == 1 and 0.3 <= acks[0][0] < 0.303
     ack = DB.decode_message(acks[0][1], acks[0][2])
     assert ack["ControlByte"] == "NACK" and ack["AddressAcknowledged"] == TOOL_SA
+    assert ack["GroupFunctionValue"] == 255 and acks[0][2][2:4] == b"\xff\xff"  # reserved
     assert ack["AcknowledgedPGN"] == 0xFEE5
     assert destination_of(acks[0][1]) == 255
     # the actuator's emulator supports no request either: it NACKs the directed one
@@ -214,8 +227,11 @@ def test_bam_announces_then_sends_packets_50_ms_apart_and_reassembles_exactly(si
     contract = load_contract()
     tx, rx = BamTransmitter(contract), BamReassembler(contract)
     payload = bytes(range(size))
-    frames = [(0.0, f) for f in tx.send(PGN_DM1, payload, 0.0, ECU_SA)]
-    assert tx.send(PGN_DM1, b"\x01" * 12, 0.001, ECU_SA) == []  # one session at a time
+    dm1_id = load_contract()["DM1"].frame_id
+    frames = [(0.0, f) for f in tx.send(dm1_id, payload, 0.0, ECU_SA)]
+    assert tx.send(dm1_id, b"\x01" * 12, 0.001, ECU_SA) == []  # one session at a time
+    assert tx.send(dm1_id, b"\x02" * 8, 0.002, ECU_SA) == []  # a short DM1 waits too ...
+    assert tx.send(dm1_id, b"\x01" * 12, 0.003, ECU_SA) == []  # ... and is replaced
     t = 0.0
     while tx.busy:
         t = round(t + 0.001, 6)
@@ -224,6 +240,9 @@ def test_bam_announces_then_sends_packets_50_ms_apart_and_reassembles_exactly(si
             break
     cm = DB.decode_message(frames[0][1][0], frames[0][1][1])
     assert cm["ControlByte"] == 32 and cm["TotalMessageSize"] == size
+    assert cm["MaxPacketsPerCTS"] == 255
+    for _, (frame_id, _) in frames:  # priority 7, to global, from the ECU
+        assert frame_id >> 26 == 7 and destination_of(frame_id) == 255 and frame_id & 0xFF == ECU_SA
     assert cm["TotalNumberOfPackets"] == -(-size // 7) and cm["PGNOfPacketedMessage"] == PGN_DM1
     first_session = frames[:1 + cm["TotalNumberOfPackets"]]
     times = [t for t, _ in first_session]
@@ -231,9 +250,36 @@ def test_bam_announces_then_sends_packets_50_ms_apart_and_reassembles_exactly(si
     got = [rx.on_frame(i, d, t) for t, (i, d) in first_session]
     assert got[-1] == (PGN_DM1, ECU_SA, payload) and all(g is None for g in got[:-1])
     last = first_session[-1][1][1]
-    assert last[1 + (size - 1) % 7 + 1:] == b"\xff" * (6 - (size - 1) % 7)  # padding
+    used = size - 7 * (cm["TotalNumberOfPackets"] - 1)  # payload bytes in the last packet
+    assert last[1:1 + used] == payload[-used:] and last[1 + used:] == b"\xff" * (7 - used)
     # the waiting one follows; a packet out of order drops a session
     second = frames[1 + cm["TotalNumberOfPackets"]:]
     assert DB.decode_message(second[0][1][0], second[0][1][1])["TotalMessageSize"] == 12
     assert rx.on_frame(*second[0][1], 1.0) is None
     assert rx.on_frame(*second[2][1], 1.1) is None and rx.aborted == 1
+
+
+def test_a_twin_with_our_own_name_or_a_directed_claim_also_takes_the_address() -> None:
+    own = default_config(load_contract(), "ecu").name
+    result, _ = run([(0.2, claim_frame(own, ECU_SA))], duration_s=0.3)
+    assert result.ecu_j1939.status().state == "lost"  # NAMEs must be unique: it gives up
+    lower = J1939Name(identity_number=7, industry_group=0)
+    directed = (make_frame_id(6, PGN_ADDRESS_CLAIMED, ECU_SA, destination=0xF9),
+                claim_frame(lower, ECU_SA)[1])
+    result, _ = run([(0.2, directed)], duration_s=0.3)
+    assert result.ecu_j1939.status().state == "lost"
+
+
+def test_bam_packets_keep_50_ms_apart_after_a_stall_and_a_move_aborts_the_session() -> None:
+    contract = load_contract()
+    tx = BamTransmitter(contract)
+    dm1_id = contract["DM1"].frame_id
+    tx.send(dm1_id, bytes(30), 0.0, ECU_SA)  # 5 packets
+    sent = []
+    for k in range(1000, 1400):  # the node wakes 1 s late, then ticks every 1 ms
+        t = k * 0.001
+        sent += [t for _ in tx.on_tick(t, ECU_SA)]
+    assert len(sent) == 5
+    assert all(b - a >= 0.05 - 1e-9 for a, b in itertools.pairwise(sent))
+    tx.send(dm1_id, bytes(30), 2.0, ECU_SA)
+    assert tx.on_tick(2.06, 0x81) == [] and tx.aborted == 1 and not tx.busy

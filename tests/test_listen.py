@@ -61,3 +61,24 @@ def test_a_listen_only_ecu_with_other_gains_disagrees_and_says_where_first(tmp_p
     assert s.compared > 1000 and s.agreed < s.compared
     assert s.first_disagreement is not None and s.first_disagreement["t_s"] > 0.0
     assert "first disagreement" in s.format()
+
+
+def test_a_failing_log_does_not_end_the_listening_ecu(tmp_path: Path) -> None:
+    class FullDisk:
+        def on_message_received(self, _msg: can.Message) -> None:
+            raise OSError(28, "No space left on device")
+
+        def stop(self) -> None:
+            pass
+
+    scenario = load_scenario(ROOT / "scenarios" / "fig3-nominal.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    listener = ListenOnlyNode(EcuNode(EcuCore(ecu), load_contract()), load_contract(),
+                              tmp_path / "listen.log")
+    listener.logger.stop()  # type: ignore[union-attr]
+    listener.logger = FullDisk()  # type: ignore[assignment]
+    run_cosimulation(replace(scenario, duration_s=0.3), plant, ecu,
+                     extra_nodes={"listen": listener})
+    s = listener.summary()
+    assert s.compared > 250 and s.not_logged == s.would_be_frames  # it kept deciding
+    assert listener.internal_errors == 0 and listener.logger is None

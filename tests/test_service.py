@@ -122,6 +122,13 @@ def test_options_come_from_the_file_then_the_environment_then_the_command_line(
     assert args.set == ["observer.theta0=[5, 9]", "controller.hold_enter_m=0.0001"]
     args = parser.parse_args(config_argv(parser, ["--config", str(config)], {}))
     assert args.channel == "can1" and args.address == 0x22
+    # a switch the file turns on, the environment or the command line can turn off
+    off = {"CLUTCH_ECU_LISTEN_ONLY": "0"}
+    assert not parser.parse_args(config_argv(parser, ["--config", str(config)], off)).listen_only
+    assert not parser.parse_args(config_argv(
+        parser, ["--config", str(config), "--no-listen-only"], {})).listen_only
+    with pytest.raises(ParameterError, match="a flag takes true or false"):
+        config_argv(parser, [], {"CLUTCH_ECU_LISTEN_ONLY": "maybe"})
     config.write_text("chanel: can1\n")
     with pytest.raises(ParameterError, match=r"ecu.yaml: chanel: not an option"):
         config_argv(parser, ["--config", str(config)], {})

@@ -30,6 +30,14 @@ On a J1939 network (``ecu.j1939.J1939Node``) the node decides "valves closed" wh
 not transmit (its address claim still waiting to stand), and latches ADDRESS_LOST when the
 address is lost: from then on nothing it decides reaches the bus.
 
+Time: integration ticks are whole 0.1 ms of the node's clock, from the receive times
+quantised to whole microseconds (half a tick rounds up), counted from the node's first
+event. A frame's answer is timed at the frame's receive time when it is handled within one
+sample period of it (the usual case: the observer's transport delay covers the fixed
+latency), else at the time it is handled (a stalled process). So while the ECU keeps up,
+its decisions depend only on the frames and their receive times: a replay of a bus log
+reproduces them exactly (``sim_bus shadow``).
+
 Anything that goes wrong inside (an exception, an estimate that diverged) puts the node in
 FAULT: valves closed at once, the observer reset at the next good sample, disarmed; the
 node keeps serving. Every valve state the node puts on the bus goes into the observer's
@@ -125,6 +133,8 @@ class EcuNode:
         self._status_counter = AliveCounter()
         self.stroke_m = params.actuator.stroke_m
         self.h = params.simulation.integration_step_s
+        self._h_us = round(self.h * 1e6)
+        self._origin_tick = 0
         a = params.actuator
         self.plausibility = PositionPlausibility(self.safety, self.stroke_m, self.period_s)
         self.not_following = NotFollowingMonitor(
@@ -166,10 +176,15 @@ class EcuNode:
     def _start(self, t_s: float) -> None:
         if self.t_origin is None:
             self.t_origin = t_s
+            self._origin_tick = self._absolute_tick(t_s)
+
+    def _absolute_tick(self, t_s: float) -> int:
+        """The integration tick of ``t_s`` on the node's clock: whole microseconds, then
+        whole ticks, half a tick rounding up (the same on every machine and in a replay)."""
+        return (round(t_s * 1e6) + self._h_us // 2) // self._h_us
 
     def _ticks(self, t_s: float) -> int:
-        assert self.t_origin is not None
-        return round((t_s - self.t_origin) / self.h)
+        return self._absolute_tick(t_s) - self._origin_tick
 
     def sample_tick(self, t_s: float) -> int:
         """The integration tick (whole 0.1 ms since the node's first event) of a sample
@@ -202,7 +217,8 @@ class EcuNode:
         """Handle one frame received at ``t_s`` [s] and handled at ``now_s`` (when the answer
         goes out; default ``t_s``); return the frames to send in answer."""
         self._start(t_s)
-        now = t_s if now_s is None else max(now_s, t_s)
+        # the answer's time: the receive time while the node keeps up (see the module doc)
+        now = t_s if now_s is None or now_s - t_s <= self.period_s else now_s
         try:
             return self._on_frame(frame_id, data, t_s, now)
         except Exception as exc:  # nothing inside ends the ECU: FAULT, valves closed, serve on

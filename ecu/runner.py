@@ -12,7 +12,8 @@ or the tick (with the time) to the node, send what comes back.
   counted (``missed_deadlines``), the (at most two) others served at once: a wake-up a
   little over a period late loses no tick, a stall is never made up by a burst.
 * Receive time: the interface's timestamp (SocketCAN's kernel stamp, the hub's send stamp),
-  mapped onto this clock; the runner's own clock where the interface gives none.
+  mapped onto this clock (``epoch_offset``); the runner's own clock where the interface
+  gives none.
 * Transmit: a failed send is retried (``tx_attempts``), counted, and reported to the node
   (``transmit_failed``); a bus whose sends or receives fail without a pause for
   ``bus_lost_s`` is lost: the node's last frames (the ECU's valves-closed) are tried and
@@ -54,6 +55,14 @@ class Node(Protocol):
     def on_tick(self, t_s: float) -> list[Frame]: ...  # t_s: the tick's deadline
 
     def on_stop(self, t_s: float) -> list[Frame]: ...
+
+
+def epoch_offset(now_s: float, grid_s: float = 1e-4) -> float:
+    """Unix time minus this clock, rounded up to a whole ``grid_s`` (0.1 ms, the nodes'
+    integration step): receive stamps mapped with it keep their phase within the step, so a
+    node's ticks of a frame are those a replay of the bus log computes (at most 0.1 ms
+    earlier than the exact mapping, never later than now)."""
+    return math.ceil((time.time() - now_s) / grid_s) * grid_s
 
 
 class BusLostError(RuntimeError):
@@ -129,7 +138,7 @@ class WallClockRunner:
         self.stop_requested = False
         self.bus_error: str | None = None
         self._failing_since: float | None = None
-        self._epoch_offset = time.time() - self.clock.now()
+        self._epoch_offset = epoch_offset(self.clock.now())
         self._t0 = self.clock.now()
         self._transmit_failed: Callable[[int], None] | None = getattr(node, "transmit_failed", None)
         #: called after every tick (the service's sd_notify heartbeat); must be quick
@@ -155,7 +164,7 @@ class WallClockRunner:
         period = self.period_s
         t0 = now() if start_at is None else start_at
         self._t0 = t0
-        self._epoch_offset = time.time() - now()
+        self._epoch_offset = epoch_offset(now())
         k = 0
         deadline = t0
         end = math.inf if duration_s is None else t0 + duration_s

@@ -89,6 +89,7 @@ class NodeCounters:
     transmit_failures: int = 0
     dm1_sent: int = 0
     address_lost: int = 0
+    late_answers: int = 0         # frames handled more than a sample period after receipt
 
     def as_dict(self) -> dict[str, object]:
         """Plain JSON-ready values (``dataclasses.asdict`` would mangle the Counters)."""
@@ -219,6 +220,8 @@ class EcuNode:
         self._start(t_s)
         # the answer's time: the receive time while the node keeps up (see the module doc)
         now = t_s if now_s is None or now_s - t_s <= self.period_s else now_s
+        if now != t_s:
+            self.counters.late_answers += 1
         try:
             return self._on_frame(frame_id, data, t_s, now)
         except Exception as exc:  # nothing inside ends the ECU: FAULT, valves closed, serve on

@@ -14,7 +14,7 @@ import can
 
 from ecu.busconfig import add_bus_arguments, add_j1939_arguments
 from ecu.contract import ContractError, load_contract
-from ecu.params import ParameterError, load_parameters, parse_override
+from ecu.params import ParameterError, flatten_overrides, load_parameters, parse_override
 
 
 def _add_param_options(p: argparse.ArgumentParser) -> None:
@@ -230,6 +230,44 @@ def _plant_faults(node, scenario_file: str, epoch_file: str | None) -> None:  # 
     node.outgoing_faults = outgoing
 
 
+def cmd_shadow(args: argparse.Namespace) -> int:
+    from ecu.core import Feedback
+    from sim_bus.scenario import load_scenario, scenario_parameters
+    from sim_bus.shadow import format_shadow, read_log, shadow, write_shadow_plot
+
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="%(name)s %(levelname)s: %(message)s")
+    theta0 = d0 = None
+    feedback = Feedback(args.feedback) if args.feedback else Feedback.OBSERVER
+    if args.scenario:  # the ECU of a scenario: its ecu overrides, observer start, feedback
+        scenario = load_scenario(args.scenario)
+        _, params = scenario_parameters(scenario, args.params)
+        if scenario.observer_initial is not None:
+            theta0, d0 = scenario.observer_initial.theta, scenario.observer_initial.D
+        if not args.feedback:
+            feedback = Feedback(scenario.feedback)
+        if args.set:  # on top of the scenario's ecu overrides
+            overrides = {**dict(flatten_overrides(scenario.ecu)),
+                         **dict(parse_override(x) for x in args.set)}
+            params = load_parameters(args.params, overrides, override_source="--set")
+    else:
+        params = _load_params(args)
+    messages = read_log(args.log)
+    report = shadow(messages, params, theta0, d0, feedback)
+    report["log"] = str(args.log)
+    print(format_shadow(report))
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=1) + "\n")
+        print(f"report: {args.report}")
+    if args.plot:
+        write_shadow_plot(report, messages, args.plot)
+        print(f"plot: {args.plot}")
+    if args.min_agreement is not None and (report["agreement_pct"] or 0.0) < args.min_agreement:
+        return 1
+    return 0
+
+
 def cmd_campaign(args: argparse.Namespace) -> int:
     from sim_bus.campaign import format_campaign, run_campaign, write_campaign, write_campaign_plot
 
@@ -351,6 +389,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     _add_realtime_options(p, 30)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("shadow", help="replay a bus log into the ECU (transmitting nothing) "
+                       "and compare its valve commands with the recorded ones")
+    p.add_argument("log", metavar="LOG", help="any log python-can reads (.log candump -L, "
+                   ".asc, .blf, .trc, .csv, ...)")
+    p.add_argument("--scenario", metavar="FILE", help="give the ECU this scenario's ecu "
+                   "overrides, observer start and feedback (as it had when the log was made)")
+    _add_param_options(p)
+    p.add_argument("--feedback", choices=("observer", "pressure_sensor"))
+    p.add_argument("--report", metavar="OUT.json")
+    p.add_argument("--plot", metavar="OUT.png")
+    p.add_argument("--min-agreement", type=float, metavar="PCT",
+                   help="exit 1 when the agreement is below PCT %%")
+    p.set_defaults(func=cmd_shadow)
 
     p = sub.add_parser("plant", help="the plant emulator on a bus, on the wall clock")
     add_bus_arguments(p)

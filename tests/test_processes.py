@@ -432,3 +432,30 @@ def test_the_rig_api_tests_pass_against_the_processes_on_the_hub() -> None:
         for proc in procs:
             stop(proc)
         stop(hub, signal.SIGINT)
+
+
+def test_a_real_time_demo_log_replays_to_the_ecus_valve_commands(tmp_path: Path) -> None:
+    """``demo --log`` of the Fig. 3 scenario, then ``shadow`` with the same parameters: the
+    ECU's decisions depend only on the frames and their receive stamps while it keeps up,
+    so every sample agrees when its summary reports no late answer and no watchdog trip;
+    on a loaded machine that stalled it, at least 99 %."""
+    scenario = Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml"
+    log = tmp_path / "demo.log"
+    run = subprocess.run([sys.executable, "-m", "sim_bus", "demo", str(scenario), "--out",
+                          str(tmp_path), "--log", str(log)], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode in (0, 1), run.stdout[-2000:] + run.stderr[-2000:]
+    out = subprocess.run([sys.executable, "-m", "sim_bus", "shadow", str(log), "--scenario",
+                          str(scenario), "--report", str(tmp_path / "shadow.json")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads((tmp_path / "shadow.json").read_text())
+    ecu = json.loads((tmp_path / "demo-ecu.json").read_text())["node"]
+    assert report["compared"] > 1500
+    kept_up = ecu["late_answers"] == 0 and ecu["watchdog_trips"] == 0
+    if kept_up:
+        assert report["agreement_pct"] == 100.0, report["first_disagreement"]
+    else:
+        assert report["agreement_pct"] >= 99.0, report["first_disagreement"]
+    print(out.stdout.strip(), f"(late answers {ecu['late_answers']}, watchdog trips "
+          f"{ecu['watchdog_trips']})")

@@ -81,7 +81,7 @@ def measure(frames: int) -> dict[str, float]:
     def pct(p: float) -> float:
         return times_us[min(len(times_us) - 1, int(p / 100 * len(times_us)))]
 
-    scenario = load_scenario(ROOT / "scenarios" / "fig3-perturbed.yaml")
+    scenario = load_scenario("fig3-perturbed")
     plant_params, ecu_params = scenario_parameters(scenario)
     run_cosimulation(scenario, plant_params, ecu_params)
     walls = [run_cosimulation(scenario, plant_params, ecu_params).wall_s for _ in range(5)]

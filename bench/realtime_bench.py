@@ -27,7 +27,7 @@ from ecu.busconfig import free_port, wait_for_port
 from ecu.contract import AliveCounter, load_contract
 
 HOST = "127.0.0.1"
-# the stock client logs every TCP read that ends mid-frame at WARNING (can-notes.md)
+# the stock client logs every TCP read that ends mid-frame at WARNING (python-can 4.x)
 logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 from ecu.contract import load_contract
 from ecu.controller import ControllerInput, SwitchedController
@@ -20,7 +19,7 @@ from sim_bus.cosim import run_cosimulation
 from sim_bus.plant import ClutchPlant
 from sim_bus.scenario import load_scenario, scenario_parameters
 
-SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml"
+SCENARIO = "fig3-perturbed"  # the shipped scenario
 
 
 def per_call_us(fn: Callable[[], object], n: int = 2000, repeats: int = 7) -> float:

@@ -374,7 +374,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_openloop)
 
     p = sub.add_parser("run", help="run a clutch-sequence scenario and judge it")
-    p.add_argument("scenario", metavar="SCENARIO.yaml")
+    p.add_argument("scenario", metavar="SCENARIO", help="a scenario file, or the name of a "
+                   "shipped one: fig3-perturbed, area-sequence, faults/stall-ecu, ...")
     p.add_argument("--report", metavar="OUT.json", help="write the JSON report")
     p.add_argument("--plot", metavar="OUT.png", help="write the plot")
     p.add_argument("--log", metavar="OUT.log", help="write every frame of the bus to a log "

@@ -29,7 +29,7 @@ from ecu.realtime import enter_realtime, measure_timer_jitter
 from sim_bus.buslog import BusRecorder
 from sim_bus.realtime_run import run_realtime
 from sim_bus.report import build_report, format_table, write_plot, write_report
-from sim_bus.scenario import Scenario, load_scenario
+from sim_bus.scenario import Scenario, load_scenario, scenario_path
 
 CHANNEL = "clutch"
 
@@ -211,8 +211,8 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_bus demo", description=__doc__)
-    p.add_argument("scenario", nargs="?", type=Path,
-                   default=Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml")
+    p.add_argument("scenario", nargs="?", default="fig3-perturbed",
+                   help="a scenario file, or the name of a shipped one (default fig3-perturbed)")
     p.add_argument("--out", type=Path, default=Path("out"))
     p.add_argument("--no-realtime", action="store_true",
                    help="run the plant and the ECU without real-time priority")
@@ -220,4 +220,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="write every frame of the bus to a log (candump -L for .log; .asc, "
                    ".blf by extension)")
     args = p.parse_args(argv)
-    return run_demo(args.scenario, args.out, not args.no_realtime, args.log)
+    try:
+        path = scenario_path(args.scenario)
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return run_demo(path, args.out, not args.no_realtime, args.log)

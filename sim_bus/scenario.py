@@ -289,9 +289,35 @@ def _check_expectation(src: str, key: str, e: Expectation) -> None:
         raise ParameterError(src, f"{key}.position_mm", "must be [low, high]")
 
 
+#: The scenarios shipped with the package (``sim_bus/scenarios``, faults in ``faults/``).
+SHIPPED_SCENARIOS = Path(__file__).resolve().parent / "scenarios"
+
+
+def shipped_scenarios() -> list[str]:
+    """The names of the shipped scenarios (``fig3-perturbed``, ``faults/stall-ecu``, ...)."""
+    return sorted(str(p.relative_to(SHIPPED_SCENARIOS).with_suffix(""))
+                  for p in SHIPPED_SCENARIOS.rglob("*.yaml"))
+
+
+def scenario_path(name_or_path: Path | str) -> Path:
+    """A scenario file: the path if it exists, else the shipped scenario of that name (with
+    or without ``.yaml``, with or without ``faults/``); FileNotFoundError listing the names."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    stem = str(name_or_path).removesuffix(".yaml")
+    for candidate in (SHIPPED_SCENARIOS / f"{stem}.yaml",
+                      SHIPPED_SCENARIOS / "faults" / f"{stem}.yaml"):
+        if candidate.exists():
+            return candidate
+    raise FileNotFoundError(f"{name_or_path}: no such file, and no shipped scenario of that "
+                            f"name (shipped: {', '.join(shipped_scenarios())})")
+
+
 def load_scenario(path: Path | str) -> Scenario:
-    """Read and validate a scenario file; errors name the file and the key."""
-    path = Path(path)
+    """Read and validate a scenario file (a path, or a shipped scenario's name); errors name
+    the file and the key."""
+    path = scenario_path(path)
     data = read_yaml(path)
     scenario = build(Scenario, data, str(path))
     object.__setattr__(scenario, "source", str(path))

@@ -21,5 +21,5 @@ def contract() -> BusContract:
 
 
 # The stock socketcand client logs "Got incomplete message" at WARNING for every TCP read
-# that ends mid-frame (can-notes.md): normal under load, and it would drown the test log.
+# that ends mid-frame (python-can 4.x): normal under load, and it would drown the test log.
 logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)

@@ -174,7 +174,7 @@ def test_a_crc_valid_request_beyond_the_dbc_range_is_not_acted_on(bench: Bench) 
 
 
 def test_bad_crc_requests_do_not_refresh_the_request_timeout(bench: Bench) -> None:
-    """Only corrupt requests for 150 ms (R4): REQUEST_TIMEOUT fires after 100 ms, the
+    """Only corrupt requests for 150 ms: REQUEST_TIMEOUT fires after 100 ms, the
     valves close and the ECU disarms."""
     bench.arm(10.0, 0.0)
     t = bench.run(0.0, 0.0, 0.01, request=(10.0, True))
@@ -208,7 +208,7 @@ def test_on_request_timeout_keep_holds_the_last_target(params: ParameterSet,
 
 def test_the_watchdog_closes_the_valves_and_the_observer_hears_it(bench: Bench) -> None:
     """No samples for more than 3 ms: valves-closed frames, Mode Fault, POSITION_TIMEOUT;
-    the observer's delay line has the closed command (R2), so it integrates no air."""
+    the observer's delay line has the closed command, so it integrates no air."""
     bench.arm(10.0, 0.0)
     t = bench.run(0.0, 0.0, 0.02, request=(10.0, True))
     assert bench.last_valves() == (1, 0)

@@ -370,6 +370,8 @@ def write_campaign_plot(c: dict[str, Any], path: Path | str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sim_bus.report import style_axes
+
     steps = [(r, s) for r in c["runs"] for s in r["steps"]]
     keys = sorted(c["causes"]["by_parameter"],
                   key=lambda k: -abs(_half_rate(c, k, "high") - _half_rate(c, k, "low")))[:3]
@@ -400,6 +402,7 @@ def write_campaign_plot(c: dict[str, Any], path: Path | str) -> None:
         ax.set_xlabel(key)
         ax.set_ylabel("settle time [ms] (never: 500)")
         ax.set_title("failed (red) against the drawn value")
+    style_axes(fig, axes)
     fig.suptitle(f"campaign seed {c['seed']}: {c['runs_completed']} runs, {c['steps']} steps; "
                  f"the ECU knows {c['ecu_knows']}")
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -245,49 +245,100 @@ def write_report(report: dict[str, Any], path: Path | str) -> None:
     path.write_text(json.dumps(report, indent=2) + "\n")
 
 
-def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | str) -> None:
-    """Position and reference, p̂_A and p_A, valves and mode, θ̂ and D̂ (paper Fig. 5-6)."""
+def _has(trace: dict[str, np.ndarray], *keys: str) -> bool:
+    """Every column there and some of it finite (a real-time run lacks what the bus does not
+    carry)."""
+    return all(k in trace and np.isfinite(trace[k]).any() for k in keys)
+
+
+def style_axes(fig: Any, axes: Any) -> None:
+    """The look of every plot of the project: light grid, small legends, tight layout."""
+    for ax in np.ravel(axes):
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper right", fontsize=8)
+
+
+def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | str) -> list[str]:
+    """The paper's Fig. 3/5/6 layout, one panel each: position against the reference with
+    the requirement's band (strict in the 3-6 mm area, relaxed outside); p_A true and
+    estimated (p_B estimated); the valve commands and the mode; θ̂ and D̂; the load +
+    friction force, true and estimated. A panel whose data the run does not have (a
+    real-time run: the force is not on the bus) is left out. Returns the panels drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     t = trace["t_s"]
+    req = scenario.requirement
+    panels = ["position"]
+    if _has(trace, "p_a_pa") or _has(trace, "p_a_hat_pa"):
+        panels.append("pressure")
+    if _has(trace, "supply") or _has(trace, "mode"):
+        panels.append("valves")
+    if _has(trace, "theta1_hat") or _has(trace, "d_hat"):
+        panels.append("adaptation")
+    if _has(trace, "load_force_n") or _has(trace, "load_force_hat_n"):
+        panels.append("force")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(5, 1, figsize=(10, 12), sharex=True)
-    ax[0].plot(t, trace["target_m"] * 1e3, "k-", lw=1, label="reference")
-    ax[0].plot(t, trace["y_m"] * 1e3, "C0--", lw=1, label="position (true)")
-    lo, hi = scenario.requirement.area_mm
-    ax[0].axhspan(lo, hi, color="C2", alpha=0.08, label="engage/disengage area")
-    ax[0].set_ylabel("position [mm]")
-    ax[0].legend(loc="upper right", fontsize=8)
-    ax[1].plot(t, trace["p_a_pa"] * 1e-5, "k-", lw=1, label="p_A (true)")
-    ax[1].plot(t, trace["p_a_hat_pa"] * 1e-5, "C1--", lw=1, label="p_A estimate")
-    ax[1].set_ylabel("pressure [bar abs]")
-    ax[1].legend(loc="upper right", fontsize=8)
-    ax[2].step(t, trace["supply"] - trace["exhaust"], "C3-", lw=0.8, where="post",
-               label="valves (+1 supply, -1 exhaust)")
-    ax[2].step(t, trace["mode"], "C4-", lw=0.8, where="post", alpha=0.6,
-               label="mode (0 off, 1 hold, 2 w1, 3 w2, 4 fault, 5 disarmed)")
-    ax[2].set_ylabel("command / mode")
-    ax[2].legend(loc="upper right", fontsize=8)
-    ax[3].plot(t, trace["theta1_hat"], label="theta1 estimate")
-    ax[3].plot(t, trace["theta2_hat"], label="theta2 estimate")
-    ax[3].set_ylabel("theta")
-    ax3b = ax[3].twinx()
-    ax3b.plot(t, trace["d_hat"], "C5:", label="D estimate")
-    ax3b.set_ylabel("D [N s/m]")
-    ax[3].legend(loc="upper left", fontsize=8)
-    ax3b.legend(loc="upper right", fontsize=8)
-    ax[4].plot(t, trace["load_force_n"], "k-", lw=1, label="load + friction (true)")
-    ax[4].plot(t, trace["load_force_hat_n"], "C1--", lw=1, label="load + friction (estimate)")
-    if not np.isfinite(trace["load_force_n"]).any():
-        ax[4].text(0.5, 0.5, "true load + friction force: not on the bus (real-time run)",
-                   ha="center", va="center", transform=ax[4].transAxes)
-    ax[4].set_ylabel("force [N]")
-    ax[4].set_xlabel("time [s]")
-    ax[4].legend(loc="upper right", fontsize=8)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 2.4 * len(panels) + 0.8),
+                             sharex=True, squeeze=False)
+    ax_of = dict(zip(panels, axes[:, 0], strict=True))
+    ax = ax_of["position"]
+    target_mm = trace["target_m"] * 1e3
+    lo, hi = req.area_mm
+    band = np.where((target_mm >= lo) & (target_mm <= hi), req.band_mm, req.relaxed_band_mm)
+    ax.fill_between(t, target_mm - band, target_mm + band, step="post", color="C2", alpha=0.25,
+                    lw=0, label=f"band (±{req.band_mm} mm in the area, ±{req.relaxed_band_mm} "
+                    f"mm outside)")
+    ax.step(t, target_mm, "k-", lw=0.8, where="post", label="reference")
+    ax.plot(t, trace["y_m"] * 1e3, "C0-", lw=1, label="position (true)")
+    if _has(trace, "y_hat_m"):
+        ax.plot(t, trace["y_hat_m"] * 1e3, "C1--", lw=0.8, label="position (estimate)")
+    ax.axhspan(lo, hi, color="C2", alpha=0.06)
+    ax.set_ylabel("position [mm]")
+    if "pressure" in ax_of:
+        ax = ax_of["pressure"]
+        if _has(trace, "p_a_pa"):
+            ax.plot(t, trace["p_a_pa"] * 1e-5, "k-", lw=1, label="p_A (true)")
+        if _has(trace, "p_a_hat_pa"):
+            ax.plot(t, trace["p_a_hat_pa"] * 1e-5, "C1--", lw=1, label="p_A (estimate)")
+        if _has(trace, "p_b_hat_pa"):
+            ax.plot(t, trace["p_b_hat_pa"] * 1e-5, "C4:", lw=1, label="p_B (estimate)")
+        ax.set_ylabel("pressure [bar abs]")
+    if "valves" in ax_of:
+        ax = ax_of["valves"]
+        if _has(trace, "supply"):
+            ax.step(t, trace["supply"], "C3-", lw=0.8, where="post", label="supply")
+            ax.step(t, -trace["exhaust"], "C0-", lw=0.8, where="post", label="exhaust (down)")
+        if _has(trace, "mode"):
+            ax.step(t, trace["mode"] / 5.0, "C7-", lw=0.8, where="post", alpha=0.6,
+                    label="mode / 5 (0 off, 1 hold, 2 W1, 3 W2, 4 fault, 5 disarmed)")
+        ax.set_ylabel("valves / mode")
+        ax.set_ylim(-1.2, 1.2)
+    if "adaptation" in ax_of:
+        ax = ax_of["adaptation"]
+        for key, label in (("theta1_hat", "θ̂1"), ("theta2_hat", "θ̂2")):
+            if _has(trace, key):
+                ax.plot(t, trace[key], lw=1, label=label)
+        ax.set_ylabel("θ̂")
+        if _has(trace, "d_hat"):
+            twin = ax.twinx()
+            twin.plot(t, trace["d_hat"], "C5:", lw=1, label="D̂")
+            twin.set_ylabel("D̂ [N·s/m]")
+            twin.legend(loc="lower right", fontsize=8)
+    if "force" in ax_of:
+        ax = ax_of["force"]
+        if _has(trace, "load_force_n"):
+            ax.plot(t, trace["load_force_n"], "k-", lw=1, label="load + friction (true)")
+        if _has(trace, "load_force_hat_n"):
+            ax.plot(t, trace["load_force_hat_n"], "C1--", lw=1, label="load + friction (estimate)")
+        ax.set_ylabel("force [N]")
+    axes[-1, 0].set_xlabel("time [s]")
+    style_axes(fig, axes)
     fig.suptitle(f"{scenario.name} ({scenario.feedback})")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return panels

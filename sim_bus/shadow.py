@@ -189,6 +189,8 @@ def write_shadow_plot(report: dict[str, Any], messages: Sequence[can.Message],
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from sim_bus.report import style_axes
+
     contract = contract or load_contract()
     offset = report["time_offset_s"]
     pos, valve = contract["ClutchPosition"], contract["ValveCommand"]
@@ -228,9 +230,7 @@ def write_shadow_plot(report: dict[str, Any], messages: Sequence[can.Message],
     pct = report["agreement_pct"]
     axes[0].set_title(f"shadow replay: valve commands agreed on "
                       f"{'n/a' if pct is None else f'{pct:.2f} %'} of {report['compared']} samples")
-    for ax in axes:
-        ax.legend(loc="upper right", fontsize=7)
-        ax.grid(alpha=0.3)
+    style_axes(fig, axes)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

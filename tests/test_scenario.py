@@ -100,3 +100,22 @@ def test_run_command_reports_a_bad_scenario_without_a_traceback(tmp_path: Path) 
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert "colour: unknown key" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_the_plot_has_the_papers_panels_and_none_empty_in_a_real_time_run(tmp_path: Path) -> None:
+    import numpy as np
+
+    from sim_bus.cosim import run_cosimulation
+    from sim_bus.report import write_plot
+
+    scenario = load_scenario("fig3-nominal")
+    plant, ecu = scenario_parameters(scenario)
+    trace = run_cosimulation(scenario, plant, ecu).trace
+    assert write_plot(scenario, trace, tmp_path / "v.png") == [
+        "position", "pressure", "valves", "adaptation", "force"]
+    # what a real-time run's trace has: no force on the bus
+    real_time = {k: v for k, v in trace.items() if not k.startswith("load_force")}
+    real_time["load_force_hat_n"] = np.full_like(trace["t_s"], np.nan)
+    assert write_plot(scenario, real_time, tmp_path / "r.png") == [
+        "position", "pressure", "valves", "adaptation"]
+    assert (tmp_path / "r.png").stat().st_size > 20_000

@@ -1,7 +1,7 @@
 """Options from a YAML file and the environment, for a service started by systemd.
 
 ``--config FILE`` (or ``$CLUTCH_ECU_CONFIG``) names a YAML mapping whose keys are the long
-options without the dashes (``channel: can0``, ``watchdog-ms: 3``, ``set: [observer.l_v=20000]``;
+options without the dashes (``channel: can0``, ``watchdog-ms: 3``, ``set: [observer.l_v_n_s_per_m=20000]``;
 ``_`` and ``-`` are the same), and ``CLUTCH_ECU_<OPTION>`` variables
 (``CLUTCH_ECU_ADDRESS=0x20``, ``CLUTCH_ECU_LISTEN_ONLY=1``) give single options. The command
 line wins over the environment, which wins over the file; python-can's own ``CAN_INTERFACE``

@@ -122,7 +122,8 @@ class SimulationParams:
 
 @dataclass(frozen=True)
 class ObserverParams:
-    """The adaptive observer, eq. (8)-(10); gains from the paper, l_m sized in the notes."""
+    """The adaptive observer, eq. (8)-(10): the paper's gains, but l_v (ten times the
+    paper's, see docs/choices.md) and l_m (sized here, see the parameter file)."""
 
     l_y_per_s: float = field(metadata=_num(0.0, 1e6, "1/s", False, "position injection gain l_y"))
     l_v_n_s_per_m: float = field(metadata=_num(0.0, 1e7, "N s/m", False, "velocity injection gain l_v"))

@@ -19,8 +19,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# make demo LOG=out/demo.log also writes the bus to a candump log
 demo: $(STAMP)
-	$(PY) -m sim_bus demo scenarios/fig3-perturbed.yaml --out out
+	$(PY) -m sim_bus demo scenarios/fig3-perturbed.yaml --out out $(if $(LOG),--log $(LOG))
 
 # pytest exits 5 when it collected no test: that is a failure of this project, not a pass.
 test: $(STAMP)

@@ -488,7 +488,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: the plant emulator diverged: {exc}", file=sys.stderr)
         return 3
     except (ParameterError, ContractError, ValueError, ConnectionError, RuntimeError,
-            OSError) as exc:
+            OSError, ImportError) as exc:  # ImportError: an optional extra (plots) missing
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except can.CanError as exc:

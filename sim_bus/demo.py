@@ -197,8 +197,12 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
         print(format_timing(timing["ecu"], timing["plant"]))
         print(format_jitter(jitter))
         write_report(report, out_dir / "demo.json")
-        write_plot(scenario, result.trace, out_dir / "demo.png")
-        print(f"report: {out_dir / 'demo.json'}, plot: {out_dir / 'demo.png'}")
+        try:
+            write_plot(scenario, result.trace, out_dir / "demo.png")
+            plot = str(out_dir / "demo.png")
+        except ImportError:  # matplotlib is the optional extra [plot]
+            plot = "none (matplotlib is not installed: pip install 'clutch-ecu[plot]')"
+        print(f"report: {out_dir / 'demo.json'}, plot: {plot}")
         return 0 if report["passed"] else 1
     except KeyboardInterrupt:
         print("demo: interrupted, stopping the processes", file=sys.stderr)

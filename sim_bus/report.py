@@ -265,8 +265,10 @@ def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | st
     estimated (p_B estimated); the valve commands and the mode; θ̂ and D̂; the load +
     friction force, true and estimated. A panel whose data the run does not have (a
     real-time run: the force is not on the bus) is left out. Returns the panels drawn."""
-    import matplotlib
-
+    try:
+        import matplotlib
+    except ImportError as exc:
+        raise ImportError("plots need matplotlib: pip install 'clutch-ecu[plot]'") from exc
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 

@@ -78,7 +78,11 @@ Choices the paper leaves open, and why:
   piston stayed stuck failed 7: the longer pulses overshoot once the seal lets go.)
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
   rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
-  exceeds hold_exit_m or a new target arrives. For
+  exceeds hold_exit_m or a new target arrives. In HOLD outside the precise area and off the
+  end stops (``hold_tracks_back_pressure``), 1 ms pulses keep the net air force A_A·p_A -
+  A_B·p̂_B where it was on entering HOLD, while chamber B, compressed (or expanded) by a long
+  stroke, relaxes through its vent: without them the piston slid past the band on the
+  relaxing p_B and stuck there against a worn seal for hundreds of ms. For
   targets outside ``precise_area_m`` (where the requirement is relaxed and one pulse moves
   the piston about as far as the fine band) the wider relaxed bands apply.
 """
@@ -148,6 +152,8 @@ class SwitchedController:
         self._nudge_samples = max(1, round(self.c.nudge_interval_s / self.pulse_s))
         self._last_direction = 0
         self._reversals = 0
+        self._hold_back_force_n = 0.0   # A_B·p̂_B + A_0·P_0 when HOLD was entered
+        self._hold_air_sent_j = 0.0     # air the HOLD pulses moved since (+ in, - out)
 
     def reset(self) -> None:
         self.mode = Mode.OFF
@@ -204,6 +210,34 @@ class SwitchedController:
                  - a.mass_kg * k * xi2)
         return x3 - ph.volume_a(x1) / a.area_a_m2 * force
 
+    def _hold(self, u: ControllerInput, pulse_in: float, pulse_out: float,
+              x3_ref: float) -> ControllerOutput:
+        """HOLD: valves closed, but for the pulses that keep the net air force where it was
+        on entering HOLD while chamber B relaxes through its vent (``hold_tracks_back_pressure``):
+        Δx3 = V_A(x1)·Δ(A_B·p̂_B)/A_A is the air chamber A must gain (lose, as p_B falls
+        after a rising stroke) to keep A_A·p_A - A_B·p_B; one 1 ms pulse whenever the air
+        still due (counted when commanded) is a whole pulse or more. Only for targets outside
+        the precise area, where the long strokes end and chamber B has most to relax, and
+        where one pulse (~0.2 mm at 12 mm) is well inside the relaxed 0.5 mm band; inside the
+        area a pulse moves the piston by a good part of the 0.2 mm band. Not at an end stop
+        (a release to 0 mm: B recovering from below P_0 would ask for supply)."""
+        c, ph = self.c, self.physics
+        supply = exhaust = False
+        precise = c.precise_area_m[0] <= u.target_m <= c.precise_area_m[1]
+        # at an end stop the stop holds the piston: nothing to keep in balance
+        free = c.relaxed_hold_exit_m < u.target_m < ph.p.stroke_m - c.relaxed_hold_exit_m
+        if c.hold_tracks_back_pressure and not precise and free:
+            due = (ph.volume_a(u.x1_m) / ph.p.area_a_m2
+                   * (self.back_force_n(u.p_b_pa) - self._hold_back_force_n))
+            pending = due - self._hold_air_sent_j
+            if pending < -c.pulse_deadband_fraction * pulse_out * 2:
+                exhaust = True
+                self._hold_air_sent_j -= pulse_out
+            elif pending > c.pulse_deadband_fraction * pulse_in * 2:
+                supply = True
+                self._hold_air_sent_j += pulse_in
+        return ControllerOutput(supply, exhaust, Mode.HOLD, 0.0, x3_ref)
+
     def __call__(self, u: ControllerInput) -> ControllerOutput:
         c, ph = self.c, self.physics
         theta = np.asarray(u.theta, dtype=float)  # once: every load evaluation below uses it
@@ -222,16 +256,18 @@ class SwitchedController:
             hold_enter, hold_exit = c.hold_enter_m, c.hold_exit_m
         else:
             hold_enter, hold_exit = c.relaxed_hold_enter_m, c.relaxed_hold_exit_m
-        if self.mode == Mode.HOLD and not new_target and error <= hold_exit:
-            return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
-        at_rest = abs(u.ydot_m_s) < c.rest_speed_m_s
-        if error < hold_enter and at_rest:
-            self.mode = Mode.HOLD
-            return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
-
         a = ph.p
         pulse_in = ph.rt * ph.supply(a.supply_pressure_pa, u.p_a_pa) * self.pulse_s
         pulse_out = ph.rt * ph.exhaust(u.p_a_pa, a.ambient_pressure_pa) * self.pulse_s
+        if self.mode == Mode.HOLD and not new_target and error <= hold_exit:
+            return self._hold(u, pulse_in, pulse_out, x3_ref)
+        at_rest = abs(u.ydot_m_s) < c.rest_speed_m_s
+        if error < hold_enter and at_rest:
+            self.mode = Mode.HOLD
+            self._hold_back_force_n = self.back_force_n(u.p_b_pa)
+            self._hold_air_sent_j = 0.0
+            return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
+
         x3_s = u.x3_j + u.committed_supply_j
         x3_e = u.x3_j + u.committed_exhaust_j
         # the predicted positions stay within the end stops (a piston cannot pass them)

@@ -175,6 +175,9 @@ class ControllerParams:
                                                       "hold_enter_m for targets outside the area"))
     relaxed_hold_exit_m: float = field(metadata=_num(0.0, 0.01, "m", True,
                                                      "hold_exit_m for targets outside the area"))
+    hold_tracks_back_pressure: bool = field(default=True, metadata={
+        "doc": "in HOLD, pulses that keep A_A·p_A - A_B·p_B as it was on entering HOLD while "
+               "chamber B relaxes through its vent"})
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,10 @@ real-time one recorded while the ECU kept up. Where the recorded answer to a pos
 came more than a sample period after it (the ECU was stalled), the replay times that answer
 at the recorded ValveCommand's timestamp, which is close to, not exactly, when the stalled
 ECU handled it; where the ECU's ticks did something (a watchdog trip, a request timeout),
-their phase on the ECU's clock is not in the log. Both can make a sample disagree.
+their phase on the ECU's clock is not in the log. Both can make a sample disagree. So
+can a log whose stamps are relative to its first frame (python-can's ASC writer): the
+stamps' phase within the 0.1 ms integration step is then lost (candump ``-L`` logs keep
+the absolute stamps).
 
 The report (``--report``): ``agreement_pct``, ``compared``, ``agreed``, the first
 disagreement (its time, this ECU's and the recorded valves, the frames around it, the

@@ -79,3 +79,34 @@ def test_the_nominal_ecu_meets_every_step_against_the_effect(effect: str, seed: 
             if cycle:
                 failures.append(f"{name}: step at {step.t_s} s: {cycle}")
     assert not failures, "\n".join(failures)
+
+
+def test_holding_the_net_air_force_while_chamber_b_relaxes_settles_worn_trucks_after_long_strokes(
+        ) -> None:
+    """After a 0 -> 13 mm stroke chamber B, compressed by it, relaxes through its vent for a
+    few hundred ms (A_B ~ A_A: 10 kPa is ~115 N). With the valves simply closed in HOLD a
+    worn or cold truck's piston slides past the band on it and sticks there; HOLD's pulses
+    that keep A_A·p_A - A_B·p̂_B let it settle. The first 8 worn or cold trucks of the
+    default fleet's campaign seed 3 (a seed not used while choosing this)."""
+    from sim_bus.campaign import RunSpec, draw_run
+    from sim_bus.scenario import ReferencePoint
+    from sim_bus.spread import load_spread
+
+    spread = load_spread(None)
+    passed = {True: 0, False: 0}
+    trucks, index = 0, 0
+    while trucks < 8:
+        scenario, truck, _ = draw_run(RunSpec(3, index, spread, None, False))
+        index += 1
+        if truck not in ("worn", "cold"):
+            continue
+        trucks += 1
+        scenario = dataclasses.replace(scenario, duration_s=0.5,
+                           reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 13.0)))
+        for tracking in (True, False):
+            s = dataclasses.replace(scenario,
+                                    ecu={"controller": {"hold_tracks_back_pressure": tracking}})
+            plant, ecu = scenario_parameters(s)
+            trace = run_cosimulation(s, plant, ecu).trace
+            passed[tracking] += judge_steps(s, trace["t_s"], trace["y_m"])[1].passed
+    assert passed[True] >= 7 and passed[False] <= 4, passed

@@ -8,8 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from sim_bus.buslog import write_log
 from sim_bus.cosim import run_cosimulation
 from sim_bus.scenario import load_scenario, scenario_parameters
@@ -27,10 +25,9 @@ def recorded(tmp_path: Path, name: str, suffix: str = ".log") -> tuple[Path, obj
     return path, result
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc"])
 def test_a_virtual_time_log_of_this_ecu_replays_to_the_same_valve_commands(
-        tmp_path: Path, suffix: str) -> None:
-    path, result = recorded(tmp_path, "fig3-perturbed", suffix)
+        tmp_path: Path) -> None:
+    path, result = recorded(tmp_path, "fig3-perturbed")
     scenario = load_scenario(ROOT / "scenarios" / "fig3-perturbed.yaml")
     _, ecu = scenario_parameters(scenario)
     init = scenario.observer_initial
@@ -92,3 +89,15 @@ def test_a_stalled_ecu_is_replayed_exactly_up_to_its_stall_and_closely_after(
     d = report["first_disagreement"]
     assert d is None or d["t_s"] >= scenario.faults[0].t_s
     assert report["agreement_pct"] is not None and report["agreement_pct"] >= 95.0
+
+
+def test_a_log_with_relative_stamps_replays_closely(tmp_path: Path) -> None:
+    """python-can's ASC writer stamps frames relative to the first one: the stamps' phase
+    within the 0.1 ms integration step is lost, so the replay is close, not exact."""
+    path, _ = recorded(tmp_path, "fig3-perturbed", ".asc")
+    scenario = load_scenario(ROOT / "scenarios" / "fig3-perturbed.yaml")
+    _, ecu = scenario_parameters(scenario)
+    init = scenario.observer_initial
+    assert init is not None
+    report = shadow(read_log(path), ecu, init.theta, init.D)
+    assert report["compared"] >= 1890 and report["agreement_pct"] >= 99.0

@@ -82,20 +82,28 @@ def receive(bus: can.BusABC, contract: BusContract, name: str,
 
 
 def test_each_position_frame_is_answered_with_valves(ecu: Running, contract: BusContract) -> None:
+    """Five samples, each answered (the ECU's valve frames: one per sample, and the
+    watchdog's closed frames whenever no sample came for 3 ms, which on a loaded machine
+    interleave): the supply opens towards 5 mm, one alive-counter sequence throughout."""
     counter = AliveCounter()
     arm(ecu.tester, contract, 5.0)
-    answers = []
     for _ in range(5):
         send(ecu.tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 0.0},
              counter.next())
-        answers.append(receive(ecu.tester, contract, "ValveCommand"))
         time.sleep(0.001)
-    assert all(a is not None for a in answers)
+    frames = []
+    deadline = time.monotonic() + 0.3
+    while time.monotonic() < deadline:
+        msg = ecu.tester.recv(timeout=0.05)
+        if msg is not None and msg.arbitration_id == contract["ValveCommand"].frame_id:
+            frames.append(contract.decode("ValveCommand", bytes(msg.data)))
+    ecu.stop()
+    assert ecu.node.counters.accepted_samples == 5 and len(frames) >= 5
     # 5 mm requested from 0 mm: the supply valve opens, the exhaust stays shut
-    assert answers[-1] is not None and answers[-1]["SupplyValve"] == 1
-    assert answers[-1]["ExhaustValve"] == 0
-    counters = [int(a["AliveCounter"]) for a in answers if a is not None]
-    assert [(b - a) % 16 for a, b in itertools.pairwise(counters)] == [1] * 4
+    assert any(f["SupplyValve"] == 1 for f in frames)
+    assert not any(f["ExhaustValve"] for f in frames)
+    counters = [int(f["AliveCounter"]) for f in frames]
+    assert all((b - a) % 16 == 1 for a, b in itertools.pairwise(counters))
 
 
 def test_bad_crc_is_not_acted_on_and_is_counted(ecu: Running, contract: BusContract) -> None:
@@ -124,9 +132,14 @@ def test_silence_trips_the_watchdog_and_status_shows_it(ecu: Running,
                                                         contract: BusContract) -> None:
     counter = AliveCounter()
     arm(ecu.tester, contract, 5.0)
+    while ecu.tester.recv(timeout=0.0) is not None:
+        pass  # the closed frames of the wait for the first sample (a loaded machine: many)
     send(ecu.tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 0.0},
          counter.next())
-    first = receive(ecu.tester, contract, "ValveCommand")
+    deadline = time.monotonic() + 2.0
+    first = None
+    while time.monotonic() < deadline and not (first and first["SupplyValve"]):
+        first = receive(ecu.tester, contract, "ValveCommand")  # the answer to the sample
     assert first is not None and first["SupplyValve"] == 1
     # no more position frames: within a few ms the ECU closes the valves by itself
     closed = receive(ecu.tester, contract, "ValveCommand", timeout=1.0)

@@ -186,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.summary_json:
         doc: dict[str, object] = {"runner": summary.as_dict(), "node": node.counters.as_dict()}
         if network is not None:
-            doc["j1939"] = {**dataclasses.asdict(network.status()), **network.counters.as_dict()}
+            doc["j1939"] = {**dataclasses.asdict(network.status()), **network.counts()}
         if listener is not None:
             doc["listen"] = listener.summary().as_dict()
         Path(args.summary_json).write_text(json.dumps(doc, indent=2) + "\n")

@@ -28,7 +28,7 @@ from ecu.contract import BusContract
 
 MAX_LOAD = 0.80
 #: python-can interfaces whose bit rate is the kernel's or nobody's: never passed.
-NO_BITRATE_INTERFACES = frozenset({"socketcan", "socketcand", "virtual", "udp_multicast"})
+NO_BITRATE_INTERFACES = frozenset({"socketcan", "socketcand", "virtual"})
 
 
 @dataclass(frozen=True)

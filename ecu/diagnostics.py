@@ -114,10 +114,8 @@ def encode_dm1(codec: MessageCodec, amber: int, red: int, dtcs: list[ActiveDtc])
                              "DTC1_SPN_High": d.spn >> 16, "DTC1_OccurrenceCount": d.occurrences,
                              "DTC1_SPNConversionMethod": 0})
 
-    if not dtcs:
-        return frame(ActiveDtc(0, 0, 0))[:6] + b"\xff\xff"
-    if len(dtcs) == 1:
-        return frame(dtcs[0])[:6] + b"\xff\xff"
+    if len(dtcs) <= 1:  # one frame: the DTC, or the empty one (SPN 0, FMI 0, count 0)
+        return frame(dtcs[0] if dtcs else ActiveDtc(0, 0, 0))[:6] + b"\xff\xff"
     first = frame(dtcs[0])
     return first[:6] + b"".join(frame(d)[2:6] for d in dtcs[1:])
 

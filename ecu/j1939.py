@@ -405,12 +405,10 @@ class BamReassembler:
 
 @dataclass
 class J1939Counters:
-    claims_sent: int = 0
     requests_answered: int = 0
     nacks_sent: int = 0
     not_for_us: int = 0          # PDU1 frames for another destination
     suppressed_frames: int = 0   # the node's frames not sent: claim not standing, or lost
-    bam_sessions: int = 0
     bad_requests: int = 0        # a Request whose PGN has reserved bits set, or too short
     internal_errors: int = 0     # an exception in this layer (logged; the frame is dropped)
 
@@ -504,12 +502,12 @@ class J1939Node:
         out: list[Frame] = []
         for frame_id, data in frames:
             out += self.bam.send(frame_id, data, t_s, source)
-        self.counters.bam_sessions = self.bam.sessions
         return out
 
-    def _nm(self, frames: list[Frame]) -> list[Frame]:
-        self.counters.claims_sent = self.claim.claims_sent
-        return frames
+    def counts(self) -> dict[str, int]:
+        """The layer's counters, with the claims and BAM sessions of their owners."""
+        return {**self.counters.as_dict(), "claims_sent": self.claim.claims_sent,
+                "bam_sessions": self.bam.sessions, "bam_aborted": self.bam.aborted}
 
     # ----------------------------------------------------------------- Node protocol
     def on_frame(self, frame_id: int, data: bytes, t_s: float,
@@ -532,7 +530,7 @@ class J1939Node:
                 name = J1939Name.from_signals(self.name_codec.decode(data))
             except (FrameError, ValueError):
                 return out
-            out += self._nm(self.claim.on_claim(frame_id & 0xFF, name, now))
+            out += self.claim.on_claim(frame_id & 0xFF, name, now)
             self._tell_inner(now)
             if self._on_claim is not None:
                 self._on_claim(frame_id & 0xFF, name, now)
@@ -555,7 +553,7 @@ class J1939Node:
             self.counters.bad_requests += 1
             return []
         if requested == PGN_ADDRESS_CLAIMED:
-            answer = self._nm(self.claim.on_request())
+            answer = self.claim.on_request()
             self.counters.requests_answered += bool(answer)
             return answer
         if not self.claim.may_transmit(t_s):

@@ -44,7 +44,7 @@ from typing import Any
 import can
 import numpy as np
 
-from ecu.contract import BusContract, FrameError, MessageCodec, load_contract
+from ecu.contract import BusContract, FrameError, load_contract
 from ecu.controller import Mode
 from ecu.j1939 import pgn_of
 from ecu.params import ParameterError, ParameterSet, build
@@ -89,9 +89,6 @@ class ClutchRig:
         self.contract = contract
         self.scenario = scenario
         self.points: list[ReferencePoint] = list(scenario.reference)
-        self._codecs_by_pgn: dict[int, MessageCodec] = {}
-        for codec in contract.codecs.values():
-            self._codecs_by_pgn.setdefault(pgn_of(codec.frame_id), codec)
         self._names = {name: pgn_of(c.frame_id) for name, c in contract.codecs.items()}
 
     # ----------------------------------------------------------------- constructors

@@ -15,7 +15,8 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
@@ -59,6 +60,34 @@ def stop(proc: subprocess.Popen[str], sig: int = signal.SIGTERM) -> tuple[int, s
         proc.kill()
         out, err = proc.communicate()
     return proc.returncode, out, err
+
+
+ECU_PERTURBED_START = ["--set", "observer.theta0=[5.0,9.0]", "--set",
+                       "observer.d0_n_s_per_m=4500.0"]
+
+
+@contextmanager
+def hub_plant_and_ecu(on_hub: Callable[[int], None] | None = None
+                      ) -> Iterator[tuple[int, list[str], list[subprocess.Popen[str]]]]:
+    """A hub on a free port, then a plant and an ECU (perturbed observer start) on it:
+    (port, the bus options, the node processes, to which a test may add its own). ``on_hub``
+    runs with the port before the nodes start (a client that must hear their claims).
+    Every process is stopped at the end, the hub last."""
+    port = free_port()
+    bus = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
+    hub = start("-m", "sim_bus", "hub", "--port", str(port))
+    procs: list[subprocess.Popen[str]] = []
+    try:
+        wait_for_port("127.0.0.1", port, 10)
+        if on_hub is not None:
+            on_hub(port)
+        procs.append(start("-m", "sim_bus", "plant", *bus, "--no-realtime"))
+        procs.append(start("-m", "ecu", *bus, "--no-realtime", *ECU_PERTURBED_START))
+        yield port, bus, procs
+    finally:
+        for proc in procs:
+            stop(proc)
+        stop(hub, signal.SIGINT)
 
 
 @pytest.fixture(params=["hub", "vcan"])
@@ -350,25 +379,21 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
     stock client sees one ECU only: one Address Claimed from 0x20, and ValveCommand frames
     with one alive-counter sequence (a second sender answering the same samples would
     repeat each counter). The listen-only ECU's runner sent 0 frames; it printed its agreement."""
-    port = free_port()
-    bus = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
-    hub = start("-m", "sim_bus", "hub", "--port", str(port))
-    procs: list[subprocess.Popen[str]] = []
-    try:
-        wait_for_port("127.0.0.1", port, 10)
+    heard: list[can.Message] = []
+    clients: list[tuple[can.BusABC, can.Notifier]] = []
+
+    def listen(port: int) -> None:  # before the nodes: it must hear their claims
         client = can.Bus(interface="socketcand", channel="clutch", host="127.0.0.1", port=port,
                          tcp_tune=True)
-        heard: list[can.Message] = []
-        notifier = can.Notifier(client, [heard.append])
-        procs.append(start("-m", "sim_bus", "plant", *bus, "--no-realtime"))
-        procs.append(start("-m", "ecu", *bus, "--no-realtime", "--set",
-                           "observer.theta0=[5.0,9.0]", "--set", "observer.d0_n_s_per_m=4500.0"))
+        clients.append((client, can.Notifier(client, [heard.append])))
+
+    with hub_plant_and_ecu(listen) as (_, bus, procs):
         listen_json, listen_err = tmp_path / "listen.json", tmp_path / "listen.err"
         with listen_err.open("w") as err_file:
             listener = subprocess.Popen(
                 [sys.executable, "-m", "ecu", *bus, "--no-realtime", "--listen-only",
                  "--listen-log", str(tmp_path / "listen.log"), "--summary-json", str(listen_json),
-                 "--set", "observer.theta0=[5.0,9.0]", "--set", "observer.d0_n_s_per_m=4500.0"],
+                 *ECU_PERTURBED_START],
                 stdout=subprocess.PIPE, stderr=err_file, text=True, stdin=subprocess.DEVNULL)
         procs.append(listener)
         deadline = time.monotonic() + 30  # its runner is serving: the scenario may start
@@ -380,12 +405,9 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
         assert run.returncode in (0, 1), run.stdout[-2000:] + run.stderr[-2000:]
         code, out, _ = stop(procs.pop())  # the listen-only ECU
         assert code == 0, listen_err.read_text()[-2000:]
-        notifier.stop()
-        client.shutdown()
-    finally:
-        for proc in procs:
-            stop(proc)
-        stop(hub, signal.SIGINT)
+        for client, notifier in clients:
+            notifier.stop()
+            client.shutdown()
     summary = json.loads(listen_json.read_text())
     assert summary["runner"]["frames_out"] == 0
     # it decided the samples of the scenario (1.3 s at 1 ms; a loaded machine starts it late)
@@ -412,15 +434,7 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
 def test_the_rig_api_tests_pass_against_the_processes_on_the_hub() -> None:
     """``tests/test_rig_api.py``'s clutch_bus tests, run by pytest with --clutch-bus against a
     hub, a plant and an ECU started here."""
-    port = free_port()
-    bus = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
-    hub = start("-m", "sim_bus", "hub", "--port", str(port))
-    procs: list[subprocess.Popen[str]] = []
-    try:
-        wait_for_port("127.0.0.1", port, 10)
-        procs.append(start("-m", "sim_bus", "plant", *bus, "--no-realtime"))
-        procs.append(start("-m", "ecu", *bus, "--no-realtime", "--set",
-                           "observer.theta0=[5.0,9.0]", "--set", "observer.d0_n_s_per_m=4500.0"))
+    with hub_plant_and_ecu() as (port, _, _):
         test_file = Path(__file__).resolve().parent / "test_rig_api.py"
         out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                               str(test_file), "-m", "clutch_bus",
@@ -428,10 +442,6 @@ def test_the_rig_api_tests_pass_against_the_processes_on_the_hub() -> None:
                              capture_output=True, text=True, timeout=180)
         assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
         assert "1 passed" in out.stdout and "deselected" in out.stdout, out.stdout[-1000:]
-    finally:
-        for proc in procs:
-            stop(proc)
-        stop(hub, signal.SIGINT)
 
 
 def test_a_real_time_demo_log_replays_to_the_ecus_valve_commands(tmp_path: Path) -> None:

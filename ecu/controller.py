@@ -92,9 +92,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
+from ecu import kernels as kn
+from ecu.jit import njit
 from ecu.params import ParameterSet
 from ecu.physics import ActuatorPhysics
 
@@ -130,8 +133,7 @@ class ControllerInput:
     exhaust_horizon_s: float
 
 
-@dataclass(frozen=True)
-class ControllerOutput:
+class ControllerOutput(NamedTuple):
     supply: bool
     exhaust: bool
     mode: Mode
@@ -139,176 +141,271 @@ class ControllerOutput:
     x3_ref_j: float  # x3*
 
 
+# The controller's settings vector (``cc``), from ``ControllerParams``:
+PRECISE_LO, PRECISE_HI, HOLD_ENTER, HOLD_EXIT, RELAXED_HOLD_ENTER, RELAXED_HOLD_EXIT = range(6)
+OMEGA1_POSITION, OMEGA1_VELOCITY, REST_SPEED, DEADBAND, ANTICIPATION, NUDGE_SAMPLES = range(6, 12)
+DETUNE_FACTOR, DETUNE_REVERSALS, STIFFNESS_RATIO, ALPHA2, LAMBDA2, HOLD_TRACKS = range(12, 18)
+PULSE_S = 18
+N_SETTINGS = 19
+# ... and its memory (``cs``): the mode, the last target (NaN: none), the samples since the
+# last pulse, the last valve direction (+1 supply, -1 exhaust), the reversals since the last
+# new target, and HOLD's A_B·p̂_B + A_0·P_0 at entry and the air its pulses moved since
+MODE, LAST_TARGET, SINCE_PULSE, LAST_DIRECTION, REVERSALS, HOLD_BACK_FORCE, HOLD_AIR = range(7)
+N_MEMORY = 7
+_OFF, _HOLD, _W1, _W2 = 0, 1, 2, 3
+
+
+@njit
+def back_force(c: np.ndarray, p_b: float) -> float:
+    """Force of chamber B and the rod side: A_B·p_B + A_0·P_0 [N] (= A_A·P_0 at p_B = P_0)."""
+    return c[kn.AREA_B] * p_b + c[kn.AREA_ROD] * c[kn.P_0]
+
+
+@njit
+def volume_a(c: np.ndarray, y: float) -> float:
+    """V_A(y) = V_A0 + A_A·y [m³]."""
+    return c[kn.V_A0] + c[kn.AREA_A] * y
+
+
+@njit
+def x3_reference(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
+                 theta: np.ndarray, target: float, p_b: float) -> float:
+    """x3* = V_A(x1*)·(φ(x1*)ᵀθ̂ + A_B·p̂_B + A_0·P_0)/A_A [J]."""
+    force = kn.load_force(kinds, gains, rates, theta, target) + back_force(c, p_b)
+    return volume_a(c, target) * force / c[kn.AREA_A]
+
+
+@njit
+def natural_stiffness(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
+                      theta: np.ndarray, target: float, p_b: float) -> float:
+    """The actuator's own stiffness at the target with the valves closed [N/m]:
+    d(φᵀθ̂)/dy + A_A²·p_A*/V_A(x1*) (load slope plus the closed chamber's isothermal air
+    spring, p_A* the pressure that holds the target)."""
+    dy = 1e-5
+    slope = (kn.load_force(kinds, gains, rates, theta, target + dy)
+             - kn.load_force(kinds, gains, rates, theta, target - dy)) / (2 * dy)
+    p_hold = (kn.load_force(kinds, gains, rates, theta, target) + back_force(c, p_b)) / c[kn.AREA_A]
+    return slope + c[kn.AREA_A] * c[kn.AREA_A] * p_hold / volume_a(c, target)
+
+
+@njit
+def backstepping_gain(c: np.ndarray, cc: np.ndarray, kinds: np.ndarray, gains: np.ndarray,
+                      rates: np.ndarray, theta: np.ndarray, target: float, d: float,
+                      p_b: float) -> float:
+    """k [1/s] with D̂·k + M·k² = stiffness_ratio · natural stiffness at the target."""
+    m = c[kn.MASS]
+    stiffness = cc[STIFFNESS_RATIO] * max(
+        natural_stiffness(c, kinds, gains, rates, theta, target, p_b), 1e3)
+    return (-d + math.sqrt(d * d + 4.0 * m * stiffness)) / (2.0 * m)
+
+
+@njit
+def xi3(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
+        theta: np.ndarray, x1: float, x2: float, x3: float, target: float, d: float,
+        p_b: float, k: float) -> float:
+    """ξ3 of eq. (14c), physical sign, chamber B at p̂_B, backstepping gain k [J]."""
+    xi1 = x1 - target
+    xi2 = x2 + k * xi1
+    force = (kn.load_force(kinds, gains, rates, theta, x1) - d * k * xi1 + back_force(c, p_b)
+             - c[kn.MASS] * k * xi2)
+    return x3 - volume_a(c, x1) / c[kn.AREA_A] * force
+
+
+@njit
+def _hold(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, target: float, x1: float,
+          p_b: float, pulse_in: float, pulse_out: float,
+          x3_ref: float) -> tuple[bool, bool, int, float, float]:
+    """HOLD: valves closed, but for the pulses that keep the net air force where it was
+    on entering HOLD while chamber B relaxes through its vent (``hold_tracks_back_pressure``):
+    Δx3 = V_A(x1)·Δ(A_B·p̂_B)/A_A is the air chamber A must gain (lose, as p_B falls
+    after a rising stroke) to keep A_A·p_A - A_B·p_B; one 1 ms pulse whenever the air
+    still due (counted when commanded) is a whole pulse or more. Only for targets outside
+    the precise area, where the long strokes end and chamber B has most to relax, and
+    where one pulse (~0.2 mm at 12 mm) is well inside the relaxed 0.5 mm band; inside the
+    area a pulse moves the piston by a good part of the 0.2 mm band. Not at an end stop
+    (a release to 0 mm: B recovering from below P_0 would ask for supply)."""
+    supply = exhaust = False
+    precise = cc[PRECISE_LO] <= target <= cc[PRECISE_HI]
+    # at an end stop the stop holds the piston: nothing to keep in balance
+    free = cc[RELAXED_HOLD_EXIT] < target < c[kn.STROKE] - cc[RELAXED_HOLD_EXIT]
+    if cc[HOLD_TRACKS] != 0.0 and not precise and free:
+        due = volume_a(c, x1) / c[kn.AREA_A] * (back_force(c, p_b) - cs[HOLD_BACK_FORCE])
+        pending = due - cs[HOLD_AIR]
+        if pending < -cc[DEADBAND] * pulse_out * 2:
+            exhaust = True
+            cs[HOLD_AIR] -= pulse_out
+        elif pending > cc[DEADBAND] * pulse_in * 2:
+            supply = True
+            cs[HOLD_AIR] += pulse_in
+    return supply, exhaust, _HOLD, 0.0, x3_ref
+
+
+@njit
+def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
+           gains: np.ndarray, rates: np.ndarray, theta: np.ndarray, target: float,
+           enabled: bool, x1: float, x2: float, ydot: float, x3: float, p_a: float,
+           p_b: float, d: float, committed_supply: float, committed_exhaust: float,
+           supply_horizon_s: float, exhaust_horizon_s: float
+           ) -> tuple[bool, bool, int, float, float]:
+    """One decision of eq. (11)-(14) with the choices of the module docstring:
+    (supply, exhaust, mode, ξ3 at the supply horizon, x3*). c: the actuator's constants
+    (``ecu.kernels``), cc the settings, cs the memory (updated), φ's basis and θ̂; the
+    inputs as ``ControllerInput``, SI units."""
+    x3_ref = x3_reference(c, kinds, gains, rates, theta, target, p_b)
+    if not enabled:
+        cs[MODE] = _OFF
+        cs[LAST_TARGET] = math.nan
+        return False, False, _OFF, 0.0, x3_ref
+    new_target = math.isnan(cs[LAST_TARGET]) or abs(target - cs[LAST_TARGET]) > 1e-7
+    cs[LAST_TARGET] = target
+    if new_target:
+        cs[REVERSALS] = 0.0
+        cs[LAST_DIRECTION] = 0.0
+    error = abs(x1 - target)
+    if cc[PRECISE_LO] <= target <= cc[PRECISE_HI]:
+        hold_enter, hold_exit = cc[HOLD_ENTER], cc[HOLD_EXIT]
+    else:
+        hold_enter, hold_exit = cc[RELAXED_HOLD_ENTER], cc[RELAXED_HOLD_EXIT]
+    pulse_in = c[kn.RT] * kn.orifice_flow(c, kn.SUPPLY, c[kn.P_S], p_a) * cc[PULSE_S]
+    pulse_out = c[kn.RT] * kn.orifice_flow(c, kn.EXHAUST, p_a, c[kn.P_0]) * cc[PULSE_S]
+    if cs[MODE] == _HOLD and not new_target and error <= hold_exit:
+        return _hold(c, cc, cs, target, x1, p_b, pulse_in, pulse_out, x3_ref)
+    at_rest = abs(ydot) < cc[REST_SPEED]
+    if error < hold_enter and at_rest:
+        cs[MODE] = _HOLD
+        cs[HOLD_BACK_FORCE] = back_force(c, p_b)
+        cs[HOLD_AIR] = 0.0
+        return False, False, _HOLD, 0.0, x3_ref
+
+    x3_s = x3 + committed_supply
+    x3_e = x3 + committed_exhaust
+    # the predicted positions stay within the end stops (a piston cannot pass them)
+    stroke = c[kn.STROKE]
+    x1_s = min(max(x1 + x2 * supply_horizon_s, 0.0), stroke)
+    x1_e = min(max(x1 + x2 * exhaust_horizon_s, 0.0), stroke)
+    in_omega1 = abs(x1 - target) < cc[OMEGA1_POSITION] and abs(x2) < cc[OMEGA1_VELOCITY]
+    if in_omega1:
+        cs[MODE] = _W1
+        # k, detuned by detune_factor after every detune_reversals reversals
+        k = (backstepping_gain(c, cc, kinds, gains, rates, theta, target, d, p_b)
+             * cc[DETUNE_FACTOR] ** math.floor(cs[REVERSALS] / cc[DETUNE_REVERSALS]))
+        xi3_s = xi3(c, kinds, gains, rates, theta, x1_s, x2, x3_s, target, d, p_b, k)
+        xi3_e = xi3(c, kinds, gains, rates, theta, x1_e, x2, x3_e, target, d, p_b, k)
+    else:
+        cs[MODE] = _W2
+        log_ratio_s = math.log(volume_a(c, x1_s) / volume_a(c, target))
+        log_ratio_e = math.log(volume_a(c, x1_e) / volume_a(c, target))
+        alpha_over_m = cc[ALPHA2] / c[kn.MASS]
+        xi3_s = (cc[LAMBDA2] * (x3_s - x3_ref) - alpha_over_m * log_ratio_s) / cc[LAMBDA2]
+        xi3_e = (cc[LAMBDA2] * (x3_e - x3_ref) - alpha_over_m * log_ratio_e) / cc[LAMBDA2]
+    supply = xi3_s < -cc[DEADBAND] * pulse_in
+    exhaust = not supply and xi3_e > cc[DEADBAND] * pulse_out
+    # a valve that moves the piston away from the target is only right when the piston
+    # would otherwise overshoot it: with the coasting position still short of the band,
+    # such a command comes from the load model's error, not from a control need
+    coast = x1 + ydot * cc[ANTICIPATION]
+    supply = supply and coast < target - hold_enter
+    exhaust = exhaust and coast > target + hold_enter
+    if (in_omega1 and not supply and not exhaust and abs(coast - target) > hold_exit
+            and cs[SINCE_PULSE] >= cc[NUDGE_SAMPLES]
+            and committed_supply == 0.0 and committed_exhaust == 0.0):
+        # not going to reach the band although ξ3 ~ 0: the model is off (or friction
+        # holds the piston); position feedback with one small pulse towards the target
+        supply = coast < target
+        exhaust = not supply
+    cs[SINCE_PULSE] = 0.0 if (supply or exhaust) else cs[SINCE_PULSE] + 1.0
+    direction = 1.0 if supply else -1.0 if exhaust else 0.0
+    if direction != 0.0 and cs[LAST_DIRECTION] != 0.0 and direction != cs[LAST_DIRECTION]:
+        cs[REVERSALS] += 1.0
+    if direction != 0.0:
+        cs[LAST_DIRECTION] = direction
+    return supply, exhaust, int(cs[MODE]), xi3_s, x3_ref
+
+
 class SwitchedController:
-    """Eq. (11)-(14) with the choices listed in the module docstring."""
+    """Eq. (11)-(14) with the choices listed in the module docstring (``decide``; this
+    object holds its settings and memory)."""
 
     def __init__(self, params: ParameterSet) -> None:
         self.c = params.controller
         self.physics = ActuatorPhysics(params.actuator, params.load)
         self.pulse_s = params.sensor.sample_period_s
-        self.mode = Mode.OFF
-        self._target_m: float | None = None
-        self._samples_since_pulse = 0
-        self._nudge_samples = max(1, round(self.c.nudge_interval_s / self.pulse_s))
-        self._last_direction = 0
-        self._reversals = 0
-        self._hold_back_force_n = 0.0   # A_B·p̂_B + A_0·P_0 when HOLD was entered
-        self._hold_air_sent_j = 0.0     # air the HOLD pulses moved since (+ in, - out)
+        c = self.c
+        cc = np.zeros(N_SETTINGS)
+        cc[PRECISE_LO], cc[PRECISE_HI] = c.precise_area_m
+        cc[HOLD_ENTER], cc[HOLD_EXIT] = c.hold_enter_m, c.hold_exit_m
+        cc[RELAXED_HOLD_ENTER], cc[RELAXED_HOLD_EXIT] = c.relaxed_hold_enter_m, c.relaxed_hold_exit_m
+        cc[OMEGA1_POSITION], cc[OMEGA1_VELOCITY] = c.omega1_position_m, c.omega1_velocity_m_s
+        cc[REST_SPEED], cc[DEADBAND] = c.rest_speed_m_s, c.pulse_deadband_fraction
+        cc[ANTICIPATION] = c.anticipation_s
+        cc[NUDGE_SAMPLES] = max(1, round(c.nudge_interval_s / self.pulse_s))
+        cc[DETUNE_FACTOR], cc[DETUNE_REVERSALS] = c.detune_factor, c.detune_reversals
+        cc[STIFFNESS_RATIO], cc[ALPHA2], cc[LAMBDA2] = c.stiffness_ratio, c.alpha2_j_kg, c.lambda2
+        cc[HOLD_TRACKS], cc[PULSE_S] = float(c.hold_tracks_back_pressure), self.pulse_s
+        self.settings = cc
+        self.memory = np.zeros(N_MEMORY)
+        self.reset()
 
     def reset(self) -> None:
-        self.mode = Mode.OFF
-        self._target_m = None
-        self._samples_since_pulse = 0
-        self._last_direction = 0
-        self._reversals = 0
+        m = self.memory
+        m[MODE], m[LAST_TARGET], m[SINCE_PULSE] = _OFF, math.nan, 0.0
+        m[LAST_DIRECTION] = m[REVERSALS] = 0.0
+
+    @property
+    def mode(self) -> Mode:
+        return Mode(int(self.memory[MODE]))
 
     @property
     def gain_scale(self) -> float:
         """k is multiplied by detune_factor after every detune_reversals supply <-> exhaust
         reversals since the last new target (a limit cycle lowers its own loop gain)."""
-        return float(self.c.detune_factor ** (self._reversals // self.c.detune_reversals))
+        return float(self.c.detune_factor ** (int(self.memory[REVERSALS]) // self.c.detune_reversals))
+
+    def _basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.physics.load.kernel_basis
 
     def back_force_n(self, p_b_pa: float) -> float:
-        """Force of chamber B and the rod side: A_B·p_B + A_0·P_0 [N] (= A_A·P_0 at p_B = P_0)."""
-        a = self.physics.p
-        return a.area_b_m2 * p_b_pa + a.area_rod_m2 * a.ambient_pressure_pa
+        """A_B·p_B + A_0·P_0 [N]."""
+        return float(back_force(self.physics.constants, p_b_pa))
 
     def x3_ref_j(self, target_m: float, theta: tuple[float, ...] | np.ndarray, p_b_pa: float) -> float:
-        """x3* = V_A(x1*)·(φ(x1*)ᵀθ̂ + A_B·p̂_B + A_0·P_0)/A_A [J]."""
-        ph = self.physics
-        force = ph.load.force(target_m, theta) + self.back_force_n(p_b_pa)
-        return ph.volume_a(target_m) * force / ph.p.area_a_m2
+        """x3* [J] (``x3_reference``)."""
+        return float(x3_reference(self.physics.constants, *self._basis(),
+                                  np.asarray(theta, dtype=float), target_m, p_b_pa))
 
     def natural_stiffness_n_per_m(self, target_m: float, theta: tuple[float, ...] | np.ndarray,
                                   p_b_pa: float) -> float:
-        """The actuator's own stiffness at the target with the valves closed [N/m]:
-        d(φᵀθ̂)/dy + A_A²·p_A*/V_A(x1*) (load slope plus the closed chamber's isothermal air
-        spring, p_A* the pressure that holds the target)."""
-        ph = self.physics
-        a = ph.p
-        dy = 1e-5
-        slope = (ph.load.force(target_m + dy, theta) - ph.load.force(target_m - dy, theta)) / (2 * dy)
-        p_hold = (ph.load.force(target_m, theta) + self.back_force_n(p_b_pa)) / a.area_a_m2
-        return slope + a.area_a_m2**2 * p_hold / ph.volume_a(target_m)
+        """The actuator's own stiffness at the target with the valves closed [N/m]."""
+        return float(natural_stiffness(self.physics.constants, *self._basis(),
+                                       np.asarray(theta, dtype=float), target_m, p_b_pa))
 
     def gain_k(self, target_m: float, theta: tuple[float, ...] | np.ndarray, d: float,
                p_b_pa: float) -> float:
-        """k [1/s] with D̂·k + M·k² = stiffness_ratio · natural stiffness at the target."""
-        m = self.physics.p.mass_kg
-        stiffness = self.c.stiffness_ratio * max(
-            self.natural_stiffness_n_per_m(target_m, theta, p_b_pa), 1e3)
-        return (-d + math.sqrt(d * d + 4.0 * m * stiffness)) / (2.0 * m)
+        """k [1/s] (``backstepping_gain``)."""
+        return float(backstepping_gain(self.physics.constants, self.settings, *self._basis(),
+                                       np.asarray(theta, dtype=float), target_m, d, p_b_pa))
 
     def xi3_j(self, x1: float, x2: float, x3: float, target_m: float,
               theta: tuple[float, ...] | np.ndarray, d: float, p_b_pa: float, k: float) -> float:
-        """ξ3 of eq. (14c), physical sign, chamber B at p̂_B, backstepping gain k [J]."""
-        ph = self.physics
-        a = ph.p
-        xi1 = x1 - target_m
-        xi2 = x2 + k * xi1
-        force = (ph.load.force(x1, theta) - d * k * xi1 + self.back_force_n(p_b_pa)
-                 - a.mass_kg * k * xi2)
-        return x3 - ph.volume_a(x1) / a.area_a_m2 * force
+        """ξ3 [J] (``xi3``)."""
+        return float(xi3(self.physics.constants, *self._basis(), np.asarray(theta, dtype=float),
+                         x1, x2, x3, target_m, d, p_b_pa, k))
 
-    def _hold(self, u: ControllerInput, pulse_in: float, pulse_out: float,
-              x3_ref: float) -> ControllerOutput:
-        """HOLD: valves closed, but for the pulses that keep the net air force where it was
-        on entering HOLD while chamber B relaxes through its vent (``hold_tracks_back_pressure``):
-        Δx3 = V_A(x1)·Δ(A_B·p̂_B)/A_A is the air chamber A must gain (lose, as p_B falls
-        after a rising stroke) to keep A_A·p_A - A_B·p_B; one 1 ms pulse whenever the air
-        still due (counted when commanded) is a whole pulse or more. Only for targets outside
-        the precise area, where the long strokes end and chamber B has most to relax, and
-        where one pulse (~0.2 mm at 12 mm) is well inside the relaxed 0.5 mm band; inside the
-        area a pulse moves the piston by a good part of the 0.2 mm band. Not at an end stop
-        (a release to 0 mm: B recovering from below P_0 would ask for supply)."""
-        c, ph = self.c, self.physics
-        supply = exhaust = False
-        precise = c.precise_area_m[0] <= u.target_m <= c.precise_area_m[1]
-        # at an end stop the stop holds the piston: nothing to keep in balance
-        free = c.relaxed_hold_exit_m < u.target_m < ph.p.stroke_m - c.relaxed_hold_exit_m
-        if c.hold_tracks_back_pressure and not precise and free:
-            due = (ph.volume_a(u.x1_m) / ph.p.area_a_m2
-                   * (self.back_force_n(u.p_b_pa) - self._hold_back_force_n))
-            pending = due - self._hold_air_sent_j
-            if pending < -c.pulse_deadband_fraction * pulse_out * 2:
-                exhaust = True
-                self._hold_air_sent_j -= pulse_out
-            elif pending > c.pulse_deadband_fraction * pulse_in * 2:
-                supply = True
-                self._hold_air_sent_j += pulse_in
-        return ControllerOutput(supply, exhaust, Mode.HOLD, 0.0, x3_ref)
+    def decide(self, target_m: float, enabled: bool, x1_m: float, x2_m_s: float,
+               ydot_m_s: float, x3_j: float, p_a_pa: float, p_b_pa: float, theta: np.ndarray,
+               d_n_s_per_m: float, committed_supply_j: float, committed_exhaust_j: float,
+               supply_horizon_s: float, exhaust_horizon_s: float) -> ControllerOutput:
+        """One decision (``decide``), the inputs as ``ControllerInput``; θ̂ a float array."""
+        b = self.physics.load.kernel_basis
+        supply, exhaust, mode, xi3_s, x3_ref = decide(
+            self.physics.constants, self.settings, self.memory, b.kinds, b.gains, b.rates, theta,
+            target_m, enabled, x1_m, x2_m_s, ydot_m_s, x3_j, p_a_pa, p_b_pa, d_n_s_per_m,
+            committed_supply_j, committed_exhaust_j, supply_horizon_s, exhaust_horizon_s)
+        return ControllerOutput(bool(supply), bool(exhaust), Mode(mode), float(xi3_s),
+                                float(x3_ref))
 
     def __call__(self, u: ControllerInput) -> ControllerOutput:
-        c, ph = self.c, self.physics
-        theta = np.asarray(u.theta, dtype=float)  # once: every load evaluation below uses it
-        x3_ref = self.x3_ref_j(u.target_m, theta, u.p_b_pa)
-        if not u.enabled:
-            self.mode = Mode.OFF
-            self._target_m = None
-            return ControllerOutput(False, False, Mode.OFF, 0.0, x3_ref)
-        new_target = self._target_m is None or abs(u.target_m - self._target_m) > 1e-7
-        self._target_m = u.target_m
-        if new_target:
-            self._reversals = 0
-            self._last_direction = 0
-        error = abs(u.x1_m - u.target_m)
-        if c.precise_area_m[0] <= u.target_m <= c.precise_area_m[1]:
-            hold_enter, hold_exit = c.hold_enter_m, c.hold_exit_m
-        else:
-            hold_enter, hold_exit = c.relaxed_hold_enter_m, c.relaxed_hold_exit_m
-        a = ph.p
-        pulse_in = ph.rt * ph.supply(a.supply_pressure_pa, u.p_a_pa) * self.pulse_s
-        pulse_out = ph.rt * ph.exhaust(u.p_a_pa, a.ambient_pressure_pa) * self.pulse_s
-        if self.mode == Mode.HOLD and not new_target and error <= hold_exit:
-            return self._hold(u, pulse_in, pulse_out, x3_ref)
-        at_rest = abs(u.ydot_m_s) < c.rest_speed_m_s
-        if error < hold_enter and at_rest:
-            self.mode = Mode.HOLD
-            self._hold_back_force_n = self.back_force_n(u.p_b_pa)
-            self._hold_air_sent_j = 0.0
-            return ControllerOutput(False, False, Mode.HOLD, 0.0, x3_ref)
-
-        x3_s = u.x3_j + u.committed_supply_j
-        x3_e = u.x3_j + u.committed_exhaust_j
-        # the predicted positions stay within the end stops (a piston cannot pass them)
-        stroke = a.stroke_m
-        x1_s = min(max(u.x1_m + u.x2_m_s * u.supply_horizon_s, 0.0), stroke)
-        x1_e = min(max(u.x1_m + u.x2_m_s * u.exhaust_horizon_s, 0.0), stroke)
-        in_omega1 = (abs(u.x1_m - u.target_m) < c.omega1_position_m
-                     and abs(u.x2_m_s) < c.omega1_velocity_m_s)
-        if in_omega1:
-            self.mode = Mode.W1
-            k = self.gain_k(u.target_m, theta, u.d_n_s_per_m, u.p_b_pa) * self.gain_scale
-            xi3_s = self.xi3_j(x1_s, u.x2_m_s, x3_s, u.target_m, theta, u.d_n_s_per_m,
-                               u.p_b_pa, k)
-            xi3_e = self.xi3_j(x1_e, u.x2_m_s, x3_e, u.target_m, theta, u.d_n_s_per_m,
-                               u.p_b_pa, k)
-        else:
-            self.mode = Mode.W2
-            log_ratio_s = math.log(ph.volume_a(x1_s) / ph.volume_a(u.target_m))
-            log_ratio_e = math.log(ph.volume_a(x1_e) / ph.volume_a(u.target_m))
-            alpha_over_m = c.alpha2_j_kg / a.mass_kg
-            xi3_s = (c.lambda2 * (x3_s - x3_ref) - alpha_over_m * log_ratio_s) / c.lambda2
-            xi3_e = (c.lambda2 * (x3_e - x3_ref) - alpha_over_m * log_ratio_e) / c.lambda2
-        supply = xi3_s < -c.pulse_deadband_fraction * pulse_in
-        exhaust = not supply and xi3_e > c.pulse_deadband_fraction * pulse_out
-        # a valve that moves the piston away from the target is only right when the piston
-        # would otherwise overshoot it: with the coasting position still short of the band,
-        # such a command comes from the load model's error, not from a control need
-        coast_m = u.x1_m + u.ydot_m_s * c.anticipation_s
-        supply = supply and coast_m < u.target_m - hold_enter
-        exhaust = exhaust and coast_m > u.target_m + hold_enter
-        if (in_omega1 and not supply and not exhaust and abs(coast_m - u.target_m) > hold_exit
-                and self._samples_since_pulse >= self._nudge_samples
-                and u.committed_supply_j == 0.0 and u.committed_exhaust_j == 0.0):
-            # not going to reach the band although ξ3 ~ 0: the model is off (or friction
-            # holds the piston); position feedback with one small pulse towards the target
-            supply = coast_m < u.target_m
-            exhaust = not supply
-        self._samples_since_pulse = 0 if (supply or exhaust) else self._samples_since_pulse + 1
-        direction = 1 if supply else -1 if exhaust else 0
-        if direction and self._last_direction and direction != self._last_direction:
-            self._reversals += 1
-        if direction:
-            self._last_direction = direction
-        return ControllerOutput(supply, exhaust, self.mode, xi3_s, x3_ref)
+        return self.decide(u.target_m, u.enabled, u.x1_m, u.x2_m_s, u.ydot_m_s, u.x3_j,
+                           u.p_a_pa, u.p_b_pa, np.asarray(u.theta, dtype=float),
+                           u.d_n_s_per_m, u.committed_supply_j, u.committed_exhaust_j,
+                           u.supply_horizon_s, u.exhaust_horizon_s)

@@ -25,9 +25,12 @@ from enum import StrEnum
 
 import numpy as np
 
-from ecu.controller import ControllerInput, ControllerOutput, Mode, SwitchedController
+from ecu import kernels
+from ecu.controller import ControllerOutput, Mode, SwitchedController, decide
+from ecu.jit import njit
 from ecu.observer import AdaptiveObserver
 from ecu.params import ParameterSet, SafetyParams
+from ecu.valves import queue_command
 
 
 class Feedback(StrEnum):
@@ -50,6 +53,40 @@ class EcuEstimates:
     d_n_s_per_m: float
 
 
+@njit
+def sample_step(x: np.ndarray, theta: np.ndarray, s: np.ndarray, cfg: np.ndarray,
+                c: np.ndarray, g: np.ndarray, g_area: np.ndarray, kinds: np.ndarray,
+                gains: np.ndarray, rates: np.ndarray, phi_y: np.ndarray, q_due: np.ndarray,
+                q_value: np.ndarray, q_state: np.ndarray, cc: np.ndarray, cs: np.ndarray,
+                theta0: np.ndarray, d0: float, horizons: np.ndarray, y: float, tick: int,
+                slots: int, command_tick: int, target: float, enabled: bool,
+                use_pressure: bool, p_a_measured: float) -> tuple[bool, bool, int, float, float]:
+    """Steps 1-3 of the module docstring in one compiled call: the observer's update
+    (``kernels.observer_update``), the controller's decision (``controller.decide``) with
+    the air the sent commands still move over each valve's horizon, and the decision into
+    the observer's valve delay line at ``command_tick``. The arrays are the observer's
+    (x, θ̂, scalars, settings, gains, φ, delay line) and the controller's (settings,
+    memory); horizons = [supply ticks, exhaust ticks, supply s, exhaust s]."""
+    kernels.observer_update(x, theta, s, cfg, c, g, g_area, kinds, gains, rates, phi_y,
+                            q_due, q_value, q_state, y, tick, slots)
+    now = tick + int(cfg[kernels.CFG_SAMPLE_TICKS])
+    dt = cfg[kernels.CFG_DT]
+    v_a = c[kernels.V_A0] + c[kernels.AREA_A] * y
+    p_b = x[4] * c[kernels.RT] / (c[kernels.V_B0] - c[kernels.AREA_B] * y)
+    if use_pressure:
+        p_a, x2, x3, th, d = p_a_measured, s[kernels.S_YDOT], p_a_measured * v_a, theta0, d0
+    else:
+        p_a, x2, x3, th, d = x[3] * c[kernels.RT] / v_a, x[1], x[3] * c[kernels.RT], theta, x[5]
+    committed_supply = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
+                                             int(horizons[0]), dt)
+    committed_exhaust = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
+                                              int(horizons[1]), dt)
+    out = decide(c, cc, cs, kinds, gains, rates, th, target, enabled, y, x2, s[kernels.S_YDOT],
+                 x3, p_a, p_b, d, committed_supply, committed_exhaust, horizons[2], horizons[3])
+    queue_command(q_due, q_value, q_state, command_tick, out[0], out[1], 0, 0)
+    return out
+
+
 class EcuCore:
     """Observer + controller, advanced one position sample at a time."""
 
@@ -59,15 +96,19 @@ class EcuCore:
         self.feedback = Feedback(feedback)
         self.theta0 = tuple(params.observer.theta0 if theta0 is None else theta0)
         self.d0 = params.observer.d0_n_s_per_m if d0 is None else d0
+        self._theta0_array = np.array(self.theta0, dtype=float)
         self.observer = AdaptiveObserver(params, 0.0, self.theta0, self.d0)
         self.controller = SwitchedController(params)
         self.sample_ticks = self.observer.sample_ticks
         self.sample_period_s = params.sensor.sample_period_s
         h = params.simulation.integration_step_s
-        self._supply_horizon_ticks = self.observer.valves.supply_delay_ticks - self.sample_ticks
-        self._exhaust_horizon_ticks = self.observer.valves.exhaust_delay_ticks - self.sample_ticks
-        self._supply_horizon_s = self.observer.valves.supply_delay_ticks * h
-        self._exhaust_horizon_s = self.observer.valves.exhaust_delay_ticks * h
+        # each valve's horizon: from one sample period on (when a new command is decided for)
+        # to when it can act, [ticks, ticks, s, s]
+        line = self.observer.valves
+        self._horizons = np.array([line.supply_delay_ticks - self.sample_ticks,
+                                   line.exhaust_delay_ticks - self.sample_ticks,
+                                   line.supply_delay_ticks * h, line.exhaust_delay_ticks * h],
+                                  dtype=float)
         self.started = False
         self.target_m = 0.0
         self.enabled = False
@@ -98,28 +139,20 @@ class EcuCore:
             obs.reset(y_measured_m, tick, list(self.theta0), self.d0)
             self.started = True
             slots = 1
-        obs.update(y_measured_m, tick, slots)
-        now = tick + self.sample_ticks
-        if self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None:
-            p_a = p_a_measured_pa
-            x2 = obs.ydot_m_s
-            x3 = p_a * obs.physics.volume_a(y_measured_m)
-            theta: tuple[float, ...] | np.ndarray = self.theta0
-            d = self.d0
-        else:
-            p_a = obs.p_a_pa
-            x2 = obs.state.v_m_s
-            x3 = obs.x3_j
-            theta, d = obs.state.theta, obs.state.d_n_s_per_m  # the live θ̂ (read only)
-        out = self.controller(ControllerInput(
-            target_m=self.target_m, enabled=self.enabled, x1_m=y_measured_m, x2_m_s=x2,
-            ydot_m_s=obs.ydot_m_s,
-            x3_j=x3, p_a_pa=p_a, p_b_pa=obs.p_b_pa, theta=theta, d_n_s_per_m=d,
-            committed_supply_j=obs.committed_air_j(now, self._supply_horizon_ticks),
-            committed_exhaust_j=obs.committed_air_j(now, self._exhaust_horizon_ticks),
-            supply_horizon_s=self._supply_horizon_s, exhaust_horizon_s=self._exhaust_horizon_s,
-        ))
-        obs.command(tick if command_tick is None else command_tick, out.supply, out.exhaust)
+        x, theta = obs.state.x, obs.state.theta
+        q = obs.valves.queue
+        basis = obs.physics.load.kernel_basis
+        ctrl = self.controller
+        use_pressure = self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None
+        supply, exhaust, mode, xi3_s, x3_ref = sample_step(
+            x, theta, obs.scalars, obs.settings, obs.physics.constants, obs.gains,
+            obs.gains_area, basis.kinds, basis.gains, basis.rates, obs.phi, q.due, q.value,
+            q.state, ctrl.settings, ctrl.memory, self._theta0_array, self.d0, self._horizons,
+            y_measured_m, tick, slots, tick if command_tick is None else command_tick,
+            self.target_m, self.enabled, use_pressure,
+            p_a_measured_pa if p_a_measured_pa is not None else 0.0)
+        out = ControllerOutput(bool(supply), bool(exhaust), Mode(mode), float(xi3_s),
+                               float(x3_ref))
         self.last = out
         return out
 
@@ -134,16 +167,11 @@ class EcuCore:
         """Why the estimates are not credible (non-finite or beyond physical bounds), or None."""
         obs = self.observer
         s = obs.state
-        # the common case first, without building the report (every sample, every run)
-        x = s.x
-        stroke = self.params.actuator.stroke_m
-        p_a, p_b = obs.p_a_pa, obs.p_b_pa
-        if (math.isfinite(float(x.sum()) + float(s.theta.sum()) + obs.ydot_m_s)
-                and -limits.estimate_margin_m <= s.y_m <= stroke + limits.estimate_margin_m
-                and abs(s.y_m - obs.y_measured_m) <= limits.max_position_error_m
-                and abs(s.v_m_s) <= limits.max_estimated_speed_m_s
-                and 0.0 < p_a <= limits.max_estimated_pressure_pa
-                and 0.0 < p_b <= limits.max_estimated_pressure_pa):
+        # the common case first, compiled, without building the report (every sample)
+        if kernels.estimates_credible(s.x, s.theta, obs.scalars, obs.physics.constants,
+                                      limits.estimate_margin_m, limits.max_position_error_m,
+                                      limits.max_estimated_speed_m_s,
+                                      limits.max_estimated_pressure_pa):
             return None
         values = {"y_hat": s.y_m, "v_hat": s.v_m_s, "z_hat": s.z, "m_a_hat": s.m_a_kg,
                   "m_b_hat": s.m_b_kg, "D_hat": s.d_n_s_per_m, "ydot": obs.ydot_m_s}

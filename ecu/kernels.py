@@ -14,6 +14,8 @@ from typing import NamedTuple
 import numpy as np
 
 from ecu.jit import njit
+from ecu.valves import OPEN as Q_OPEN
+from ecu.valves import queue_advance, queue_next_change, queue_open_ticks
 
 LINEARISATION_RATIO = 0.999
 LOAD_SATURATING_EXP, LOAD_LINEAR, LOAD_CONSTANT = 0, 1, 2
@@ -132,3 +134,90 @@ def observer_steps(x: np.ndarray, theta: np.ndarray, n: int, h: float, y: float,
         m_a = max(m_a + h * (w_v + g[L_M] / v_a * v_err), 0.0)
         m_b += h * w_r
     x[0], x[1], x[2], x[3], x[4], x[5] = yh, vh, zh, m_a, m_b, d
+
+
+# The observer's scalar state (``s``) and settings (``cfg``) vectors, beside x and θ̂:
+S_Y_MEASURED, S_YDOT, S_ADAPTING, S_TICK, S_FILTER_POSITION, S_FILTER_VELOCITY = range(6)
+N_OBSERVER_SCALARS = 6
+CFG_ALPHA, CFG_BETA_OVER_T, CFG_PERIOD, CFG_MIN_SPEED, CFG_AREA_LO, CFG_AREA_HI = range(6)
+CFG_SAMPLE_TICKS, CFG_DT = 6, 7
+N_OBSERVER_SETTINGS = 8
+
+
+@njit
+def alpha_beta_update(f: np.ndarray, alpha: float, beta_over_t: float, period_s: float,
+                      y: float, slots: int) -> float:
+    """The alpha-beta filter (``ecu.observer.AlphaBetaFilter``) on f = [position, velocity]:
+    x⁻ = x + slots·T·v;  r = y - x⁻;  x = x⁻ + α·r;  v = v + (β/T)/slots·r. Returns v."""
+    predicted = f[0] + slots * period_s * f[1]
+    residual = y - predicted
+    f[0] = predicted + alpha * residual
+    f[1] += beta_over_t / slots * residual
+    return f[1]
+
+
+@njit
+def observer_update(x: np.ndarray, theta: np.ndarray, s: np.ndarray, cfg: np.ndarray,
+                    c: np.ndarray, g: np.ndarray, g_area: np.ndarray, kinds: np.ndarray,
+                    gains: np.ndarray, rates: np.ndarray, phi_y: np.ndarray,
+                    q_due: np.ndarray, q_value: np.ndarray, q_state: np.ndarray,
+                    y: float, tick: int, slots: int) -> None:
+    """``AdaptiveObserver.update``: take the sample y [m] received at integration tick
+    ``tick`` (``slots`` sample periods after the previous one): filter ẏ, gate the
+    adaptation, and integrate eq. (8)-(10) from the tick the state stands at to
+    tick + one sample period, y and ẏ held, the valves as the delay line (q_*) has them."""
+    s[S_Y_MEASURED] = y
+    ydot = alpha_beta_update(s[S_FILTER_POSITION:S_FILTER_VELOCITY + 1], cfg[CFG_ALPHA],
+                             cfg[CFG_BETA_OVER_T], cfg[CFG_PERIOD], y, slots)
+    s[S_YDOT] = ydot
+    adapting = abs(ydot) >= cfg[CFG_MIN_SPEED]
+    s[S_ADAPTING] = 1.0 if adapting else 0.0
+    gv = g_area if cfg[CFG_AREA_LO] <= y <= cfg[CFG_AREA_HI] else g
+    load_basis_into(kinds, gains, rates, y, phi_y)
+    t = int(s[S_TICK])
+    end = tick + int(cfg[CFG_SAMPLE_TICKS])
+    while t < end:
+        queue_advance(q_due, q_value, q_state, t)
+        stop = min(end, queue_next_change(q_due, q_state, t))
+        observer_steps(x, theta, stop - t, cfg[CFG_DT], y, ydot, q_state[Q_OPEN] != 0,
+                       q_state[Q_OPEN + 1] != 0, adapting, c, gv, kinds, gains, rates, phi_y)
+        t = stop
+    s[S_TICK] = max(s[S_TICK], float(end))
+
+
+@njit
+def committed_air(x: np.ndarray, s: np.ndarray, c: np.ndarray, q_due: np.ndarray,
+                  q_value: np.ndarray, q_state: np.ndarray, tick: int, horizon_ticks: int,
+                  dt: float) -> float:
+    """Air [J of x3] the commands already sent move into chamber A over
+    [tick, tick + horizon): R·T0·(n_supply·w(P_S, p̂_A) - n_exhaust·w(p̂_A, P_0))·h, at the
+    present p̂_A, n the ticks each valve is open by the delay line."""
+    p_a = x[3] * c[RT] / (c[V_A0] + c[AREA_A] * s[S_Y_MEASURED])
+    supply_ticks = queue_open_ticks(q_due, q_value, q_state, 0, tick, tick + horizon_ticks)
+    exhaust_ticks = queue_open_ticks(q_due, q_value, q_state, 1, tick, tick + horizon_ticks)
+    q_in = orifice_flow(c, SUPPLY, c[P_S], p_a) if supply_ticks else 0.0
+    q_out = orifice_flow(c, EXHAUST, p_a, c[P_0]) if exhaust_ticks else 0.0
+    return (supply_ticks * q_in - exhaust_ticks * q_out) * dt * c[RT]
+
+
+@njit
+def estimates_credible(x: np.ndarray, theta: np.ndarray, s: np.ndarray, c: np.ndarray,
+                       margin_m: float, max_error_m: float, max_speed_m_s: float,
+                       max_pressure_pa: float) -> bool:
+    """The observer's estimates are finite and within physical bounds: ŷ within the stroke
+    ± margin and within max_error of the measured y, |v̂| ≤ max_speed, 0 < p̂_A, p̂_B ≤
+    max_pressure (``ecu.core.EcuCore.diverged`` says which is not)."""
+    if not math.isfinite(s[S_YDOT]):
+        return False
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    for i in range(theta.shape[0]):
+        if not math.isfinite(theta[i]):
+            return False
+    y = s[S_Y_MEASURED]
+    p_a = x[3] * c[RT] / (c[V_A0] + c[AREA_A] * y)
+    p_b = x[4] * c[RT] / (c[V_B0] - c[AREA_B] * y)
+    return (-margin_m <= x[0] <= c[STROKE] + margin_m and abs(x[0] - y) <= max_error_m
+            and abs(x[1]) <= max_speed_m_s and 0.0 < p_a <= max_pressure_pa
+            and 0.0 < p_b <= max_pressure_pa)

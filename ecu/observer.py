@@ -41,7 +41,6 @@ from __future__ import annotations
 import numpy as np
 
 from ecu import kernels as k
-from ecu.kernels import observer_steps
 from ecu.params import ParameterSet
 from ecu.physics import ActuatorPhysics
 from ecu.valves import ValveDelayLine
@@ -58,25 +57,27 @@ class AlphaBetaFilter:
     some steps).
     """
 
-    def __init__(self, alpha: float, beta: float, period_s: float, y0: float = 0.0) -> None:
+    def __init__(self, alpha: float, beta: float, period_s: float, y0: float = 0.0,
+                 state: np.ndarray | None = None) -> None:
         self.alpha = alpha
         self.beta_over_t = beta / period_s
         self.period_s = period_s
-        self.position = y0
-        self.velocity = 0.0
+        #: [position, velocity]; a view into the observer's scalar state when it owns one
+        self.state = np.zeros(2) if state is None else state
+        self.reset(y0)
+
+    position = property(lambda self: float(self.state[0]))
+    velocity = property(lambda self: float(self.state[1]))
 
     def reset(self, y0: float) -> None:
-        self.position = y0
-        self.velocity = 0.0
+        self.state[0] = y0
+        self.state[1] = 0.0
 
     def update(self, y: float, slots: int = 1) -> float:
         """Take one sample [m], ``slots`` sample periods after the previous one (more than 1
-        after lost samples); return the velocity estimate [m/s]."""
-        predicted = self.position + slots * self.period_s * self.velocity
-        residual = y - predicted
-        self.position = predicted + self.alpha * residual
-        self.velocity += self.beta_over_t / slots * residual
-        return self.velocity
+        after lost samples); return the velocity estimate [m/s] (``ecu.kernels``)."""
+        return float(k.alpha_beta_update(self.state, self.alpha, self.beta_over_t,
+                                         self.period_s, y, slots))
 
 
 class ObserverState:
@@ -99,7 +100,7 @@ class ObserverState:
 
 class AdaptiveObserver:
     """Eq. (8)-(10): one call of ``update`` integrates one sample interval at 0.1 ms
-    (the loop is ``ecu.kernels.observer_steps``)."""
+    (``ecu.kernels.observer_update``; the loop is ``ecu.kernels.observer_steps``)."""
 
     def __init__(self, params: ParameterSet, y0_m: float = 0.0,
                  theta0: tuple[float, ...] | None = None, d0: float | None = None) -> None:
@@ -114,24 +115,65 @@ class AdaptiveObserver:
             round((a.supply_delay_s + o.transport_delay_s) / self.dt),
             round((a.exhaust_delay_s + o.transport_delay_s) / self.dt),
         )
-        self.velocity_filter = AlphaBetaFilter(o.velocity_filter_alpha, o.velocity_filter_beta,
-                                               params.sensor.sample_period_s, y0_m)
+        #: the scalar state (layout ``ecu.kernels.S_*``): y, ẏ, adapting, tick, filter
+        self.scalars = np.zeros(k.N_OBSERVER_SCALARS)
+        self.velocity_filter = AlphaBetaFilter(
+            o.velocity_filter_alpha, o.velocity_filter_beta, params.sensor.sample_period_s, y0_m,
+            state=self.scalars[k.S_FILTER_POSITION:k.S_FILTER_VELOCITY + 1])
+        cfg = np.zeros(k.N_OBSERVER_SETTINGS)
+        cfg[k.CFG_ALPHA] = self.velocity_filter.alpha
+        cfg[k.CFG_BETA_OVER_T] = self.velocity_filter.beta_over_t
+        cfg[k.CFG_PERIOD] = params.sensor.sample_period_s
+        cfg[k.CFG_MIN_SPEED] = o.adaptation_min_speed_m_s
+        cfg[k.CFG_AREA_LO], cfg[k.CFG_AREA_HI] = o.gamma_area_m
+        cfg[k.CFG_SAMPLE_TICKS], cfg[k.CFG_DT] = self.sample_ticks, self.dt
+        self.settings = cfg
         gains = np.zeros(k.N_GAINS)
         gains[k.L_Y], gains[k.L_V], gains[k.L_M] = o.l_y_per_s, o.l_v_n_s_per_m, o.l_m_kg_m2
         gains[k.GAMMA_D], gains[k.D_MIN], gains[k.D_MAX] = (
             o.gamma_d, o.d_min_n_s_per_m, o.d_max_n_s_per_m)
         gains[k.GAMMA_THETA] = o.gamma_theta
         gains[k.THETA_MIN], gains[k.THETA_MAX] = o.theta_bounds
-        self._gains = gains
-        self._gains_area = gains.copy()
-        self._gains_area[k.GAMMA_THETA] = o.gamma_theta * o.gamma_theta_area_factor
-        self._phi = np.zeros(self.physics.load.size)
-        self.ydot_m_s = 0.0
+        self.gains = gains
+        self.gains_area = gains.copy()
+        self.gains_area[k.GAMMA_THETA] = o.gamma_theta * o.gamma_theta_area_factor
+        self.phi = np.zeros(self.physics.load.size)
         self.y_measured_m = y0_m
-        self.adapting = False
-        self.tick = 0  # the integration tick the state stands at
         theta = list(o.theta0 if theta0 is None else theta0)
         self.state = self.initial_state(y0_m, theta, o.d0_n_s_per_m if d0 is None else d0)
+
+    # named views of the scalar state the compiled update writes
+    @property
+    def y_measured_m(self) -> float:
+        """The last position sample [m]."""
+        return float(self.scalars[k.S_Y_MEASURED])
+
+    @y_measured_m.setter
+    def y_measured_m(self, value: float) -> None:
+        self.scalars[k.S_Y_MEASURED] = value
+
+    @property
+    def ydot_m_s(self) -> float:
+        """ẏ, the filtered velocity of the position samples [m/s]."""
+        return float(self.scalars[k.S_YDOT])
+
+    @ydot_m_s.setter
+    def ydot_m_s(self, value: float) -> None:
+        self.scalars[k.S_YDOT] = value
+
+    @property
+    def adapting(self) -> bool:
+        """The adaptation (9)-(10) ran in the last update (|ẏ| above its gate)."""
+        return bool(self.scalars[k.S_ADAPTING])
+
+    @property
+    def tick(self) -> int:
+        """The integration tick the state stands at."""
+        return int(self.scalars[k.S_TICK])
+
+    @tick.setter
+    def tick(self, value: int) -> None:
+        self.scalars[k.S_TICK] = value
 
     def initial_state(self, y_m: float, theta: list[float], d: float) -> ObserverState:
         """At rest at the measured position, p̂_B = P_0, p̂_A holding the estimated load."""
@@ -161,23 +203,12 @@ class AdaptiveObserver:
         periods after the previous one) and integrate from where the state stands to one
         sample period after ``tick``, y held: over the real time between samples, so a late
         or lost sample is integrated over, an early one shortens the step."""
-        self.y_measured_m = y_measured_m
-        ydot = self.velocity_filter.update(y_measured_m, slots)
-        self.ydot_m_s = ydot
-        self.adapting = abs(ydot) >= self.o.adaptation_min_speed_m_s
-        o, ph = self.o, self.physics
-        gains = (self._gains_area if o.gamma_area_m[0] <= y_measured_m <= o.gamma_area_m[1]
-                 else self._gains)
-        ph.load.basis(y_measured_m, self._phi)
-        t, end = self.tick, tick + self.sample_ticks
-        while t < end:
-            supply, exhaust = self.valves.advance(t)
-            stop = min(end, self.valves.next_change(t))
-            observer_steps(self.state.x, self.state.theta, stop - t, self.dt, y_measured_m, ydot,
-                           supply, exhaust, self.adapting, ph.constants, gains,
-                           *ph.load.kernel_basis, self._phi)
-            t = stop
-        self.tick = max(self.tick, end)
+        q = self.valves.queue
+        b = self.physics.load.kernel_basis
+        k.observer_update(self.state.x, self.state.theta, self.scalars, self.settings,
+                          self.physics.constants, self.gains, self.gains_area, b.kinds,
+                          b.gains, b.rates, self.phi, q.due, q.value, q.state,
+                          y_measured_m, tick, slots)
 
     # -------------------------------------------------------------- outputs
     @property
@@ -205,10 +236,8 @@ class AdaptiveObserver:
 
     def committed_air_j(self, tick: int, horizon_ticks: int) -> float:
         """Air [J of x3] the commands already sent will move into chamber A over
-        [tick, tick + horizon): R·T0·Σ w_v(p̂_A, u(t - τ))·h at the present p̂_A."""
-        ph = self.physics
-        p_a = self.state.m_a_kg * ph.rt / ph.volume_a(self.y_measured_m)
-        supply_ticks, exhaust_ticks = self.valves.open_ticks(tick, tick + horizon_ticks)
-        q_in = ph.supply(ph.p.supply_pressure_pa, p_a) if supply_ticks else 0.0
-        q_out = ph.exhaust(p_a, ph.p.ambient_pressure_pa) if exhaust_ticks else 0.0
-        return (supply_ticks * q_in - exhaust_ticks * q_out) * self.dt * ph.rt
+        [tick, tick + horizon): R·T0·Σ w_v(p̂_A, u(t - τ))·h at the present p̂_A
+        (``ecu.kernels.committed_air``)."""
+        q = self.valves.queue
+        return float(k.committed_air(self.state.x, self.scalars, self.physics.constants,
+                                     q.due, q.value, q.state, tick, horizon_ticks, self.dt))

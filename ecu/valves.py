@@ -1,9 +1,123 @@
 """The valve set's response delay, on the integration tick grid: one model, used by the plant
-emulator (the real delay) and by the observer (the delay it assumes)."""
+emulator (the real delay) and by the observer (the delay it assumes).
+
+The queue of commands lives in arrays (``ValveQueue``), worked on by the compiled functions
+below, so that the observer's compiled update (``ecu.kernels``) reads the same queue the
+Python methods read. Layout: ``due[v, i]`` and ``value[v, i]`` for valve v (0 supply,
+1 exhaust), the pending commands in slots [head, tail) of ``state``:
+
+    state = [head_supply, tail_supply, head_exhaust, tail_exhaust,
+             open_supply, open_exhaust, delay_supply, delay_exhaust,
+             last_due_supply, last_due_exhaust]
+"""
 
 from __future__ import annotations
 
-from collections import deque
+from typing import NamedTuple
+
+import numpy as np
+
+from ecu.jit import njit
+
+#: pending commands per valve; a full queue first drops its repeats (exact, see _compact)
+CAPACITY = 256
+HEAD, TAIL, OPEN, DELAY, LAST_DUE = 0, 1, 4, 6, 8  # state[HEAD + 2v], state[OPEN + v], ...
+N_STATE = 10
+NO_CHANGE = 1 << 62
+
+
+class ValveQueue(NamedTuple):
+    due: np.ndarray    # int64[2, CAPACITY]: tick at which the command acts
+    value: np.ndarray  # int64[2, CAPACITY]: 1 open, 0 closed
+    state: np.ndarray  # int64[N_STATE]
+
+
+@njit
+def _compact(due: np.ndarray, value: np.ndarray, state: np.ndarray, v: int) -> None:
+    """Move valve v's pending commands to the front of its slots, dropping those that repeat
+    the state before them (they change nothing: every answer below is the same without)."""
+    head, tail = state[HEAD + 2 * v], state[TAIL + 2 * v]
+    n = 0
+    last = state[OPEN + v]
+    for i in range(head, tail):
+        if value[v, i] != last or tail - head <= CAPACITY // 2:
+            due[v, n] = due[v, i]
+            value[v, n] = value[v, i]
+            last = value[v, i]
+            n += 1
+    state[HEAD + 2 * v] = 0
+    state[TAIL + 2 * v] = n
+
+
+@njit
+def queue_command(due: np.ndarray, value: np.ndarray, state: np.ndarray, tick: int,
+                  supply: bool, exhaust: bool, supply_jitter: int, exhaust_jitter: int) -> None:
+    """Record a command given at ``tick``: each valve acts delay (+ jitter, never below
+    zero) ticks later, never before an earlier command of the same valve."""
+    for v in range(2):
+        jitter = supply_jitter if v == 0 else exhaust_jitter
+        command = supply if v == 0 else exhaust
+        when = tick + max(0, state[DELAY + v] + jitter)
+        if state[TAIL + 2 * v] > state[HEAD + 2 * v] and state[LAST_DUE + v] > when:
+            when = state[LAST_DUE + v]
+        if state[TAIL + 2 * v] == CAPACITY:
+            _compact(due, value, state, v)
+            if state[TAIL + 2 * v] == CAPACITY:
+                raise OverflowError("valve delay line: more pending switching edges than fit")
+        i = state[TAIL + 2 * v]
+        due[v, i] = when
+        value[v, i] = 1 if command else 0
+        state[TAIL + 2 * v] = i + 1
+        state[LAST_DUE + v] = when
+
+
+@njit
+def queue_advance(due: np.ndarray, value: np.ndarray, state: np.ndarray, tick: int) -> None:
+    """Make every command due by ``tick`` effective (state[OPEN + v])."""
+    for v in range(2):
+        head, tail = state[HEAD + 2 * v], state[TAIL + 2 * v]
+        while head < tail and due[v, head] <= tick:
+            state[OPEN + v] = value[v, head]
+            head += 1
+        if head == tail:
+            head = tail = 0
+        state[HEAD + 2 * v], state[TAIL + 2 * v] = head, tail
+
+
+@njit
+def queue_next_change(due: np.ndarray, state: np.ndarray, tick: int) -> int:
+    """The first tick after ``tick`` at which a command given so far becomes due
+    (NO_CHANGE when none is pending)."""
+    first = NO_CHANGE
+    for v in range(2):
+        for i in range(state[HEAD + 2 * v], state[TAIL + 2 * v]):
+            if due[v, i] > tick:
+                first = min(first, due[v, i])
+                break
+    return first
+
+
+@njit
+def queue_open_ticks(due: np.ndarray, value: np.ndarray, state: np.ndarray, v: int,
+                     start: int, stop: int) -> int:
+    """How many ticks of [start, stop) valve v is open, by the commands given so far."""
+    open_ticks, t, is_open = 0, start, state[OPEN + v]
+    for i in range(state[HEAD + 2 * v], state[TAIL + 2 * v]):
+        when = due[v, i]
+        if when > t:
+            edge = min(when, stop)
+            if is_open:
+                open_ticks += edge - t
+            t = edge
+            if t >= stop:
+                break
+        is_open = value[v, i]
+    if t < stop and is_open:
+        open_ticks += stop - t
+    return open_ticks
+
+
+Snapshot = tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]
 
 
 class ValveDelayLine:
@@ -21,69 +135,67 @@ class ValveDelayLine:
             raise ValueError("valve delays must not be negative")
         self.supply_delay_ticks = supply_delay_ticks
         self.exhaust_delay_ticks = exhaust_delay_ticks
-        self.supply_open = False
-        self.exhaust_open = False
-        self.supply_queue: deque[tuple[int, bool]] = deque()
-        self.exhaust_queue: deque[tuple[int, bool]] = deque()
+        state = np.zeros(N_STATE, dtype=np.int64)
+        state[DELAY], state[DELAY + 1] = supply_delay_ticks, exhaust_delay_ticks
+        self.queue = ValveQueue(np.zeros((2, CAPACITY), dtype=np.int64),
+                                np.zeros((2, CAPACITY), dtype=np.int64), state)
+
+    @property
+    def supply_open(self) -> bool:
+        return bool(self.queue.state[OPEN])
+
+    @property
+    def exhaust_open(self) -> bool:
+        return bool(self.queue.state[OPEN + 1])
+
+    def _pending(self, v: int) -> list[tuple[int, bool]]:
+        q = self.queue
+        return [(int(q.due[v, i]), bool(q.value[v, i]))
+                for i in range(q.state[HEAD + 2 * v], q.state[TAIL + 2 * v])]
+
+    @property
+    def supply_queue(self) -> list[tuple[int, bool]]:
+        """The supply commands not yet due, (due tick, open), oldest first."""
+        return self._pending(0)
+
+    @property
+    def exhaust_queue(self) -> list[tuple[int, bool]]:
+        return self._pending(1)
 
     def command(self, tick: int, supply: bool, exhaust: bool,
                 supply_jitter_ticks: int = 0, exhaust_jitter_ticks: int = 0) -> None:
         """Record a command given at ``tick``; a jitter (plant emulator only) lengthens or
         shortens this command's delay, never below zero and never overtaking an earlier
         command of the same valve."""
-        for queue, delay, jitter, value in (
-                (self.supply_queue, self.supply_delay_ticks, supply_jitter_ticks, supply),
-                (self.exhaust_queue, self.exhaust_delay_ticks, exhaust_jitter_ticks, exhaust)):
-            due = tick + max(0, delay + jitter)
-            if queue and queue[-1][0] > due:
-                due = queue[-1][0]
-            queue.append((due, bool(value)))
+        q = self.queue
+        queue_command(q.due, q.value, q.state, tick, bool(supply), bool(exhaust),
+                      supply_jitter_ticks, exhaust_jitter_ticks)
 
     def advance(self, tick: int) -> tuple[bool, bool]:
-        sq, eq = self.supply_queue, self.exhaust_queue
-        while sq and sq[0][0] <= tick:
-            self.supply_open = sq.popleft()[1]
-        while eq and eq[0][0] <= tick:
-            self.exhaust_open = eq.popleft()[1]
-        return self.supply_open, self.exhaust_open
+        q = self.queue
+        queue_advance(q.due, q.value, q.state, tick)
+        return bool(q.state[OPEN]), bool(q.state[OPEN + 1])
 
     def next_change(self, tick: int) -> int:
         """The first tick after ``tick`` at which a command given so far becomes due
         (a large number when none is pending)."""
-        due = 1 << 62
-        for queue in (self.supply_queue, self.exhaust_queue):
-            for when, _ in queue:
-                if when > tick:
-                    due = min(due, when)
-                    break
-        return due
+        return int(queue_next_change(self.queue.due, self.queue.state, tick))
 
     def open_ticks(self, start: int, stop: int) -> tuple[int, int]:
         """How many ticks of [start, stop) each valve is open, by the commands given so far."""
-        counts = []
-        for queue, state in ((self.supply_queue, self.supply_open),
-                             (self.exhaust_queue, self.exhaust_open)):
-            open_ticks, t, is_open = 0, start, state
-            for when, value in queue:
-                if when > t:
-                    edge = min(when, stop)
-                    if is_open:
-                        open_ticks += edge - t
-                    t = edge
-                    if t >= stop:
-                        break
-                is_open = value
-            if t < stop and is_open:
-                open_ticks += stop - t
-            counts.append(open_ticks)
-        return counts[0], counts[1]
+        q = self.queue
+        return (int(queue_open_ticks(q.due, q.value, q.state, 0, start, stop)),
+                int(queue_open_ticks(q.due, q.value, q.state, 1, start, stop)))
 
-    def snapshot(self) -> tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]:
+    def snapshot(self) -> Snapshot:
         return (self.supply_open, self.exhaust_open, tuple(self.supply_queue),
                 tuple(self.exhaust_queue))
 
-    def restore(self, snap: tuple[bool, bool, tuple[tuple[int, bool], ...],
-                                  tuple[tuple[int, bool], ...]]) -> None:
-        self.supply_open, self.exhaust_open = snap[0], snap[1]
-        self.supply_queue = deque(snap[2])
-        self.exhaust_queue = deque(snap[3])
+    def restore(self, snap: Snapshot) -> None:
+        state = self.queue.state
+        state[OPEN], state[OPEN + 1] = int(snap[0]), int(snap[1])
+        for v, pending in enumerate((snap[2], snap[3])):
+            state[HEAD + 2 * v], state[TAIL + 2 * v] = 0, len(pending)
+            for i, (when, value) in enumerate(pending):
+                self.queue.due[v, i], self.queue.value[v, i] = when, int(value)
+            state[LAST_DUE + v] = pending[-1][0] if pending else 0

@@ -227,6 +227,21 @@ class MessageCodec:
         self._payload = tuple(
             s for s in self.signals if s.name not in (CRC_SIGNAL,)
         )
+        # decode's per-signal constants as plain tuples (attribute lookups cost more than
+        # the bit arithmetic): name, start, mask, sign bit (0: unsigned), scale, offset,
+        # scaled or not, the range with its half-step tolerance
+        self._unpack = tuple(
+            (sig.name, sig.start, sig.mask, (1 << (sig.length - 1)) if sig.signed else 0,
+             sig.scale, sig.offset, sig.scale != 1 or sig.offset != 0,
+             sig.minimum - sig.tolerance, sig.maximum + sig.tolerance, sig)
+            for sig in self.signals)
+        # encode's: name, is the counter, minimum, maximum, exact integer (scale 1, no
+        # offset), offset, scale, raw range, mask, start, the layout
+        self._pack = tuple(
+            (sig.name, sig.name == COUNTER_SIGNAL, sig.minimum, sig.maximum,
+             sig.scale == 1 and not sig.offset, sig.offset, sig.scale, sig.raw_min, sig.raw_max,
+             sig.mask, sig.start, sig)
+            for sig in self._payload)
 
     @property
     def cycle_s(self) -> float:
@@ -251,37 +266,38 @@ class MessageCodec:
         the raw value must still fit the signal's bits).
         """
         raw_frame = 0
-        for sig in self._payload:
-            if sig.name == COUNTER_SIGNAL:
+        for (name, is_counter, minimum, maximum, exact, offset, scale, raw_min, raw_max, mask,
+             start, sig) in self._pack:
+            if is_counter:
                 if counter is None:
                     raise ContractError(f"{self.name}: an alive counter is required")
                 value: float = counter % COUNTER_MODULO
             else:
                 try:
-                    value = values[sig.name]
+                    value = values[name]
                 except KeyError:
                     raise ContractError(
-                        f"{self.name}: signal {sig.name!r} is missing from the values to encode"
+                        f"{self.name}: signal {name!r} is missing from the values to encode"
                     ) from None
-            if not sig.minimum <= value <= sig.maximum:
+            if not minimum <= value <= maximum:
                 if saturate and not math.isnan(value):
-                    value = min(max(value, sig.minimum), sig.maximum)
+                    value = min(max(value, minimum), maximum)
                 elif check_range or not math.isfinite(value):
                     raise ContractError(
-                        f"{self.name}.{sig.name} = {value!r} {sig.unit} is outside "
-                        f"[{sig.minimum}, {sig.maximum}]"
+                        f"{self.name}.{name} = {value!r} {sig.unit} is outside "
+                        f"[{minimum}, {maximum}]"
                     )
-            if isinstance(value, int) and sig.scale == 1 and not sig.offset:
+            if exact and isinstance(value, int):
                 raw = value  # exact: a 56-bit TP.DT payload does not survive a float
             else:
-                raw = round((value - sig.offset) / sig.scale)
+                raw = round((value - offset) / scale)
                 if check_range or saturate:  # a range edge may round one step past the bits
-                    raw = min(max(raw, sig.raw_min), sig.raw_max)
-            if not check_range and not sig.raw_min <= raw <= sig.raw_max:
+                    raw = min(max(raw, raw_min), raw_max)
+            if not check_range and not raw_min <= raw <= raw_max:
                 raise ContractError(
-                    f"{self.name}.{sig.name} = {value!r} {sig.unit} does not fit in "
+                    f"{self.name}.{name} = {value!r} {sig.unit} does not fit in "
                     f"{sig.length} bits")
-            raw_frame |= (raw & sig.mask) << sig.start
+            raw_frame |= (raw & mask) << start
         data = bytearray(raw_frame.to_bytes(self.dlc, "little"))
         if self.protected:
             data[0] = crc8_sae_j1850(self.data_id + data[1:])
@@ -306,16 +322,16 @@ class MessageCodec:
                 )
         raw_frame = int.from_bytes(data, "little")
         out: dict[str, float] = {}
-        for sig in self.signals:
-            raw = (raw_frame >> sig.start) & sig.mask
-            if sig.signed and raw >> (sig.length - 1):
-                raw -= 1 << sig.length
-            value = raw * sig.scale + sig.offset if sig.scale != 1 or sig.offset else raw
-            if check_range and not sig.minimum - sig.tolerance <= value <= sig.maximum + sig.tolerance:
+        for name, start, mask, sign_bit, scale, offset, scaled, low, high, sig in self._unpack:
+            raw = (raw_frame >> start) & mask
+            if sign_bit and raw & sign_bit:
+                raw -= sign_bit << 1
+            value = raw * scale + offset if scaled else raw
+            if check_range and not low <= value <= high:
                 raise RangeError(
-                    f"{self.name}.{sig.name} = {value:g} {sig.unit} is outside its DBC range "
+                    f"{self.name}.{name} = {value:g} {sig.unit} is outside its DBC range "
                     f"[{sig.minimum:g}, {sig.maximum:g}]")
-            out[sig.name] = value
+            out[name] = value
         return out
 
 

@@ -30,7 +30,7 @@ from ecu.controller import ControllerOutput, Mode, SwitchedController, decide
 from ecu.jit import njit
 from ecu.observer import AdaptiveObserver
 from ecu.params import ParameterSet, SafetyParams
-from ecu.valves import queue_command
+from ecu.valves import ValveQueue, queue_command
 
 
 class Feedback(StrEnum):
@@ -53,36 +53,58 @@ class EcuEstimates:
     d_n_s_per_m: float
 
 
+# the arrays of the sample step, packed by ``kernels.pack_arrays`` in this order
+(F_X, F_THETA, F_SCALARS, F_SETTINGS, F_CONSTANTS, F_GAINS, F_GAINS_AREA, F_LOAD_GAINS,
+ F_LOAD_RATES, F_PHI, F_CONTROLLER_SETTINGS, F_CONTROLLER_MEMORY, F_THETA0, F_HORIZONS) = range(14)
+N_FLOAT_PARTS = 14
+MODES = tuple(Mode)  # by value: an enum lookup per sample costs a microsecond
+I_LOAD_KINDS, I_QUEUE_DUE, I_QUEUE_VALUE, I_QUEUE_STATE = range(4)
+
+
 @njit
-def sample_step(x: np.ndarray, theta: np.ndarray, s: np.ndarray, cfg: np.ndarray,
-                c: np.ndarray, g: np.ndarray, g_area: np.ndarray, kinds: np.ndarray,
-                gains: np.ndarray, rates: np.ndarray, phi_y: np.ndarray, q_due: np.ndarray,
-                q_value: np.ndarray, q_state: np.ndarray, cc: np.ndarray, cs: np.ndarray,
-                theta0: np.ndarray, d0: float, horizons: np.ndarray, y: float, tick: int,
+def sample_step(floats: np.ndarray, ints: np.ndarray, d0: float, y: float, tick: int,
                 slots: int, command_tick: int, target: float, enabled: bool,
                 use_pressure: bool, p_a_measured: float) -> tuple[bool, bool, int, float, float]:
     """Steps 1-3 of the module docstring in one compiled call: the observer's update
     (``kernels.observer_update``), the controller's decision (``controller.decide``) with
     the air the sent commands still move over each valve's horizon, and the decision into
-    the observer's valve delay line at ``command_tick``. The arrays are the observer's
-    (x, θ̂, scalars, settings, gains, φ, delay line) and the controller's (settings,
-    memory); horizons = [supply ticks, exhaust ticks, supply s, exhaust s]."""
-    kernels.observer_update(x, theta, s, cfg, c, g, g_area, kinds, gains, rates, phi_y,
-                            q_due, q_value, q_state, y, tick, slots)
+    the observer's valve delay line at ``command_tick``. ``floats`` and ``ints`` are the
+    observer's and the controller's arrays (the F_* and I_* parts); horizons =
+    [supply ticks, exhaust ticks, supply s, exhaust s]."""
+    x = kernels.float_part(floats, ints, F_X)
+    theta = kernels.float_part(floats, ints, F_THETA)
+    s = kernels.float_part(floats, ints, F_SCALARS)
+    cfg = kernels.float_part(floats, ints, F_SETTINGS)
+    c = kernels.float_part(floats, ints, F_CONSTANTS)
+    gains = kernels.float_part(floats, ints, F_LOAD_GAINS)
+    rates = kernels.float_part(floats, ints, F_LOAD_RATES)
+    horizons = kernels.float_part(floats, ints, F_HORIZONS)
+    kinds = kernels.int_part(ints, N_FLOAT_PARTS, I_LOAD_KINDS)
+    q_due = kernels.int_part(ints, N_FLOAT_PARTS, I_QUEUE_DUE)
+    q_value = kernels.int_part(ints, N_FLOAT_PARTS, I_QUEUE_VALUE)
+    q_state = kernels.int_part(ints, N_FLOAT_PARTS, I_QUEUE_STATE)
+    kernels.observer_update(x, theta, s, cfg, c, kernels.float_part(floats, ints, F_GAINS),
+                            kernels.float_part(floats, ints, F_GAINS_AREA), kinds, gains,
+                            rates, kernels.float_part(floats, ints, F_PHI), q_due, q_value,
+                            q_state, y, tick, slots)
     now = tick + int(cfg[kernels.CFG_SAMPLE_TICKS])
     dt = cfg[kernels.CFG_DT]
     v_a = c[kernels.V_A0] + c[kernels.AREA_A] * y
     p_b = x[4] * c[kernels.RT] / (c[kernels.V_B0] - c[kernels.AREA_B] * y)
     if use_pressure:
-        p_a, x2, x3, th, d = p_a_measured, s[kernels.S_YDOT], p_a_measured * v_a, theta0, d0
+        th = kernels.float_part(floats, ints, F_THETA0)
+        p_a, x2, x3, d = p_a_measured, s[kernels.S_YDOT], p_a_measured * v_a, d0
     else:
-        p_a, x2, x3, th, d = x[3] * c[kernels.RT] / v_a, x[1], x[3] * c[kernels.RT], theta, x[5]
+        th = theta
+        p_a, x2, x3, d = x[3] * c[kernels.RT] / v_a, x[1], x[3] * c[kernels.RT], x[5]
     committed_supply = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
                                              int(horizons[0]), dt)
     committed_exhaust = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
                                               int(horizons[1]), dt)
-    out = decide(c, cc, cs, kinds, gains, rates, th, target, enabled, y, x2, s[kernels.S_YDOT],
-                 x3, p_a, p_b, d, committed_supply, committed_exhaust, horizons[2], horizons[3])
+    out = decide(c, kernels.float_part(floats, ints, F_CONTROLLER_SETTINGS),
+                 kernels.float_part(floats, ints, F_CONTROLLER_MEMORY), kinds, gains, rates, th,
+                 target, enabled, y, x2, s[kernels.S_YDOT], x3, p_a, p_b, d, committed_supply,
+                 committed_exhaust, horizons[2], horizons[3])
     queue_command(q_due, q_value, q_state, command_tick, out[0], out[1], 0, 0)
     return out
 
@@ -109,10 +131,30 @@ class EcuCore:
                                    line.exhaust_delay_ticks - self.sample_ticks,
                                    line.supply_delay_ticks * h, line.exhaust_delay_ticks * h],
                                   dtype=float)
+        self._floats, self._ints = self._pack()
         self.started = False
         self.target_m = 0.0
         self.enabled = False
         self.last = ControllerOutput(False, False, Mode.OFF, 0.0, 0.0)
+
+    def _pack(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observer's and the controller's arrays packed for ``sample_step`` (two
+        arguments instead of 18); each owner works on its part of the packed memory."""
+        obs, ctrl = self.observer, self.controller
+        basis, q = obs.physics.load.kernel_basis, obs.valves.queue
+        floats, ints, f, i = kernels.pack_arrays(
+            [obs.state.x, obs.state.theta, obs.scalars, obs.settings, obs.physics.constants,
+             obs.gains, obs.gains_area, basis.gains, basis.rates, obs.phi, ctrl.settings,
+             ctrl.memory, self._theta0_array, self._horizons],
+            [basis.kinds, q.due, q.value, q.state])
+        (obs.state.x, obs.state.theta, obs.scalars, obs.settings, obs.physics.constants,
+         obs.gains, obs.gains_area, load_gains, load_rates, obs.phi, ctrl.settings,
+         ctrl.memory, self._theta0_array, self._horizons) = f
+        obs.velocity_filter.state = obs.scalars[kernels.S_FILTER_POSITION:
+                                                kernels.S_FILTER_VELOCITY + 1]
+        obs.physics.load.kernel_basis = kernels.LoadBasis(i[I_LOAD_KINDS], load_gains, load_rates)
+        obs.valves.queue = ValveQueue(i[I_QUEUE_DUE], i[I_QUEUE_VALUE], i[I_QUEUE_STATE])
+        return floats, ints
 
     def set_request(self, target_m: float, enabled: bool) -> None:
         self.target_m = target_m
@@ -139,19 +181,12 @@ class EcuCore:
             obs.reset(y_measured_m, tick, list(self.theta0), self.d0)
             self.started = True
             slots = 1
-        x, theta = obs.state.x, obs.state.theta
-        q = obs.valves.queue
-        basis = obs.physics.load.kernel_basis
-        ctrl = self.controller
         use_pressure = self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None
         supply, exhaust, mode, xi3_s, x3_ref = sample_step(
-            x, theta, obs.scalars, obs.settings, obs.physics.constants, obs.gains,
-            obs.gains_area, basis.kinds, basis.gains, basis.rates, obs.phi, q.due, q.value,
-            q.state, ctrl.settings, ctrl.memory, self._theta0_array, self.d0, self._horizons,
-            y_measured_m, tick, slots, tick if command_tick is None else command_tick,
-            self.target_m, self.enabled, use_pressure,
-            p_a_measured_pa if p_a_measured_pa is not None else 0.0)
-        out = ControllerOutput(bool(supply), bool(exhaust), Mode(mode), float(xi3_s),
+            self._floats, self._ints, self.d0, y_measured_m, tick, slots,
+            tick if command_tick is None else command_tick, self.target_m, self.enabled,
+            use_pressure, p_a_measured_pa if p_a_measured_pa is not None else 0.0)
+        out = ControllerOutput(bool(supply), bool(exhaust), MODES[mode], float(xi3_s),
                                float(x3_ref))
         self.last = out
         return out

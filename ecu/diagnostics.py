@@ -81,6 +81,10 @@ DTC_OF_FAULT: dict[Fault, Dtc] = {
     Fault.PRESSURE_SENSOR: Dtc(SPN_PRESSURE_SENSOR, 2),
     Fault.TRANSMIT: Dtc(SPN_TRANSMIT, 31),
 }
+# the same as plain integers: the DM1 reporter looks at the flags every tick, and IntFlag
+# arithmetic costs a microsecond an operation
+_DTC_OF_BIT = tuple((int(fault), dtc) for fault, dtc in DTC_OF_FAULT.items())
+_DTC_BITS = sum(bit for bit, _ in _DTC_OF_BIT)
 
 
 @dataclass(frozen=True)
@@ -155,15 +159,18 @@ class Dm1Reporter:
 
     def observe(self, t_s: float, flags: int, latched: int) -> None:
         """The fault flags at ``t_s``; ``latched``: the flags that keep the ECU disarmed."""
-        for fault, dtc in DTC_OF_FAULT.items():
-            if flags & fault:
-                self._last_seen[dtc] = t_s
-        active = tuple(sorted(d for d, seen in self._last_seen.items()
-                              if t_s - seen < self.hold_s - 1e-9))
-        for dtc in set(active) - set(self.active):
-            self.occurrences[dtc] = min(self.occurrences.get(dtc, 0) + 1, OCCURRENCE_MAX)
-        self.active = active
-        self.red = any(latched & f for f in DTC_OF_FAULT)
+        flags, latched = int(flags) & _DTC_BITS, int(latched)
+        if flags:
+            for bit, dtc in _DTC_OF_BIT:
+                if flags & bit:
+                    self._last_seen[dtc] = t_s
+        if self._last_seen:
+            active = tuple(sorted(d for d, seen in self._last_seen.items()
+                                  if t_s - seen < self.hold_s - 1e-9))
+            for dtc in set(active) - set(self.active):
+                self.occurrences[dtc] = min(self.occurrences.get(dtc, 0) + 1, OCCURRENCE_MAX)
+            self.active = active
+        self.red = bool(latched & _DTC_BITS)
 
     def due(self, t_s: float) -> bool:
         """A DM1 is due: the first, the periodic one, or the active set changed."""

@@ -221,3 +221,40 @@ def estimates_credible(x: np.ndarray, theta: np.ndarray, s: np.ndarray, c: np.nd
     return (-margin_m <= x[0] <= c[STROKE] + margin_m and abs(x[0] - y) <= max_error_m
             and abs(x[1]) <= max_speed_m_s and 0.0 < p_a <= max_pressure_pa
             and 0.0 < p_b <= max_pressure_pa)
+
+
+def pack_arrays(float_parts: list[np.ndarray], int_parts: list[np.ndarray]
+                ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """Lay 1-D arrays end to end in one float64 and one int64 array, so that a compiled
+    function takes them as two arguments (numba's dispatcher costs ~0.2 µs per array
+    argument on this class of machine; the ECU's sample step works on 18 arrays).
+
+    Returns (floats, ints, float views, int views): each view shares the packed memory and
+    holds a copy of its part; the owners of the parts take the views in their place. The
+    head of ``ints`` is the layout: the offsets of the float parts (len + 1), then those of
+    the int parts (``float_part`` / ``int_part`` read it).
+    """
+    nf, ni = len(float_parts), len(int_parts)
+    f_off = np.cumsum([0] + [p.size for p in float_parts])
+    i_off = nf + 1 + ni + 1 + np.cumsum([0] + [p.size for p in int_parts])
+    floats = np.empty(int(f_off[-1]))
+    ints = np.empty(int(i_off[-1]), dtype=np.int64)
+    ints[:nf + 1] = f_off
+    ints[nf + 1:nf + 2 + ni] = i_off
+    f_views: list[np.ndarray] = [floats[f_off[k]:f_off[k + 1]] for k in range(nf)]
+    i_views: list[np.ndarray] = [ints[i_off[k]:i_off[k + 1]] for k in range(ni)]
+    for view, part in zip([*f_views, *i_views], [*float_parts, *int_parts], strict=True):
+        view[:] = part.ravel()
+    return floats, ints, f_views, i_views
+
+
+@njit
+def float_part(floats: np.ndarray, ints: np.ndarray, k: int) -> np.ndarray:
+    """Float part k of ``pack_arrays``."""
+    return floats[ints[k]:ints[k + 1]]
+
+
+@njit
+def int_part(ints: np.ndarray, n_float_parts: int, k: int) -> np.ndarray:
+    """Int part k of ``pack_arrays`` with ``n_float_parts`` float parts."""
+    return ints[ints[n_float_parts + 1 + k]:ints[n_float_parts + 2 + k]]

@@ -62,6 +62,7 @@ from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, Verdict
 log = logging.getLogger("ecu.node")
 LOG_BURST = 5        # log lines of one kind ...
 LOG_PERIOD_S = 10.0  # ... per this much of the node's time
+NO_FAULT = Fault(0)  # built once: constructing an IntFlag costs a microsecond
 
 __all__ = ["EcuNode", "Fault", "Frame", "NodeCounters"]
 
@@ -155,11 +156,11 @@ class EcuNode:
         # safety state
         self.armed = False
         self.arm_ready = False          # an accepted Enable = 0 since the last disarm
-        self.latched = Fault(0)         # latched faults, until the next arming edge
-        self.events = Fault(0)          # flags raised since the last status frame
+        self.latched = NO_FAULT         # latched faults, until the next arming edge
+        self.events = NO_FAULT          # flags raised since the last status frame
         self.blind = False              # the watchdog holds the valves closed
         self.request_timed_out = False
-        self.sample_rejected: Fault = Fault(0)  # why the last sample was rejected
+        self.sample_rejected: Fault = NO_FAULT  # why the last sample was rejected
         self.reset_pending = False      # the observer starts afresh at the next good sample
         self.last_position_t: float | None = None
         self.last_request_t: float | None = None
@@ -169,7 +170,7 @@ class EcuNode:
         self._pending_slots = 0         # sample periods since the last accepted sample
         self.supply = self.exhaust = False  # the valve state last put on the bus
         self._log_state: dict[str, tuple[float, int, int]] = {}
-        self._last_status_events = Fault(0)
+        self._last_status_events = NO_FAULT
         self.dm1 = Dm1Reporter(contract)
         self.address_ok = True          # J1939: the node's claim stands (see on_address)
 
@@ -279,7 +280,7 @@ class EcuNode:
         elif not self.armed and self.arm_ready:
             self.armed = True
             self.arm_ready = False
-            self.latched = Fault(0)
+            self.latched = NO_FAULT
             self.counters.armings += 1
             if self.sample_rejected & Fault.IMPLAUSIBLE_POSITION:
                 self.plausibility.resync()  # an operator's explicit edge re-synchronises
@@ -314,7 +315,7 @@ class EcuNode:
         tick = self.sample_tick(t_s)
         y_m = values["PistonPosition"] * 1e-3
         self._pending_slots += slots
-        reason = Fault(0)
+        reason = NO_FAULT
         if values["SensorStatus"] != 0:
             reason = Fault.SENSOR_STATUS
         else:
@@ -331,7 +332,7 @@ class EcuNode:
             self.events |= reason
             self.counters.rejected_samples[reason.name or "?"] += 1
             return [self._closed(now, Mode.FAULT)]
-        self.sample_rejected = Fault(0)
+        self.sample_rejected = NO_FAULT
         self.counters.accepted_samples += 1
         self.last_position_t = t_s
         if self.blind or self._pending_slots > 1:
@@ -509,12 +510,12 @@ class EcuNode:
 
     def fault_flags(self) -> Fault:
         """Active conditions, latched faults and the flags raised since the last status."""
-        active = self.latched | self.events | self.sample_rejected
+        active = int(self.latched) | int(self.events) | int(self.sample_rejected)
         if self.blind:
-            active |= Fault.POSITION_TIMEOUT
+            active |= Fault.POSITION_TIMEOUT.value
         if self.request_timed_out:
-            active |= Fault.REQUEST_TIMEOUT
-        return active
+            active |= Fault.REQUEST_TIMEOUT.value
+        return Fault(active) if active else NO_FAULT
 
     # ----------------------------------------------------------------- frames out
     def _encode_valves(self, supply: bool, exhaust: bool) -> Frame:
@@ -542,7 +543,7 @@ class EcuNode:
             "Mode": int(self.mode()), "FaultFlags": int(flags),
             "EstimatedPosition": _finite(est.y_m * 1e3), "EstimatedVelocity": _finite(est.v_m_s),
         }, self._status_counter.next(), saturate=True)
-        self._last_status_events, self.events = self.events, Fault(0)
+        self._last_status_events, self.events = self.events, NO_FAULT
         return self.status_codec.frame_id, data
 
     def dm1_frame(self, t_s: float) -> Frame:

@@ -192,7 +192,9 @@ class AdaptiveObserver:
 
     def reset(self, y_m: float, tick: int, theta: list[float], d: float) -> None:
         """Start afresh at rest at ``y_m`` at integration tick ``tick``."""
-        self.state = self.initial_state(y_m, theta, d)
+        fresh = self.initial_state(y_m, theta, d)
+        self.state.x[:] = fresh.x  # in place: the arrays may be part of a packed workspace
+        self.state.theta[:] = fresh.theta
         self.velocity_filter.reset(y_m)
         self.y_measured_m = y_m
         self.ydot_m_s = 0.0

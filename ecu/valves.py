@@ -3,8 +3,8 @@ emulator (the real delay) and by the observer (the delay it assumes).
 
 The queue of commands lives in arrays (``ValveQueue``), worked on by the compiled functions
 below, so that the observer's compiled update (``ecu.kernels``) reads the same queue the
-Python methods read. Layout: ``due[v, i]`` and ``value[v, i]`` for valve v (0 supply,
-1 exhaust), the pending commands in slots [head, tail) of ``state``:
+Python methods read. Layout: ``due[v·CAPACITY + i]`` and ``value[v·CAPACITY + i]`` for valve
+v (0 supply, 1 exhaust), the pending commands in slots [head, tail) of ``state``:
 
     state = [head_supply, tail_supply, head_exhaust, tail_exhaust,
              open_supply, open_exhaust, delay_supply, delay_exhaust,
@@ -19,7 +19,7 @@ import numpy as np
 
 from ecu.jit import njit
 
-#: pending commands per valve; a full queue first drops its repeats (exact, see _compact)
+#: pending commands per valve; a full queue first drops its repeats (see _compact)
 CAPACITY = 256
 HEAD, TAIL, OPEN, DELAY, LAST_DUE = 0, 1, 4, 6, 8  # state[HEAD + 2v], state[OPEN + v], ...
 N_STATE = 10
@@ -27,23 +27,24 @@ NO_CHANGE = 1 << 62
 
 
 class ValveQueue(NamedTuple):
-    due: np.ndarray    # int64[2, CAPACITY]: tick at which the command acts
-    value: np.ndarray  # int64[2, CAPACITY]: 1 open, 0 closed
+    due: np.ndarray    # int64[2·CAPACITY]: tick at which the command acts
+    value: np.ndarray  # int64[2·CAPACITY]: 1 open, 0 closed
     state: np.ndarray  # int64[N_STATE]
 
 
 @njit
 def _compact(due: np.ndarray, value: np.ndarray, state: np.ndarray, v: int) -> None:
     """Move valve v's pending commands to the front of its slots, dropping those that repeat
-    the state before them (they change nothing: every answer below is the same without)."""
+    the state before them (they change no valve state at any tick; ``queue_next_change``
+    no longer stops at them)."""
     head, tail = state[HEAD + 2 * v], state[TAIL + 2 * v]
     n = 0
     last = state[OPEN + v]
     for i in range(head, tail):
-        if value[v, i] != last or tail - head <= CAPACITY // 2:
-            due[v, n] = due[v, i]
-            value[v, n] = value[v, i]
-            last = value[v, i]
+        if value[v * CAPACITY + i] != last or tail - head <= CAPACITY // 2:
+            due[v * CAPACITY + n] = due[v * CAPACITY + i]
+            value[v * CAPACITY + n] = value[v * CAPACITY + i]
+            last = value[v * CAPACITY + i]
             n += 1
     state[HEAD + 2 * v] = 0
     state[TAIL + 2 * v] = n
@@ -65,8 +66,8 @@ def queue_command(due: np.ndarray, value: np.ndarray, state: np.ndarray, tick: i
             if state[TAIL + 2 * v] == CAPACITY:
                 raise OverflowError("valve delay line: more pending switching edges than fit")
         i = state[TAIL + 2 * v]
-        due[v, i] = when
-        value[v, i] = 1 if command else 0
+        due[v * CAPACITY + i] = when
+        value[v * CAPACITY + i] = 1 if command else 0
         state[TAIL + 2 * v] = i + 1
         state[LAST_DUE + v] = when
 
@@ -76,8 +77,8 @@ def queue_advance(due: np.ndarray, value: np.ndarray, state: np.ndarray, tick: i
     """Make every command due by ``tick`` effective (state[OPEN + v])."""
     for v in range(2):
         head, tail = state[HEAD + 2 * v], state[TAIL + 2 * v]
-        while head < tail and due[v, head] <= tick:
-            state[OPEN + v] = value[v, head]
+        while head < tail and due[v * CAPACITY + head] <= tick:
+            state[OPEN + v] = value[v * CAPACITY + head]
             head += 1
         if head == tail:
             head = tail = 0
@@ -87,12 +88,13 @@ def queue_advance(due: np.ndarray, value: np.ndarray, state: np.ndarray, tick: i
 @njit
 def queue_next_change(due: np.ndarray, state: np.ndarray, tick: int) -> int:
     """The first tick after ``tick`` at which a command given so far becomes due
-    (NO_CHANGE when none is pending)."""
+    (NO_CHANGE when none is pending); a repeat dropped from a full queue is not one, a
+    change of a valve's state always is."""
     first = NO_CHANGE
     for v in range(2):
         for i in range(state[HEAD + 2 * v], state[TAIL + 2 * v]):
-            if due[v, i] > tick:
-                first = min(first, due[v, i])
+            if due[v * CAPACITY + i] > tick:
+                first = min(first, due[v * CAPACITY + i])
                 break
     return first
 
@@ -103,7 +105,7 @@ def queue_open_ticks(due: np.ndarray, value: np.ndarray, state: np.ndarray, v: i
     """How many ticks of [start, stop) valve v is open, by the commands given so far."""
     open_ticks, t, is_open = 0, start, state[OPEN + v]
     for i in range(state[HEAD + 2 * v], state[TAIL + 2 * v]):
-        when = due[v, i]
+        when = due[v * CAPACITY + i]
         if when > t:
             edge = min(when, stop)
             if is_open:
@@ -111,7 +113,7 @@ def queue_open_ticks(due: np.ndarray, value: np.ndarray, state: np.ndarray, v: i
             t = edge
             if t >= stop:
                 break
-        is_open = value[v, i]
+        is_open = value[v * CAPACITY + i]
     if t < stop and is_open:
         open_ticks += stop - t
     return open_ticks
@@ -137,8 +139,8 @@ class ValveDelayLine:
         self.exhaust_delay_ticks = exhaust_delay_ticks
         state = np.zeros(N_STATE, dtype=np.int64)
         state[DELAY], state[DELAY + 1] = supply_delay_ticks, exhaust_delay_ticks
-        self.queue = ValveQueue(np.zeros((2, CAPACITY), dtype=np.int64),
-                                np.zeros((2, CAPACITY), dtype=np.int64), state)
+        self.queue = ValveQueue(np.zeros(2 * CAPACITY, dtype=np.int64),
+                                np.zeros(2 * CAPACITY, dtype=np.int64), state)
 
     @property
     def supply_open(self) -> bool:
@@ -150,7 +152,7 @@ class ValveDelayLine:
 
     def _pending(self, v: int) -> list[tuple[int, bool]]:
         q = self.queue
-        return [(int(q.due[v, i]), bool(q.value[v, i]))
+        return [(int(q.due[v * CAPACITY + i]), bool(q.value[v * CAPACITY + i]))
                 for i in range(q.state[HEAD + 2 * v], q.state[TAIL + 2 * v])]
 
     @property
@@ -178,7 +180,7 @@ class ValveDelayLine:
 
     def next_change(self, tick: int) -> int:
         """The first tick after ``tick`` at which a command given so far becomes due
-        (a large number when none is pending)."""
+        (a large number when none is pending; see ``queue_next_change``)."""
         return int(queue_next_change(self.queue.due, self.queue.state, tick))
 
     def open_ticks(self, start: int, stop: int) -> tuple[int, int]:
@@ -197,5 +199,6 @@ class ValveDelayLine:
         for v, pending in enumerate((snap[2], snap[3])):
             state[HEAD + 2 * v], state[TAIL + 2 * v] = 0, len(pending)
             for i, (when, value) in enumerate(pending):
-                self.queue.due[v, i], self.queue.value[v, i] = when, int(value)
+                self.queue.due[v * CAPACITY + i] = when
+                self.queue.value[v * CAPACITY + i] = int(value)
             state[LAST_DUE + v] = pending[-1][0] if pending else 0

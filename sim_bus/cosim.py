@@ -205,18 +205,14 @@ class CoSimulation:
         est = core.observer.state
         y = plant.y
         theta = est.theta
-        self.trace.add({
-            "t_s": t_ns / NS, "target_m": self.scenario.target_at(t_ns / NS) * 1e-3, "y_m": y,
-            "y_measured_m": plant.y_measured, "v_m_s": plant.v, "p_a_pa": plant.p_a,
-            "p_b_pa": plant.p_b, "z": plant.z, "y_hat_m": est.y_m, "v_hat_m_s": est.v_m_s,
-            "p_a_hat_pa": core.observer.p_a_pa, "p_b_hat_pa": core.observer.p_b_pa,
-            "d_hat": est.d_n_s_per_m, "theta1_hat": theta[0],
-            "theta2_hat": theta[1] if len(theta) > 1 else math.nan,
-            "supply": float(ecu_node.supply), "exhaust": float(ecu_node.exhaust),
-            "mode": float(ecu_node.mode()),
-            "load_force_n": plant.load_and_friction_force_n(),
-            "load_force_hat_n": core.observer.load_and_friction_force_n(y),
-        })
+        observer = core.observer
+        t_s = t_ns / NS
+        self.trace.add_values((  # COLUMNS order
+            t_s, self.scenario.target_at(t_s) * 1e-3, y, plant.y_measured, plant.v, plant.p_a,
+            plant.p_b, plant.z, est.y_m, est.v_m_s, observer.p_a_pa, observer.p_b_pa,
+            est.d_n_s_per_m, theta[0], theta[1] if len(theta) > 1 else math.nan,
+            float(ecu_node.supply), float(ecu_node.exhaust), float(ecu_node.mode()),
+            plant.load_and_friction_force_n(), observer.load_and_friction_force_n(y)))
 
     def run_until(self, t_end_s: float) -> None:
         """Process every event before ``t_end_s`` [s of virtual time]."""
@@ -231,9 +227,17 @@ class CoSimulation:
             t_flight = bus.in_flight[0] if bus.in_flight is not None else inf
             t_delayed = delayed[0][0] if delayed else inf
             t_stuck = stuck_changes[0] if stuck_changes else inf
-            name = min(order, key=lambda n: next_tick[n])
-            t_tick = next_tick[name]
-            t = min(t_flight, t_delayed, t_stuck, t_tick)
+            name, t_tick = order[0], next_tick[order[0]]
+            for other in order[1:]:  # the first in NODE_ORDER among those due first
+                if next_tick[other] < t_tick:
+                    name, t_tick = other, next_tick[other]
+            t = t_tick
+            if t_flight < t:
+                t = t_flight
+            if t_delayed < t:
+                t = t_delayed
+            if t_stuck < t:
+                t = t_stuck
             if t >= end_ns:
                 break
             if t == t_flight:

@@ -291,19 +291,14 @@ class ClutchPlant:
             raise CoSimulationError(
                 f"step h = {h} s is not a positive multiple of the integration step {self.dt} s")
         end = self.tick + n
+        q = self.valves.queue
+        stuck = tuple(-1 if s is None else int(s)
+                      for s in (self.stuck["supply"], self.stuck["exhaust"]))
         while self.tick < end:
-            supply_open, exhaust_open = self.valves.advance(self.tick)
-            stuck_supply, stuck_exhaust = self.stuck["supply"], self.stuck["exhaust"]
-            if stuck_supply is not None:
-                supply_open = stuck_supply
-            if stuck_exhaust is not None:
-                exhaust_open = stuck_exhaust
-            next_sample = (self.tick // self.sample_ticks + 1) * self.sample_ticks
-            stop = min(end, next_sample, self.valves.next_change(self.tick))
-            pk.actuator_steps(self.x, stop - self.tick, self.dt, supply_open, exhaust_open,
-                              self.constants, self.load_y, self.load_f, self.totals)
-            self.tick = stop
-            if stop == next_sample:
+            self.tick = int(pk.advance_to_sample(
+                self.x, self.tick, end, self.sample_ticks, self.dt, q.due, q.value, q.state,
+                stuck[0], stuck[1], self.constants, self.load_y, self.load_f, self.totals))
+            if self.tick % self.sample_ticks == 0:
                 self._check(self.t)
                 self._sample()
 
@@ -328,6 +323,9 @@ class ClutchPlant:
 
     def _check(self, t: float) -> None:
         """Raise PlantDivergedError if a state left its domain (checked every sample)."""
+        p_a, p_b = self.p_a, self.p_b
+        if math.isfinite(float(self.x.sum()) + p_a + p_b) and p_a > 0.0 and p_b > 0.0:
+            return  # the common case, without building the report
         checks = (("y", self.y), ("v", self.v), ("z", self.z), ("p_A", self.p_a),
                   ("p_B", self.p_b), ("m_A", self.m_a), ("m_B", self.m_b))
         for name, value in checks:

@@ -24,6 +24,8 @@ import numpy as np
 
 from ecu.jit import njit
 from ecu.kernels import orifice_flow
+from ecu.valves import OPEN as Q_OPEN
+from ecu.valves import queue_advance, queue_next_change
 
 Y, V, Z, P_A, P_B, M_A, M_B, P_LINE, OPEN_S, OPEN_E = range(10)
 N_STATES = 10
@@ -135,3 +137,23 @@ def actuator_steps(x: np.ndarray, n: int, h: float, supply_cmd: bool, exhaust_cm
         y, v = y_new, v_new
     x[Y], x[V], x[Z], x[P_A], x[P_B] = y, v, z, p_a, p_b
     x[M_A], x[M_B], x[P_LINE], x[OPEN_S], x[OPEN_E] = m_a, m_b, p_line, a_s, a_e
+
+
+@njit
+def advance_to_sample(x: np.ndarray, tick: int, end: int, sample_ticks: int, h: float,
+                      q_due: np.ndarray, q_value: np.ndarray, q_state: np.ndarray,
+                      stuck_supply: int, stuck_exhaust: int, c: np.ndarray,
+                      load_y: np.ndarray, load_f: np.ndarray, totals: np.ndarray) -> int:
+    """Integrate from ``tick`` to the next sample instant (a multiple of ``sample_ticks``)
+    or ``end``, whichever comes first; return the tick reached. The valves are the delay
+    line's (q_*, ``ecu.valves``) as their commands come due, unless stuck (fault
+    injection: 1 open, 0 closed, -1 follows the command)."""
+    stop_at = min(end, (tick // sample_ticks + 1) * sample_ticks)
+    while tick < stop_at:
+        queue_advance(q_due, q_value, q_state, tick)
+        supply_open = q_state[Q_OPEN] != 0 if stuck_supply < 0 else stuck_supply == 1
+        exhaust_open = q_state[Q_OPEN + 1] != 0 if stuck_exhaust < 0 else stuck_exhaust == 1
+        stop = min(stop_at, queue_next_change(q_due, q_state, tick))
+        actuator_steps(x, stop - tick, h, supply_open, exhaust_open, c, load_y, load_f, totals)
+        tick = stop
+    return tick

@@ -22,19 +22,26 @@ class TraceBuilder:
     """Rows in, a dict of numpy arrays out."""
 
     def __init__(self) -> None:
-        self._columns: dict[str, list[float]] = {name: [] for name in COLUMNS}
+        self._values: list[float] = []  # the rows end to end, COLUMNS order
         self._names = frozenset(COLUMNS)
 
     def add(self, row: Mapping[str, float]) -> None:
+        """A row by column name; the columns it does not name are NaN."""
         if not row.keys() <= self._names:
             raise KeyError(f"unknown trace columns {sorted(set(row) - self._names)}")
         get = row.get
         nan = math.nan
-        for name, values in self._columns.items():
-            values.append(float(get(name, nan)))
+        self._values.extend([get(name, nan) for name in COLUMNS])
+
+    def add_values(self, values: tuple[float, ...]) -> None:
+        """A row with every column, in ``COLUMNS`` order (the co-simulation's 1 ms rows)."""
+        if len(values) != len(COLUMNS):
+            raise ValueError(f"a trace row has {len(COLUMNS)} values, not {len(values)}")
+        self._values.extend(values)
 
     def __len__(self) -> int:
-        return len(self._columns["t_s"])
+        return len(self._values) // len(COLUMNS)
 
     def array(self) -> dict[str, np.ndarray]:
-        return {name: np.array(values, dtype=float) for name, values in self._columns.items()}
+        table = np.array(self._values, dtype=float).reshape(-1, len(COLUMNS))
+        return {name: table[:, k].copy() for k, name in enumerate(COLUMNS)}

@@ -208,6 +208,8 @@ class MessageCodec:
         self.protected = self.name in PROTECTED_MESSAGES
         pgn = (self.frame_id >> 8) & 0x3FFFF
         self.data_id = bytes((pgn & 0xFF, (pgn >> 8) & 0xFF))
+        # the CRC register after the data ID, which every frame of the message starts with
+        self._crc_after_data_id = crc8_sae_j1850(self.data_id) ^ 0xFF
         self.signals: tuple[SignalLayout, ...] = tuple(
             SignalLayout(
                 name=s.name,
@@ -300,7 +302,7 @@ class MessageCodec:
             raw_frame |= (raw & mask) << start
         data = bytearray(raw_frame.to_bytes(self.dlc, "little"))
         if self.protected:
-            data[0] = crc8_sae_j1850(self.data_id + data[1:])
+            data[0] = crc8_sae_j1850(data[1:], self._crc_after_data_id)
         return bytes(data)
 
     def decode(self, data: bytes | bytearray, check_crc: bool = True,
@@ -314,7 +316,7 @@ class MessageCodec:
         if len(data) != self.dlc:
             raise FrameError(f"{self.name}: {len(data)} data bytes, the DBC says {self.dlc}")
         if self.protected and check_crc:
-            expected = crc8_sae_j1850(self.data_id + bytes(data[1:]))
+            expected = crc8_sae_j1850(data[1:], self._crc_after_data_id)
             if data[0] != expected:
                 raise CrcError(
                     f"{self.name}: CRC 0x{data[0]:02X} does not match the payload "

@@ -230,7 +230,8 @@ class AddressClaim:
             self.state = ClaimState.CLAIMED
 
     def may_transmit(self, t_s: float) -> bool:
-        self.update(t_s)
+        if self.state is ClaimState.CLAIMING:
+            self.update(t_s)
         return self.state is ClaimState.CLAIMED
 
     def on_claim(self, source: int, name: J1939Name, t_s: float) -> list[Frame]:

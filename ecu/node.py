@@ -137,6 +137,7 @@ class EcuNode:
         self.h = params.simulation.integration_step_s
         self._h_us = round(self.h * 1e6)
         self._origin_tick = 0
+        self._ticks_of: tuple[float, int] = (math.nan, 0)  # the last (time, tick) of _ticks
         a = params.actuator
         self.plausibility = PositionPlausibility(self.safety, self.stroke_m, self.period_s)
         self.not_following = NotFollowingMonitor(
@@ -179,6 +180,7 @@ class EcuNode:
         if self.t_origin is None:
             self.t_origin = t_s
             self._origin_tick = self._absolute_tick(t_s)
+            self._ticks_of = (math.nan, 0)
 
     def _absolute_tick(self, t_s: float) -> int:
         """The integration tick of ``t_s`` on the node's clock: whole microseconds, then
@@ -186,7 +188,9 @@ class EcuNode:
         return (round(t_s * 1e6) + self._h_us // 2) // self._h_us
 
     def _ticks(self, t_s: float) -> int:
-        return self._absolute_tick(t_s) - self._origin_tick
+        if t_s != self._ticks_of[0]:  # a sample and its answer usually share the time
+            self._ticks_of = (t_s, self._absolute_tick(t_s) - self._origin_tick)
+        return self._ticks_of[1]
 
     def sample_tick(self, t_s: float) -> int:
         """The integration tick (whole 0.1 ms since the node's first event) of a sample

@@ -292,8 +292,9 @@ class ClutchPlant:
                 f"step h = {h} s is not a positive multiple of the integration step {self.dt} s")
         end = self.tick + n
         q = self.valves.queue
-        stuck = tuple(-1 if s is None else int(s)
-                      for s in (self.stuck["supply"], self.stuck["exhaust"]))
+        stuck_supply, stuck_exhaust = self.stuck["supply"], self.stuck["exhaust"]
+        stuck = (-1 if stuck_supply is None else int(stuck_supply),
+                 -1 if stuck_exhaust is None else int(stuck_exhaust))
         while self.tick < end:
             self.tick = int(pk.advance_to_sample(
                 self.x, self.tick, end, self.sample_ticks, self.dt, q.due, q.value, q.state,

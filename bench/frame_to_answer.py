@@ -31,7 +31,7 @@ def measure(frames: int) -> dict[str, float]:
     sys.path.insert(0, str(ROOT))
     import gc
 
-    from ecu.contract import load_contract
+    from ecu.contract import AliveCounter, load_contract
     from ecu.core import EcuCore, warm_up
     from ecu.jit import JIT_ENABLED
     from ecu.node import EcuNode
@@ -45,6 +45,14 @@ def measure(frames: int) -> dict[str, float]:
     warm_up(params)
     contract = load_contract()
     node = EcuNode(EcuCore(params), contract)
+    # the issue's chain alone (decode, observer, controller, encode), on a second core fed
+    # the same frames: what the node adds (E2E, plausibility, timeouts, monitors) is the
+    # difference
+    chain_core = EcuCore(params)
+    position = contract["ClutchPosition"]
+    chain_counter = AliveCounter()
+    chain_us: list[float] = []
+    same = 0  # frames where the second core decides what the node sent
     plant_node = PlantNode(ClutchPlant(params, seed=1), contract)
     request = contract["PositionRequest"]
     valve = contract["ValveCommand"]
@@ -66,8 +74,19 @@ def measure(frames: int) -> dict[str, float]:
             t0 = time.perf_counter_ns()
             answer = node.on_frame(frame_id, data, t)
             dt = time.perf_counter_ns() - t0
+            chain_core.set_request(node.target_m, node.armed and node.request_enable)
+            t1 = time.perf_counter_ns()
+            y_m = position.decode(data, check_range=True)["PistonPosition"] * 1e-3
+            out = chain_core.step(y_m, 10 * k)
+            valve.encode({"SupplyValve": int(out.supply), "ExhaustValve": int(out.exhaust)},
+                         chain_counter.next())
+            dt_chain = time.perf_counter_ns() - t1
             if k >= 20:  # the first samples start the observer
                 times_us.append(dt / 1e3)
+                chain_us.append(dt_chain / 1e3)
+                node_valves = valve.decode(answer[-1][1])
+                same += (bool(node_valves["SupplyValve"]), bool(node_valves["ExhaustValve"])) \
+                    == (out.supply, out.exhaust)
             for out_id, out_data in answer:
                 if out_id == valve.frame_id:
                     v = valve.decode(out_data)
@@ -77,9 +96,10 @@ def measure(frames: int) -> dict[str, float]:
             plant_node.on_frame(out_id, out_data, t)
     gc.enable()
     times_us.sort()
+    chain_us.sort()
 
-    def pct(p: float) -> float:
-        return times_us[min(len(times_us) - 1, int(p / 100 * len(times_us)))]
+    def pct(p: float, values: list[float] = times_us) -> float:
+        return values[min(len(values) - 1, int(p / 100 * len(values)))]
 
     scenario = load_scenario("fig3-perturbed")
     plant_params, ecu_params = scenario_parameters(scenario)
@@ -87,6 +107,9 @@ def measure(frames: int) -> dict[str, float]:
     walls = [run_cosimulation(scenario, plant_params, ecu_params).wall_s for _ in range(5)]
     return {"jit": JIT_ENABLED, "frames": len(times_us), "opened_pct": 100.0 * opened / frames,
             "p50_us": pct(50), "p99_us": pct(99), "p999_us": pct(99.9), "max_us": times_us[-1],
+            "chain_p50_us": pct(50, chain_us), "chain_p99_us": pct(99, chain_us),
+            "chain_p999_us": pct(99.9, chain_us), "chain_max_us": chain_us[-1],
+            "chain_same_pct": 100.0 * same / len(chain_us),
             "speed_x": scenario.duration_s / statistics.median(walls),
             "speed_best_x": scenario.duration_s / min(walls)}
 
@@ -105,11 +128,19 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     print(f"ECU frame to answer (ClutchPosition in -> ValveCommand out, {c['frames']} frames, "
           f"armed, Fig. 3-like trajectory, {c['opened_pct']:.0f} % of the answers open a "
           "valve), one core:")
-    print(f"  {'':10} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9}   virtual time fig3-perturbed")
+    print(f"  {'':30} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9}")
     for name, r in (("compiled", c), ("plain", p)):
-        print(f"  {name:10} {r['p50_us']:7.1f}us {r['p99_us']:7.1f}us {r['p999_us']:7.1f}us "
-              f"{r['max_us']:7.0f}us   median {r['speed_x']:.1f}x real time (best "
-              f"{r['speed_best_x']:.1f}x, 5 runs)")
+        print(f"  {name + ', EcuNode.on_frame':30} {r['p50_us']:7.1f}us {r['p99_us']:7.1f}us "
+              f"{r['p999_us']:7.1f}us {r['max_us']:7.0f}us")
+        print(f"  {name + ', decode+core+encode':30} {r['chain_p50_us']:7.1f}us "
+              f"{r['chain_p99_us']:7.1f}us {r['chain_p999_us']:7.1f}us "
+              f"{r['chain_max_us']:7.0f}us")
+    print("  (EcuNode.on_frame: everything the ECU does with the frame; decode+core+encode: the "
+          "DBC decode, observer,\n   controller and DBC encode alone, on a second core fed the "
+          f"same frames, which sent the node's valves on {c['chain_same_pct']:.1f} % of them)")
+    print("virtual time, fig3-perturbed (1.9 s simulated), 5 runs each, one core:")
+    for name, r in (("compiled", c), ("plain", p)):
+        print(f"  {name:10} median {r['speed_x']:.1f}x real time (best {r['speed_best_x']:.1f}x)")
     print("  targets (issue): frame to answer p50 <= 20 us, p99 <= 50 us; virtual time >= 100x")
     return results
 

@@ -10,14 +10,16 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 from ecu.contract import load_contract
 from ecu.controller import ControllerInput, SwitchedController
 from ecu.core import EcuCore
 from ecu.observer import AdaptiveObserver
-from sim_bus.cosim import run_cosimulation
+from ecu.params import ParameterSet
+from sim_bus.cosim import CoSimulation, run_cosimulation
 from sim_bus.plant import ClutchPlant
-from sim_bus.scenario import load_scenario, scenario_parameters
+from sim_bus.scenario import Scenario, load_scenario, scenario_parameters
 
 SCENARIO = "fig3-perturbed"  # the shipped scenario
 
@@ -89,14 +91,50 @@ def main(runs: int = 5) -> dict[str, float]:
         "encode ValveCommand": per_call_us(
             lambda: valves.encode({"SupplyValve": 1, "ExhaustValve": 0}, 1)),
     }
-    print(f"  per 1 ms sample in the co-simulation: {per_sample_us:.1f} us; of which (median "
-          f"per call):")
+    print(f"  per 1 ms sample in the co-simulation: {per_sample_us:.1f} us; pieces alone "
+          f"(median per call):")
     for name, us in pieces.items():
         print(f"    {name:<40} {us:7.2f} us")
-    print("  bound: Python per-frame work (codec, node dispatch, event loop, trace) around "
-          "kernels that take ~1 us")
+    split = node_split(scenario, plant_params, ecu_params)
+    print("  where a simulated millisecond goes (one more run, each node's calls timed, the ECU "
+          "and the actuator\n  with their J1939 layer; the timing adds ~0.3 us a call):")
+    for name, (us_per_ms, calls_per_ms) in split.items():
+        print(f"    {name:<40} {us_per_ms:7.1f} us/ms  ({calls_per_ms:.1f} calls/ms)")
+    print("  bound: the nodes' Python per frame and per tick (J1939 layer, safety checks, "
+          "DBC codec, event loop, trace) around compiled kernels of a few us")
     return {"speed_median_x": speed_median, "speed_best_x": speed_best,
             "per_sample_us": per_sample_us, **pieces}
+
+
+def node_split(scenario: Scenario, plant_params: ParameterSet, ecu_params: ParameterSet
+               ) -> dict[str, tuple[float, float]]:
+    """One co-simulation with every node's on_frame / on_tick (and the trace row) timed:
+    {what: (us per simulated ms, calls per simulated ms)}, largest first."""
+    sim = CoSimulation(scenario, plant_params, ecu_params)
+    spent: dict[str, float] = {}
+    calls: dict[str, int] = {}
+
+    def timed(owner: object, method: str, label: str) -> None:
+        inner = getattr(owner, method)
+
+        def call(*args: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return inner(*args)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.perf_counter() - t0
+                calls[label] = calls.get(label, 0) + 1
+
+        setattr(owner, method, call)
+
+    for name, node in sim.nodes.items():
+        for method in ("on_frame", "on_tick"):
+            timed(node, method, f"{name} {method}")
+    timed(sim, "_record", "trace row")
+    sim.run_until(scenario.duration_s)
+    ms = scenario.duration_s * 1e3
+    return {label: (spent[label] / ms * 1e6, calls[label] / ms)
+            for label in sorted(spent, key=lambda k: -spent[k])}
 
 
 if __name__ == "__main__":

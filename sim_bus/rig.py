@@ -90,6 +90,12 @@ class ClutchRig:
         self.scenario = scenario
         self.points: list[ReferencePoint] = list(scenario.reference)
         self._names = {name: pgn_of(c.frame_id) for name, c in contract.codecs.items()}
+        # the frames seen so far by PGN, and those decoded, kept up to date as frames come
+        # (a test that polls status() every few ms must not decode the whole run each time)
+        self._seen = 0
+        self._by_pgn: dict[int, list[tuple[float, int, bytes]]] = {}
+        self._decoded: dict[str, list[tuple[float, dict[str, Any]]]] = {}
+        self._decoded_upto: dict[str, int] = {}
 
     # ----------------------------------------------------------------- constructors
     @classmethod
@@ -133,8 +139,15 @@ class ClutchRig:
     def run_for(self, seconds: float) -> None:
         raise NotImplementedError
 
-    def _raw_frames(self) -> list[tuple[float, int, bytes]]:
+    def _frames_since(self, start: int) -> list[tuple[float, int, bytes]]:
+        """The frames seen on the bus from the ``start``-th on: (t_s, identifier, data)."""
         raise NotImplementedError
+
+    def _index(self) -> None:
+        new = self._frames_since(self._seen)
+        self._seen += len(new)
+        for frame in new:
+            self._by_pgn.setdefault(pgn_of(frame[1]), []).append(frame)
 
     def _set_scenario(self, scenario: Scenario) -> None:
         raise NotImplementedError
@@ -221,26 +234,26 @@ class ClutchRig:
         if message not in self._names:
             raise RigError(f"no message {message!r} in the DBC (known: "
                            f"{', '.join(sorted(self._names))})")
-        pgn = self._names[message]
+        self._index()
+        raw = self._by_pgn.get(self._names[message], [])
+        decoded = self._decoded.setdefault(message, [])
         codec = self.contract[message]
-        out = []
-        for t, frame_id, data in self._raw_frames():
-            if pgn_of(frame_id) != pgn:
-                continue
+        for t, _, data in raw[self._decoded_upto.get(message, 0):]:
             try:
-                out.append((t, codec.decode(data)))
+                decoded.append((t, codec.decode(data)))
             except FrameError:
                 continue
-        return out
+        self._decoded_upto[message] = len(raw)
+        return list(decoded)
 
     def _last(self, message: str) -> dict[str, Any] | None:
-        pgn, codec = self._names[message], self.contract[message]
-        for _, frame_id, data in reversed(self._raw_frames()):
-            if pgn_of(frame_id) == pgn:
-                try:
-                    return codec.decode(data)
-                except FrameError:
-                    continue
+        self._index()
+        codec = self.contract[message]
+        for _, _, data in reversed(self._by_pgn.get(self._names[message], [])):
+            try:
+                return codec.decode(data)
+            except FrameError:
+                continue
         return None
 
     def status(self) -> dict[str, Any] | None:
@@ -309,8 +322,8 @@ class VirtualRig(ClutchRig):
             raise RigError(f"run_for({seconds}): a duration is not negative")
         self.sim.run_until(self.sim.now_s + seconds)
 
-    def _raw_frames(self) -> list[tuple[float, int, bytes]]:
-        return [(t, i, d) for t, _, i, d in self.sim.frames]
+    def _frames_since(self, start: int) -> list[tuple[float, int, bytes]]:
+        return [(t, i, d) for t, _, i, d in self.sim.frames[start:]]
 
     def _set_scenario(self, scenario: Scenario) -> None:
         self.scenario = scenario
@@ -405,8 +418,8 @@ class BusRig(ClutchRig):
                 raise RigError(f"the rig's bus runner stopped: {self.runner.bus_error}")
             time.sleep(min(rest, 0.05))
 
-    def _raw_frames(self) -> list[tuple[float, int, bytes]]:
-        return list(self.recorder.frames)
+    def _frames_since(self, start: int) -> list[tuple[float, int, bytes]]:
+        return self.recorder.frames[start:]  # one slice: the runner thread only appends
 
     def _set_scenario(self, scenario: Scenario) -> None:
         self.scenario = scenario

@@ -89,3 +89,26 @@ def test_on_a_bus_the_rig_arms_steps_and_sees_the_safe_state(clutch_rig: ClutchR
     rig.run_for(0.1)
     rig.arm(timeout_s=2.0)  # and an edge re-arms it
     assert rig.report()["steps"]
+
+
+def test_frames_seen_so_far_grow_by_the_new_ones_only() -> None:
+    """frames() after more bus time is the earlier answer followed by the new frames, and
+    equals decoding the recorded bus from scratch; status() and valves() are the last
+    frames of their messages (the rig keeps its index as frames come, so polling it in a
+    loop does not decode the whole run each time)."""
+    with ClutchRig.virtual(seed=2) as rig:
+        rig.arm()
+        rig.request(5.0)
+        rig.run_for(0.03)
+        before = rig.frames("ValveCommand")
+        rig.run_for(0.05)
+        after = rig.frames("ValveCommand")
+        assert len(after) > len(before) + 40 and after[:len(before)] == before
+        codec = rig.contract["ValveCommand"]
+        scratch = [(t, codec.decode(d)) for t, _, i, d in rig.sim.frames
+                   if i == codec.frame_id]
+        assert after == scratch
+        assert rig.valves() == (bool(after[-1][1]["SupplyValve"]),
+                                bool(after[-1][1]["ExhaustValve"]))
+        status = rig.frames("ClutchECUStatus")[-1][1]
+        assert rig.status() == status

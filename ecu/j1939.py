@@ -500,6 +500,8 @@ class J1939Node:
             self.counters.suppressed_frames += len(frames)
             return []
         source = self.claim.address
+        if not self.bam.busy and all(len(data) <= 8 for _, data in frames):
+            return [(with_source(frame_id, source), data) for frame_id, data in frames]
         out: list[Frame] = []
         for frame_id, data in frames:
             out += self.bam.send(frame_id, data, t_s, source)

@@ -32,6 +32,7 @@ from ecu.j1939 import J1939Config, J1939Node, default_config
 from ecu.node import EcuNode
 from ecu.params import ParameterSet
 from ecu.runner import Node
+from sim_bus import plant_kernels as pk
 from sim_bus.driver import ScenarioDriver
 from sim_bus.faults import FaultInjector
 from sim_bus.plant import ClutchPlant
@@ -201,16 +202,16 @@ class CoSimulation:
                 bus.queue(sender, frame_id, out[1])
 
     def _record(self, t_ns: int) -> None:
-        core, plant, ecu_node = self.core, self.plant, self.ecu_node
-        est = core.observer.state
-        y = plant.y
-        theta = est.theta
-        observer = core.observer
+        plant, ecu_node, observer = self.plant, self.ecu_node, self.core.observer
+        x = plant.x.tolist()  # one read of each state array, not a property per value
+        est = observer.state.x.tolist()
+        theta = observer.state.theta.tolist()
+        y = x[pk.Y]
         t_s = t_ns / NS
         self.trace.add_values((  # COLUMNS order
-            t_s, self.scenario.target_at(t_s) * 1e-3, y, plant.y_measured, plant.v, plant.p_a,
-            plant.p_b, plant.z, est.y_m, est.v_m_s, observer.p_a_pa, observer.p_b_pa,
-            est.d_n_s_per_m, theta[0], theta[1] if len(theta) > 1 else math.nan,
+            t_s, self.scenario.target_at(t_s) * 1e-3, y, plant.y_measured, x[pk.V], x[pk.P_A],
+            x[pk.P_B], x[pk.Z], est[0], est[1], observer.p_a_pa, observer.p_b_pa, est[5],
+            theta[0], theta[1] if len(theta) > 1 else math.nan,
             float(ecu_node.supply), float(ecu_node.exhaust), float(ecu_node.mode()),
             plant.load_and_friction_force_n(), observer.load_and_friction_force_n(y)))
 

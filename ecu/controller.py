@@ -147,12 +147,23 @@ OMEGA1_POSITION, OMEGA1_VELOCITY, REST_SPEED, DEADBAND, ANTICIPATION, NUDGE_SAMP
 DETUNE_FACTOR, DETUNE_REVERSALS, STIFFNESS_RATIO, ALPHA2, LAMBDA2, HOLD_TRACKS = range(12, 18)
 PULSE_S = 18
 N_SETTINGS = 19
-# ... and its memory (``cs``): the mode, the last target (NaN: none), the samples since the
-# last pulse, the last valve direction (+1 supply, -1 exhaust), the reversals since the last
-# new target, and HOLD's A_B·p̂_B + A_0·P_0 at entry and the air its pulses moved since
-MODE, LAST_TARGET, SINCE_PULSE, LAST_DIRECTION, REVERSALS, HOLD_BACK_FORCE, HOLD_AIR = range(7)
-N_MEMORY = 7
-_OFF, _HOLD, _W1, _W2 = 0, 1, 2, 3
+# ... and its memory (``cs``): the mode, whether there is a last target and its value, the
+# samples since the last pulse, the last valve direction (+1 supply, -1 exhaust), the
+# reversals since the last new target, and HOLD's A_B·p̂_B + A_0·P_0 at entry and the air its
+# pulses moved since
+MODE, HAS_TARGET, LAST_TARGET, SINCE_PULSE, LAST_DIRECTION, REVERSALS = range(6)
+HOLD_BACK_FORCE, HOLD_AIR = 6, 7
+N_MEMORY = 8
+# the modes as plain numbers for the compiled code
+_OFF, _HOLD, _W1, _W2 = int(Mode.OFF), int(Mode.HOLD), int(Mode.W1), int(Mode.W2)
+
+
+@njit
+def detune_scale(cc: np.ndarray, cs: np.ndarray) -> float:
+    """detune_factor^⌊reversals / detune_reversals⌋: k's factor after the valve direction
+    reversed ``reversals`` times since the last new target (a float power: the same bits
+    compiled and as Python)."""
+    return cc[DETUNE_FACTOR] ** float(math.floor(cs[REVERSALS] / cc[DETUNE_REVERSALS]))
 
 
 @njit
@@ -162,17 +173,11 @@ def back_force(c: np.ndarray, p_b: float) -> float:
 
 
 @njit
-def volume_a(c: np.ndarray, y: float) -> float:
-    """V_A(y) = V_A0 + A_A·y [m³]."""
-    return c[kn.V_A0] + c[kn.AREA_A] * y
-
-
-@njit
 def x3_reference(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
                  theta: np.ndarray, target: float, p_b: float) -> float:
     """x3* = V_A(x1*)·(φ(x1*)ᵀθ̂ + A_B·p̂_B + A_0·P_0)/A_A [J]."""
     force = kn.load_force(kinds, gains, rates, theta, target) + back_force(c, p_b)
-    return volume_a(c, target) * force / c[kn.AREA_A]
+    return kn.volume_a(c, target) * force / c[kn.AREA_A]
 
 
 @njit
@@ -185,7 +190,7 @@ def natural_stiffness(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates
     slope = (kn.load_force(kinds, gains, rates, theta, target + dy)
              - kn.load_force(kinds, gains, rates, theta, target - dy)) / (2 * dy)
     p_hold = (kn.load_force(kinds, gains, rates, theta, target) + back_force(c, p_b)) / c[kn.AREA_A]
-    return slope + c[kn.AREA_A] * c[kn.AREA_A] * p_hold / volume_a(c, target)
+    return slope + c[kn.AREA_A] * c[kn.AREA_A] * p_hold / kn.volume_a(c, target)
 
 
 @njit
@@ -208,7 +213,7 @@ def xi3(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
     xi2 = x2 + k * xi1
     force = (kn.load_force(kinds, gains, rates, theta, x1) - d * k * xi1 + back_force(c, p_b)
              - c[kn.MASS] * k * xi2)
-    return x3 - volume_a(c, x1) / c[kn.AREA_A] * force
+    return x3 - kn.volume_a(c, x1) / c[kn.AREA_A] * force
 
 
 @njit
@@ -229,7 +234,7 @@ def _hold(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, target: float, x1: floa
     # at an end stop the stop holds the piston: nothing to keep in balance
     free = cc[RELAXED_HOLD_EXIT] < target < c[kn.STROKE] - cc[RELAXED_HOLD_EXIT]
     if cc[HOLD_TRACKS] != 0.0 and not precise and free:
-        due = volume_a(c, x1) / c[kn.AREA_A] * (back_force(c, p_b) - cs[HOLD_BACK_FORCE])
+        due = kn.volume_a(c, x1) / c[kn.AREA_A] * (back_force(c, p_b) - cs[HOLD_BACK_FORCE])
         pending = due - cs[HOLD_AIR]
         if pending < -cc[DEADBAND] * pulse_out * 2:
             exhaust = True
@@ -254,9 +259,10 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
     x3_ref = x3_reference(c, kinds, gains, rates, theta, target, p_b)
     if not enabled:
         cs[MODE] = _OFF
-        cs[LAST_TARGET] = math.nan
+        cs[HAS_TARGET] = 0.0
         return False, False, _OFF, 0.0, x3_ref
-    new_target = math.isnan(cs[LAST_TARGET]) or abs(target - cs[LAST_TARGET]) > 1e-7
+    new_target = cs[HAS_TARGET] == 0.0 or abs(target - cs[LAST_TARGET]) > 1e-7
+    cs[HAS_TARGET] = 1.0
     cs[LAST_TARGET] = target
     if new_target:
         cs[REVERSALS] = 0.0
@@ -288,13 +294,13 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         cs[MODE] = _W1
         # k, detuned by detune_factor after every detune_reversals reversals
         k = (backstepping_gain(c, cc, kinds, gains, rates, theta, target, d, p_b)
-             * cc[DETUNE_FACTOR] ** math.floor(cs[REVERSALS] / cc[DETUNE_REVERSALS]))
+             * detune_scale(cc, cs))
         xi3_s = xi3(c, kinds, gains, rates, theta, x1_s, x2, x3_s, target, d, p_b, k)
         xi3_e = xi3(c, kinds, gains, rates, theta, x1_e, x2, x3_e, target, d, p_b, k)
     else:
         cs[MODE] = _W2
-        log_ratio_s = math.log(volume_a(c, x1_s) / volume_a(c, target))
-        log_ratio_e = math.log(volume_a(c, x1_e) / volume_a(c, target))
+        log_ratio_s = math.log(kn.volume_a(c, x1_s) / kn.volume_a(c, target))
+        log_ratio_e = math.log(kn.volume_a(c, x1_e) / kn.volume_a(c, target))
         alpha_over_m = cc[ALPHA2] / c[kn.MASS]
         xi3_s = (cc[LAMBDA2] * (x3_s - x3_ref) - alpha_over_m * log_ratio_s) / cc[LAMBDA2]
         xi3_e = (cc[LAMBDA2] * (x3_e - x3_ref) - alpha_over_m * log_ratio_e) / cc[LAMBDA2]
@@ -348,7 +354,7 @@ class SwitchedController:
 
     def reset(self) -> None:
         m = self.memory
-        m[MODE], m[LAST_TARGET], m[SINCE_PULSE] = _OFF, math.nan, 0.0
+        m[MODE], m[HAS_TARGET], m[SINCE_PULSE] = _OFF, 0.0, 0.0
         m[LAST_DIRECTION] = m[REVERSALS] = 0.0
 
     @property
@@ -359,9 +365,10 @@ class SwitchedController:
     def gain_scale(self) -> float:
         """k is multiplied by detune_factor after every detune_reversals supply <-> exhaust
         reversals since the last new target (a limit cycle lowers its own loop gain)."""
-        return float(self.c.detune_factor ** (int(self.memory[REVERSALS]) // self.c.detune_reversals))
+        return float(detune_scale(self.settings, self.memory))
 
     def _basis(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """φ's basis for the kernels: kinds, gains, rates."""
         return self.physics.load.kernel_basis
 
     def back_force_n(self, p_b_pa: float) -> float:

@@ -56,8 +56,8 @@ class EcuEstimates:
 # the arrays of the sample step, packed by ``kernels.pack_arrays`` in this order
 (F_X, F_THETA, F_SCALARS, F_SETTINGS, F_CONSTANTS, F_GAINS, F_GAINS_AREA, F_LOAD_GAINS,
  F_LOAD_RATES, F_PHI, F_CONTROLLER_SETTINGS, F_CONTROLLER_MEMORY, F_THETA0, F_HORIZONS) = range(14)
-N_FLOAT_PARTS = 14
-MODES = tuple(Mode)  # by value: an enum lookup per sample costs a microsecond
+N_FLOAT_PARTS = F_HORIZONS + 1
+MODES = {int(mode): mode for mode in Mode}  # by value: Mode(n) costs a microsecond
 I_LOAD_KINDS, I_QUEUE_DUE, I_QUEUE_VALUE, I_QUEUE_STATE = range(4)
 
 
@@ -89,14 +89,14 @@ def sample_step(floats: np.ndarray, ints: np.ndarray, d0: float, y: float, tick:
                             q_state, y, tick, slots)
     now = tick + int(cfg[kernels.CFG_SAMPLE_TICKS])
     dt = cfg[kernels.CFG_DT]
-    v_a = c[kernels.V_A0] + c[kernels.AREA_A] * y
-    p_b = x[4] * c[kernels.RT] / (c[kernels.V_B0] - c[kernels.AREA_B] * y)
+    p_b = kernels.pressure_b(x, c, y)
     if use_pressure:
         th = kernels.float_part(floats, ints, F_THETA0)
-        p_a, x2, x3, d = p_a_measured, s[kernels.S_YDOT], p_a_measured * v_a, d0
+        p_a, x2, x3 = p_a_measured, s[kernels.S_YDOT], p_a_measured * kernels.volume_a(c, y)
+        d = d0
     else:
         th = theta
-        p_a, x2, x3, d = x[3] * c[kernels.RT] / v_a, x[1], x[3] * c[kernels.RT], x[5]
+        p_a, x2, x3, d = kernels.pressure_a(x, c, y), x[1], x[3] * c[kernels.RT], x[5]
     committed_supply = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
                                              int(horizons[0]), dt)
     committed_exhaust = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
@@ -117,7 +117,7 @@ class EcuCore:
         self.params = params
         self.feedback = Feedback(feedback)
         self.theta0 = tuple(params.observer.theta0 if theta0 is None else theta0)
-        self.d0 = params.observer.d0_n_s_per_m if d0 is None else d0
+        self.d0 = float(params.observer.d0_n_s_per_m if d0 is None else d0)
         self._theta0_array = np.array(self.theta0, dtype=float)
         self.observer = AdaptiveObserver(params, 0.0, self.theta0, self.d0)
         self.controller = SwitchedController(params)
@@ -157,8 +157,12 @@ class EcuCore:
         return floats, ints
 
     def set_request(self, target_m: float, enabled: bool) -> None:
-        self.target_m = target_m
-        self.enabled = enabled
+        """The target [m] and whether control is enabled; a non-finite target is an error
+        (the node range-checks every request before it gets here)."""
+        if not math.isfinite(target_m):
+            raise ValueError(f"target position {target_m!r} m is not a finite number")
+        self.target_m = float(target_m)  # one compiled signature of sample_step
+        self.enabled = bool(enabled)
 
     def reset(self) -> None:
         """Forget the estimates: the next sample starts the observer afresh (at rest there,
@@ -182,10 +186,10 @@ class EcuCore:
             self.started = True
             slots = 1
         use_pressure = self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None
-        supply, exhaust, mode, xi3_s, x3_ref = sample_step(
-            self._floats, self._ints, self.d0, y_measured_m, tick, slots,
-            tick if command_tick is None else command_tick, self.target_m, self.enabled,
-            use_pressure, p_a_measured_pa if p_a_measured_pa is not None else 0.0)
+        supply, exhaust, mode, xi3_s, x3_ref = sample_step(  # floats and ints as typed:
+            self._floats, self._ints, self.d0, float(y_measured_m), int(tick), int(slots),
+            int(tick if command_tick is None else command_tick), self.target_m, self.enabled,
+            use_pressure, 0.0 if p_a_measured_pa is None else float(p_a_measured_pa))
         out = ControllerOutput(bool(supply), bool(exhaust), MODES[mode], float(xi3_s),
                                float(x3_ref))
         self.last = out
@@ -202,31 +206,29 @@ class EcuCore:
         """Why the estimates are not credible (non-finite or beyond physical bounds), or None."""
         obs = self.observer
         s = obs.state
-        # the common case first, compiled, without building the report (every sample)
-        if kernels.estimates_credible(s.x, s.theta, obs.scalars, obs.physics.constants,
-                                      limits.estimate_margin_m, limits.max_position_error_m,
-                                      limits.max_estimated_speed_m_s,
-                                      limits.max_estimated_pressure_pa):
+        verdict = kernels.estimates_check(s.x, s.theta, obs.scalars, obs.physics.constants,
+                                          limits.estimate_margin_m, limits.max_position_error_m,
+                                          limits.max_estimated_speed_m_s,
+                                          limits.max_estimated_pressure_pa)
+        if verdict == kernels.CREDIBLE:
             return None
-        values = {"y_hat": s.y_m, "v_hat": s.v_m_s, "z_hat": s.z, "m_a_hat": s.m_a_kg,
-                  "m_b_hat": s.m_b_kg, "D_hat": s.d_n_s_per_m, "ydot": obs.ydot_m_s}
-        for i, th in enumerate(s.theta):
-            values[f"theta_hat[{i}]"] = float(th)
-        for name, value in values.items():
-            if not math.isfinite(value):
-                return f"{name} = {value}"
-        stroke = self.params.actuator.stroke_m
-        if not -limits.estimate_margin_m <= s.y_m <= stroke + limits.estimate_margin_m:
+        if verdict == kernels.NOT_FINITE:
+            values = {"y_hat": s.y_m, "v_hat": s.v_m_s, "z_hat": s.z, "m_a_hat": s.m_a_kg,
+                      "m_b_hat": s.m_b_kg, "D_hat": s.d_n_s_per_m, "ydot": obs.ydot_m_s}
+            for i, th in enumerate(s.theta):
+                values[f"theta_hat[{i}]"] = float(th)
+            name, value = next((n, v) for n, v in values.items() if not math.isfinite(v))
+            return f"{name} = {value}"
+        if verdict == kernels.BEYOND_STROKE:
             return f"y_hat = {s.y_m * 1e3:.2f} mm is beyond the stroke"
-        if abs(s.y_m - obs.y_measured_m) > limits.max_position_error_m:
+        if verdict == kernels.FAR_FROM_MEASURED:
             return (f"y_hat = {s.y_m * 1e3:.2f} mm is {abs(s.y_m - obs.y_measured_m) * 1e3:.2f} "
                     f"mm from the measured position")
-        if abs(s.v_m_s) > limits.max_estimated_speed_m_s:
+        if verdict == kernels.TOO_FAST:
             return f"v_hat = {s.v_m_s:.2f} m/s"
-        for name, p in (("p_a_hat", obs.p_a_pa), ("p_b_hat", obs.p_b_pa)):
-            if not 0.0 < p <= limits.max_estimated_pressure_pa:
-                return f"{name} = {p:.0f} Pa"
-        return None
+        if verdict == kernels.PRESSURE_A_OUT:
+            return f"p_a_hat = {obs.p_a_pa:.0f} Pa"
+        return f"p_b_hat = {obs.p_b_pa:.0f} Pa"
 
     def estimates(self) -> EcuEstimates:
         s = self.observer.state

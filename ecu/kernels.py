@@ -102,8 +102,8 @@ def observer_steps(x: np.ndarray, theta: np.ndarray, n: int, h: float, y: float,
     THETA_MAX).
     """
     yh, vh, zh, m_a, m_b, d = x[0], x[1], x[2], x[3], x[4], x[5]
-    v_a = c[V_A0] + c[AREA_A] * y
-    v_b = c[V_B0] - c[AREA_B] * y
+    v_a = volume_a(c, y)
+    v_b = volume_b(c, y)
     speed = abs(ydot)
     decay = math.exp(-c[FRICTION_RATE] * speed * h)
     for _ in range(n):
@@ -192,7 +192,7 @@ def committed_air(x: np.ndarray, s: np.ndarray, c: np.ndarray, q_due: np.ndarray
     """Air [J of x3] the commands already sent move into chamber A over
     [tick, tick + horizon): R·T0·(n_supply·w(P_S, p̂_A) - n_exhaust·w(p̂_A, P_0))·h, at the
     present p̂_A, n the ticks each valve is open by the delay line."""
-    p_a = x[3] * c[RT] / (c[V_A0] + c[AREA_A] * s[S_Y_MEASURED])
+    p_a = pressure_a(x, c, s[S_Y_MEASURED])
     supply_ticks = queue_open_ticks(q_due, q_value, q_state, 0, tick, tick + horizon_ticks)
     exhaust_ticks = queue_open_ticks(q_due, q_value, q_state, 1, tick, tick + horizon_ticks)
     q_in = orifice_flow(c, SUPPLY, c[P_S], p_a) if supply_ticks else 0.0
@@ -200,27 +200,63 @@ def committed_air(x: np.ndarray, s: np.ndarray, c: np.ndarray, q_due: np.ndarray
     return (supply_ticks * q_in - exhaust_ticks * q_out) * dt * c[RT]
 
 
+# estimates_check's verdicts
+CREDIBLE, NOT_FINITE, BEYOND_STROKE, FAR_FROM_MEASURED, TOO_FAST = 0, 1, 2, 3, 4
+PRESSURE_A_OUT, PRESSURE_B_OUT = 5, 6
+
+
 @njit
-def estimates_credible(x: np.ndarray, theta: np.ndarray, s: np.ndarray, c: np.ndarray,
-                       margin_m: float, max_error_m: float, max_speed_m_s: float,
-                       max_pressure_pa: float) -> bool:
-    """The observer's estimates are finite and within physical bounds: ŷ within the stroke
-    ± margin and within max_error of the measured y, |v̂| ≤ max_speed, 0 < p̂_A, p̂_B ≤
-    max_pressure (``ecu.core.EcuCore.diverged`` says which is not)."""
+def estimates_check(x: np.ndarray, theta: np.ndarray, s: np.ndarray, c: np.ndarray,
+                    margin_m: float, max_error_m: float, max_speed_m_s: float,
+                    max_pressure_pa: float) -> int:
+    """Whether the observer's estimates are credible (CREDIBLE), else the first thing
+    that is not: a non-finite value, ŷ beyond the stroke ± margin, ŷ more than max_error
+    from the measured y, |v̂| above max_speed, p̂_A or p̂_B outside (0, max_pressure]
+    (``ecu.core.EcuCore.diverged`` words it)."""
     if not math.isfinite(s[S_YDOT]):
-        return False
+        return NOT_FINITE
     for i in range(x.shape[0]):
         if not math.isfinite(x[i]):
-            return False
+            return NOT_FINITE
     for i in range(theta.shape[0]):
         if not math.isfinite(theta[i]):
-            return False
+            return NOT_FINITE
     y = s[S_Y_MEASURED]
-    p_a = x[3] * c[RT] / (c[V_A0] + c[AREA_A] * y)
-    p_b = x[4] * c[RT] / (c[V_B0] - c[AREA_B] * y)
-    return (-margin_m <= x[0] <= c[STROKE] + margin_m and abs(x[0] - y) <= max_error_m
-            and abs(x[1]) <= max_speed_m_s and 0.0 < p_a <= max_pressure_pa
-            and 0.0 < p_b <= max_pressure_pa)
+    if not -margin_m <= x[0] <= c[STROKE] + margin_m:
+        return BEYOND_STROKE
+    if abs(x[0] - y) > max_error_m:
+        return FAR_FROM_MEASURED
+    if abs(x[1]) > max_speed_m_s:
+        return TOO_FAST
+    if not 0.0 < pressure_a(x, c, y) <= max_pressure_pa:
+        return PRESSURE_A_OUT
+    if not 0.0 < pressure_b(x, c, y) <= max_pressure_pa:
+        return PRESSURE_B_OUT
+    return CREDIBLE
+
+
+@njit
+def volume_a(c: np.ndarray, y: float) -> float:
+    """V_A(y) = V_A0 + A_A·y [m³]."""
+    return c[V_A0] + c[AREA_A] * y
+
+
+@njit
+def volume_b(c: np.ndarray, y: float) -> float:
+    """V_B(y) = V_B0 - A_B·y [m³]."""
+    return c[V_B0] - c[AREA_B] * y
+
+
+@njit
+def pressure_a(x: np.ndarray, c: np.ndarray, y: float) -> float:
+    """p̂_A = m̂_A·R·T0/V_A(y) [Pa], x the observer's state."""
+    return x[3] * c[RT] / volume_a(c, y)
+
+
+@njit
+def pressure_b(x: np.ndarray, c: np.ndarray, y: float) -> float:
+    """p̂_B = m̂_B·R·T0/V_B(y) [Pa]."""
+    return x[4] * c[RT] / volume_b(c, y)
 
 
 def pack_arrays(float_parts: list[np.ndarray], int_parts: list[np.ndarray]

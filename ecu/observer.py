@@ -66,8 +66,15 @@ class AlphaBetaFilter:
         self.state = np.zeros(2) if state is None else state
         self.reset(y0)
 
-    position = property(lambda self: float(self.state[0]))
-    velocity = property(lambda self: float(self.state[1]))
+    @property
+    def position(self) -> float:
+        """The filtered position [m]."""
+        return float(self.state[0])
+
+    @property
+    def velocity(self) -> float:
+        """The velocity estimate [m/s]."""
+        return float(self.state[1])
 
     def reset(self, y0: float) -> None:
         self.state[0] = y0
@@ -192,6 +199,9 @@ class AdaptiveObserver:
 
     def reset(self, y_m: float, tick: int, theta: list[float], d: float) -> None:
         """Start afresh at rest at ``y_m`` at integration tick ``tick``."""
+        if len(theta) != self.state.theta.size:
+            raise ValueError(f"observer reset: {len(theta)} θ values for a load basis of "
+                             f"{self.state.theta.size} terms")
         fresh = self.initial_state(y_m, theta, d)
         self.state.x[:] = fresh.x  # in place: the arrays may be part of a packed workspace
         self.state.theta[:] = fresh.theta
@@ -215,11 +225,13 @@ class AdaptiveObserver:
     # -------------------------------------------------------------- outputs
     @property
     def p_a_pa(self) -> float:
-        return self.state.m_a_kg * self.physics.rt / self.physics.volume_a(self.y_measured_m)
+        """p̂_A = m̂_A·R·T0/V_A(y) [Pa]."""
+        return float(k.pressure_a(self.state.x, self.physics.constants, self.y_measured_m))
 
     @property
     def p_b_pa(self) -> float:
-        return self.state.m_b_kg * self.physics.rt / self.physics.volume_b(self.y_measured_m)
+        """p̂_B = m̂_B·R·T0/V_B(y) [Pa]."""
+        return float(k.pressure_b(self.state.x, self.physics.constants, self.y_measured_m))
 
     @property
     def x3_j(self) -> float:

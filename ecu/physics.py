@@ -136,12 +136,12 @@ class ActuatorPhysics:
         self.constants = c
 
     def volume_a(self, y: float) -> float:
-        """V_A(y) = V_A0 + A_A·y [m³]."""
-        return self.p.volume_a0_m3 + self.p.area_a_m2 * y
+        """V_A(y) = V_A0 + A_A·y [m³] (``ecu.kernels.volume_a``)."""
+        return float(k.volume_a(self.constants, y))
 
     def volume_b(self, y: float) -> float:
-        """V_B(y) = V_B0 - A_B·y [m³]."""
-        return self.p.volume_b0_m3 - self.p.area_b_m2 * y
+        """V_B(y) = V_B0 - A_B·y [m³] (``ecu.kernels.volume_b``)."""
+        return float(k.volume_b(self.constants, y))
 
     def holding_pressure_a(self, y: float, theta: tuple[float, ...] | None = None) -> float:
         """p_A that holds y at rest with p_B = P_0 and no friction [Pa]:

@@ -119,7 +119,12 @@ def queue_open_ticks(due: np.ndarray, value: np.ndarray, state: np.ndarray, v: i
     return open_ticks
 
 
-Snapshot = tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]
+class Snapshot(NamedTuple):
+    """A delay line's whole state, as plain tuples (``ValveDelayLine.snapshot``)."""
+
+    state: tuple[int, ...]
+    due: tuple[int, ...]
+    value: tuple[int, ...]
 
 
 class ValveDelayLine:
@@ -135,12 +140,18 @@ class ValveDelayLine:
     def __init__(self, supply_delay_ticks: int, exhaust_delay_ticks: int) -> None:
         if supply_delay_ticks < 0 or exhaust_delay_ticks < 0:
             raise ValueError("valve delays must not be negative")
-        self.supply_delay_ticks = supply_delay_ticks
-        self.exhaust_delay_ticks = exhaust_delay_ticks
         state = np.zeros(N_STATE, dtype=np.int64)
         state[DELAY], state[DELAY + 1] = supply_delay_ticks, exhaust_delay_ticks
         self.queue = ValveQueue(np.zeros(2 * CAPACITY, dtype=np.int64),
                                 np.zeros(2 * CAPACITY, dtype=np.int64), state)
+
+    @property
+    def supply_delay_ticks(self) -> int:
+        return int(self.queue.state[DELAY])
+
+    @property
+    def exhaust_delay_ticks(self) -> int:
+        return int(self.queue.state[DELAY + 1])
 
     @property
     def supply_open(self) -> bool:
@@ -190,15 +201,12 @@ class ValveDelayLine:
                 int(queue_open_ticks(q.due, q.value, q.state, 1, start, stop)))
 
     def snapshot(self) -> Snapshot:
-        return (self.supply_open, self.exhaust_open, tuple(self.supply_queue),
-                tuple(self.exhaust_queue))
+        q = self.queue
+        return Snapshot(tuple(int(v) for v in q.state), tuple(int(v) for v in q.due),
+                        tuple(int(v) for v in q.value))
 
     def restore(self, snap: Snapshot) -> None:
-        state = self.queue.state
-        state[OPEN], state[OPEN + 1] = int(snap[0]), int(snap[1])
-        for v, pending in enumerate((snap[2], snap[3])):
-            state[HEAD + 2 * v], state[TAIL + 2 * v] = 0, len(pending)
-            for i, (when, value) in enumerate(pending):
-                self.queue.due[v * CAPACITY + i] = when
-                self.queue.value[v * CAPACITY + i] = int(value)
-            state[LAST_DUE + v] = pending[-1][0] if pending else 0
+        q = self.queue
+        if len(snap.state) != q.state.size or len(snap.due) != q.due.size:
+            raise ValueError("valve delay line: a snapshot of another layout")
+        q.state[:], q.due[:], q.value[:] = snap.state, snap.due, snap.value

@@ -53,6 +53,7 @@ import numpy as np
 
 from ecu.params import ParameterSet
 from ecu.physics import orifice_coefficients
+from ecu.valves import Snapshot as ValveSnapshot
 from ecu.valves import ValveDelayLine
 from sim_bus import plant_kernels as pk
 
@@ -136,7 +137,7 @@ class PlantSnapshot:
     tick: int
     x: tuple[float, ...]
     totals: tuple[float, float, float]
-    valves: tuple[bool, bool, tuple[tuple[int, bool], ...], tuple[tuple[int, bool], ...]]
+    valves: ValveSnapshot
     last_command: tuple[bool, bool]
     y_measured_m: float
     p_a_measured_pa: float

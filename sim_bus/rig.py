@@ -244,7 +244,7 @@ class ClutchRig:
             except FrameError:
                 continue
         self._decoded_upto[message] = len(raw)
-        return list(decoded)
+        return [(t, dict(values)) for t, values in decoded]  # the caller's to change
 
     def _last(self, message: str) -> dict[str, Any] | None:
         self._index()

@@ -31,13 +31,13 @@ class TraceBuilder:
             raise KeyError(f"unknown trace columns {sorted(set(row) - self._names)}")
         get = row.get
         nan = math.nan
-        self._values.extend([get(name, nan) for name in COLUMNS])
+        self._values.extend([float(get(name, nan)) for name in COLUMNS])
 
     def add_values(self, values: tuple[float, ...]) -> None:
         """A row with every column, in ``COLUMNS`` order (the co-simulation's 1 ms rows)."""
         if len(values) != len(COLUMNS):
             raise ValueError(f"a trace row has {len(COLUMNS)} values, not {len(values)}")
-        self._values.extend(values)
+        self._values.extend([float(v) for v in values])  # a bad value fails here, not later
 
     def __len__(self) -> int:
         return len(self._values) // len(COLUMNS)

@@ -7,7 +7,8 @@ import math
 import pytest
 
 from ecu.controller import ControllerInput, Mode, SwitchedController
-from ecu.params import ParameterSet
+from ecu.core import EcuCore
+from ecu.params import ParameterSet, load_parameters
 
 THETA = (4.0, 5.0)
 P0 = 101300.0
@@ -169,3 +170,13 @@ def test_a_limit_cycle_detunes_the_gain_and_a_new_target_restores_it(
     assert c.gain_scale == pytest.approx(params.controller.detune_factor ** 2)
     c(state(3.7, 4.5))  # a new target
     assert c.gain_scale == 1.0
+
+
+def test_a_non_finite_target_is_refused_before_the_controller() -> None:
+    """A NaN or infinite target never reaches the decision (the node range-checks the
+    request frames; a direct caller of the core gets an error naming the value)."""
+    core = EcuCore(load_parameters())
+    for bad in (math.nan, math.inf):
+        with pytest.raises(ValueError, match="not a finite number"):
+            core.set_request(bad, True)
+    assert core.target_m == 0.0 and not core.enabled

@@ -64,25 +64,36 @@ class FifoModel:
         return counts[0], counts[1]
 
 
+def check_every_tick(line: ValveDelayLine, model: FifoModel, start: int, stop: int) -> None:
+    """Before any advance: the open ticks of [start, stop) agree; then the valve state of
+    every tick of it, advancing one tick at a time."""
+    assert line.open_ticks(start, stop) == model.open_ticks(start, stop)
+    for t in range(start, stop):
+        assert line.advance(t) == model.advance(t), t
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_the_array_line_answers_as_a_fifo_of_timed_commands(seed: int) -> None:
     """Random commands (repeats and edges, jitter that would overtake) every tick, advanced
     only every few ticks, and stretches of up to twice the slots with no advance at all, so
-    the slots fill and the line must drop repeats: every advance, next_change and
-    open_ticks answer agrees, and next_change never passes a real change."""
+    the slots fill and the line must drop repeats: after each stretch the valve state of
+    every tick it covered, and every advance, next_change and open_ticks answer after it,
+    agree with an unbounded FIFO, and next_change never passes a real change."""
     rng = np.random.default_rng(seed)
     line, model = ValveDelayLine(20, 35), FifoModel((20, 35))
     tick = 0
     for _ in range(6):
+        stall_start = tick
         stall = int(rng.integers(CAPACITY // 2, 2 * CAPACITY))  # no advance meanwhile
         supply = False
         for _ in range(stall):
-            supply ^= bool(rng.random() < 0.1)  # mostly repeats, some edges
+            supply ^= bool(rng.random() < 0.1)  # mostly repeats, some edges, short pulses
             values = (supply, False)
             jitter = (int(rng.integers(-8, 9)), int(rng.integers(-8, 9)))
             line.command(tick, *values, *jitter)
             model.command(tick, values, jitter)
             tick += 1
+        check_every_tick(line, model, stall_start, tick)
         for _ in range(300):
             values = (bool(rng.random() < 0.3), bool(rng.random() < 0.3))
             line.command(tick, *values)
@@ -96,14 +107,30 @@ def test_the_array_line_answers_as_a_fifo_of_timed_commands(seed: int) -> None:
             tick += 1
 
 
-def test_closed_commands_without_samples_do_not_fill_the_line() -> None:
+def test_closed_commands_without_samples_stay_within_the_slots() -> None:
     """The watchdog sends valves closed every 1 ms while no sample advances the observer:
-    an hour of that stays within the line's slots (the repeats are dropped), and the
-    valves are closed when the samples return."""
+    20 s of that (20,000 commands, 78 times the slots) raise nothing, the one supply
+    pulse before them is still there to the tick (open 20-30), and the valves are closed
+    when the samples return."""
     line = ValveDelayLine(20, 35)
     line.command(0, True, False)
     for k in range(1, 20_000):
         line.command(10 * k, False, False)
-    assert len(line.supply_queue) <= CAPACITY
+    assert line.open_ticks(0, 200_100) == (10, 0)
+    assert line.advance(25) == (True, False)
     assert line.advance(200_000 + 35) == (False, False)
     assert line.supply_queue == [] and line.exhaust_queue == []
+
+
+def test_a_snapshot_restores_the_line_exactly() -> None:
+    """snapshot / restore (the plant's get_state / set_state) give back the same answers,
+    also after the line dropped repeats."""
+    line = ValveDelayLine(20, 35)
+    for k in range(3 * CAPACITY):
+        line.command(k, k % 97 < 3, False, 5 if k % 7 == 0 else 0)
+    snap = line.snapshot()
+    expected = [line.open_ticks(t, t + 50) for t in range(0, 3 * CAPACITY, 13)]
+    line.command(3 * CAPACITY, True, True)
+    line.advance(3 * CAPACITY + 100)
+    line.restore(snap)
+    assert [line.open_ticks(t, t + 50) for t in range(0, 3 * CAPACITY, 13)] == expected

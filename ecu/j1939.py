@@ -463,7 +463,10 @@ class J1939Node:
 
     # ----------------------------------------------------------------- state
     def _begin(self, t_s: float) -> list[Frame]:
-        out = self.claim.start(t_s) if self.claim.state is ClaimState.IDLE else []
+        c = self.claim
+        if c.state is ClaimState.CLAIMED and self._allowed and c.losses == self._losses_told:
+            return []  # the claim stands and the node knows it: the usual case, every frame
+        out = c.start(t_s) if c.state is ClaimState.IDLE else []
         self._tell_inner(t_s)
         return out
 

@@ -326,9 +326,11 @@ def _bam_payloads(frames: list[can.Message]) -> list[tuple[float, int, bytes]]:
 def test_on_the_hub_a_stock_client_sees_the_claims_and_a_dm1_every_second(tmp_path: Path) -> None:
     """``demo --log`` of a 20 ms position drop: read back with python-can's LogReader and
     cantools only. The nodes claim their addresses first; the ECU sends DM1 about once a
-    second; one carries SPN 520192 FMI 9 (position timeout), and a later one is empty. On a
-    shared machine a stall can trip the watchdog again, so "later" is any DM1 at least a
-    second after the fault's, not the last one."""
+    second; one after the drop carries SPN 520192 FMI 9 (position timeout). Every DM1
+    carries that DTC exactly when a ClutchECUStatus frame of the second before it flagged
+    POSITION_TIMEOUT (the DTC's 1 s hold; ±30 ms for the frames' times on the bus): on a
+    shared machine a stall can trip the watchdog again at any time, and then the DTC is
+    rightly active, so each DM1 is judged against the status frames around it."""
     import cantools
 
     db = cantools.database.load_file(str(DBC_PATH))
@@ -362,15 +364,26 @@ def test_on_the_hub_a_stock_client_sees_the_claims_and_a_dm1_every_second(tmp_pa
                 found.add((spn, v["DTC1_FMI"]))
         return found
 
-    # the driver's first request: from then on a position timeout is the injected one
+    status_id = db.get_message_by_name("ClutchECUStatus").frame_id
+    timeouts = [m.timestamp for m in frames if m.arbitration_id == status_id
+                and db.decode_message(status_id, m.data)["FaultFlags"] & 1]  # POSITION_TIMEOUT
+    tol = 0.03
+    for t, payload in dm1:
+        flagged = [tf for tf in timeouts if t - 1.0 - tol <= tf <= t + tol]
+        surely = [tf for tf in timeouts if t - 1.0 + tol <= tf <= t - tol]
+        active = (520192, 9) in dtcs(payload)
+        where = (round(t - frames[0].timestamp, 3), sorted(dtcs(payload)), run.stdout[-800:])
+        assert not active or flagged, where  # active: flagged within the second before
+        assert active or not surely, where   # flagged well inside that second: active
+    # the injected drop: the driver's first request is the scenario's t = 0
     request_id = db.get_message_by_name("PositionRequest").frame_id
     t_driver = next(m.timestamp for m in frames if m.arbitration_id == request_id)
-    with_fault = [t for t, p in dm1 if t > t_driver + 0.3 and (520192, 9) in dtcs(p)]
-    assert with_fault, [(round(t - t_driver, 3), dtcs(p)) for t, p in dm1]
-    empty = [(t, p) for t, p in dm1 if t > with_fault[0] + 0.99 and not dtcs(p)]
-    assert empty, [(round(t - t_driver, 3), dtcs(p)) for t, p in dm1]
-    lamps = db.decode_message("DM1", empty[0][1])
-    assert lamps["AmberWarningLampStatus"] == 0 and lamps["RedStopLampStatus"] == 0
+    assert any(t_driver + 0.49 <= tf <= t_driver + 0.6 for tf in timeouts), run.stdout[-800:]
+    assert any(t > t_driver + 0.5 and (520192, 9) in dtcs(p) for t, p in dm1)
+    cleared = [(t, p) for t, p in dm1 if not dtcs(p)]
+    for _, payload in cleared:  # an empty DM1 has its lamps off
+        lamps = db.decode_message("DM1", payload)
+        assert lamps["AmberWarningLampStatus"] == 0 and lamps["RedStopLampStatus"] == 0
 
 
 def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agreement(

@@ -26,6 +26,7 @@ from dbc import DBC_PATH
 from ecu.busconfig import free_port, wait_for_port
 from ecu.contract import FrameError, load_contract
 from ecu.params import yaml_load
+from sim_bus.scenario import load_scenario
 
 pytestmark = pytest.mark.realtime
 
@@ -460,8 +461,11 @@ def test_the_rig_api_tests_pass_against_the_processes_on_the_hub() -> None:
 def test_a_real_time_demo_log_replays_to_the_ecus_valve_commands(tmp_path: Path) -> None:
     """``demo --log`` of the Fig. 3 scenario, then ``shadow`` with the same parameters: the
     ECU's decisions depend only on the frames and their receive stamps while it keeps up,
-    so every sample agrees when its summary reports no late answer and no watchdog trip;
-    on a loaded machine that stalled it, at least 99 %."""
+    so every sample agrees when its summary reports no late answer and no watchdog trip.
+    On a loaded machine that stalled it, the decisions around a stall depend on when the
+    ECU got to the frames, which no log carries: at most 5 samples disagree per stall (a
+    late answer or a watchdog trip), and never more than 10 % (noisy runs of 2026-12-14:
+    0.3-2 per stall, 97-98 % agreement with 22-140 stalls)."""
     scenario = Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml"
     log = tmp_path / "demo.log"
     run = subprocess.run([sys.executable, "-m", "sim_bus", "demo", str(scenario), "--out",
@@ -474,11 +478,15 @@ def test_a_real_time_demo_log_replays_to_the_ecus_valve_commands(tmp_path: Path)
     assert out.returncode == 0, out.stderr[-2000:]
     report = json.loads((tmp_path / "shadow.json").read_text())
     ecu = json.loads((tmp_path / "demo-ecu.json").read_text())["node"]
-    assert report["compared"] > 1500
-    kept_up = ecu["late_answers"] == 0 and ecu["watchdog_trips"] == 0
-    if kept_up:
+    # the log carried the run: most of its 1 ms samples (a loaded machine loses some)
+    duration_s = load_scenario(scenario).duration_s
+    assert report["compared"] > 0.7 * duration_s / 1e-3, (report["compared"], ecu)
+    stalls = ecu["late_answers"] + ecu["watchdog_trips"]
+    if stalls == 0:
         assert report["agreement_pct"] == 100.0, report["first_disagreement"]
     else:
-        assert report["agreement_pct"] >= 99.0, report["first_disagreement"]
+        disagreed = report["compared"] - report["agreed"]
+        assert disagreed <= 5 * stalls, (disagreed, stalls, report["first_disagreement"])
+        assert report["agreement_pct"] >= 90.0, report["first_disagreement"]
     print(out.stdout.strip(), f"(late answers {ecu['late_answers']}, watchdog trips "
           f"{ecu['watchdog_trips']})")

@@ -371,10 +371,6 @@ class SwitchedController:
         """φ's basis for the kernels: kinds, gains, rates."""
         return self.physics.load.kernel_basis
 
-    def back_force_n(self, p_b_pa: float) -> float:
-        """A_B·p_B + A_0·P_0 [N]."""
-        return float(back_force(self.physics.constants, p_b_pa))
-
     def x3_ref_j(self, target_m: float, theta: tuple[float, ...] | np.ndarray, p_b_pa: float) -> float:
         """x3* [J] (``x3_reference``)."""
         return float(x3_reference(self.physics.constants, *self._basis(),

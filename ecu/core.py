@@ -90,16 +90,17 @@ def sample_step(floats: np.ndarray, ints: np.ndarray, d0: float, y: float, tick:
     now = tick + int(cfg[kernels.CFG_SAMPLE_TICKS])
     dt = cfg[kernels.CFG_DT]
     p_b = kernels.pressure_b(x, c, y)
+    p_a_hat = kernels.pressure_a(x, c, y)  # the air in flight moves at the estimated p̂_A
     if use_pressure:
         th = kernels.float_part(floats, ints, F_THETA0)
         p_a, x2, x3 = p_a_measured, s[kernels.S_YDOT], p_a_measured * kernels.volume_a(c, y)
         d = d0
     else:
         th = theta
-        p_a, x2, x3, d = kernels.pressure_a(x, c, y), x[1], x[3] * c[kernels.RT], x[5]
-    committed_supply = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
+        p_a, x2, x3, d = p_a_hat, x[1], x[3] * c[kernels.RT], x[5]
+    committed_supply = kernels.committed_air(p_a_hat, c, q_due, q_value, q_state, now,
                                              int(horizons[0]), dt)
-    committed_exhaust = kernels.committed_air(x, s, c, q_due, q_value, q_state, now,
+    committed_exhaust = kernels.committed_air(p_a_hat, c, q_due, q_value, q_state, now,
                                               int(horizons[1]), dt)
     out = decide(c, kernels.float_part(floats, ints, F_CONTROLLER_SETTINGS),
                  kernels.float_part(floats, ints, F_CONTROLLER_MEMORY), kinds, gains, rates, th,

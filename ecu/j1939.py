@@ -463,25 +463,24 @@ class J1939Node:
 
     # ----------------------------------------------------------------- state
     def _begin(self, t_s: float) -> list[Frame]:
-        c = self.claim
-        if c.state is ClaimState.CLAIMED and self._allowed and c.losses == self._losses_told:
-            return []  # the claim stands and the node knows it: the usual case, every frame
-        out = c.start(t_s) if c.state is ClaimState.IDLE else []
+        out = self.claim.start(t_s) if self.claim.state is ClaimState.IDLE else []
         self._tell_inner(t_s)
         return out
 
     def _tell_inner(self, t_s: float) -> None:
         """The wrapped node hears when its frames stop or start reaching the bus, and every
         loss of its address (a move to another address included: the ECU disarms)."""
-        allowed = self.claim.may_transmit(t_s)
-        lost = self.claim.losses != self._losses_told
+        c = self.claim
+        if c.state is ClaimState.CLAIMED and self._allowed and c.losses == self._losses_told:
+            return  # the claim stands and the node knows it: the usual case, every frame
+        allowed = c.may_transmit(t_s)
+        lost = c.losses != self._losses_told
         if allowed == self._allowed and not lost:
             return
         self._allowed = allowed
-        self._losses_told = self.claim.losses
+        self._losses_told = c.losses
         if self._on_address is None:
             return
-        c = self.claim
         if lost:
             then = ("Cannot Claim" if c.state is ClaimState.LOST
                     else f"claiming {c.address} (0x{c.address:02X})")

@@ -186,13 +186,11 @@ def observer_update(x: np.ndarray, theta: np.ndarray, s: np.ndarray, cfg: np.nda
 
 
 @njit
-def committed_air(x: np.ndarray, s: np.ndarray, c: np.ndarray, q_due: np.ndarray,
-                  q_value: np.ndarray, q_state: np.ndarray, tick: int, horizon_ticks: int,
-                  dt: float) -> float:
+def committed_air(p_a: float, c: np.ndarray, q_due: np.ndarray, q_value: np.ndarray,
+                  q_state: np.ndarray, tick: int, horizon_ticks: int, dt: float) -> float:
     """Air [J of x3] the commands already sent move into chamber A over
     [tick, tick + horizon): R·T0·(n_supply·w(P_S, p̂_A) - n_exhaust·w(p̂_A, P_0))·h, at the
-    present p̂_A, n the ticks each valve is open by the delay line."""
-    p_a = pressure_a(x, c, s[S_Y_MEASURED])
+    present p̂_A [Pa], n the ticks each valve is open by the delay line."""
     supply_ticks = queue_open_ticks(q_due, q_value, q_state, 0, tick, tick + horizon_ticks)
     exhaust_ticks = queue_open_ticks(q_due, q_value, q_state, 1, tick, tick + horizon_ticks)
     q_in = orifice_flow(c, SUPPLY, c[P_S], p_a) if supply_ticks else 0.0

@@ -253,5 +253,5 @@ class AdaptiveObserver:
         [tick, tick + horizon): R·T0·Σ w_v(p̂_A, u(t - τ))·h at the present p̂_A
         (``ecu.kernels.committed_air``)."""
         q = self.valves.queue
-        return float(k.committed_air(self.state.x, self.scalars, self.physics.constants,
-                                     q.due, q.value, q.state, tick, horizon_ticks, self.dt))
+        return float(k.committed_air(self.p_a_pa, self.physics.constants, q.due, q.value,
+                                     q.state, tick, horizon_ticks, self.dt))

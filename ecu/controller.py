@@ -52,21 +52,32 @@ Choices the paper leaves open, and why:
   command 3.5 ms later. x3 and x1 are predicted to the moment the new command can act, with
   the air the commands already sent will still move (a Smith-predictor correction); the
   predicted x1 is kept within the end stops.
-* The supply opens only while the piston's coasting position x1 + ẏ·anticipation_s is
-  short of the target by more than the hold band, the exhaust only while it is beyond the
-  target by more than that: a valve that would move the piston away from where it is
+* A valve that drives the piston on towards the target opens only while the piston,
+  coasting freely for anticipation_s (x1 + ẏ·t), falls short of the target by more than
+  the hold band; a valve that brakes it (against its motion) only while it would pass the
+  target by more than the exit band even slowed by its Coulomb friction (x1 + ẏ·t -
+  sgn(ẏ)·F_c/M·t²/2, or x1 + sgn(ẏ)·ẏ²·M/(2·F_c) when it stops before t). At rest both are
+  x1 and the hold band applies. A valve that would move the piston away from where it is
   heading relative to the target (an exhaust while it rests or coasts short of it) comes
   from the model's error (θ̂ far off before the adaptation has converged, friction or air
   that is not the design model's), not from a control need. (Before, a command was let
   through while the coasting position was merely inside the wider exit band, on the
   target's far side: against a stick-slip seal the exhaust then dropped a piston that
-  rested 0.27 mm short of a 12 mm target and the cycle repeated.)
+  rested 0.27 mm short of a 12 mm target and the cycle repeated. And while a brake needed
+  only the frictionless coast past the hold band, a piston slipping off a stick-slip seal
+  at 30-40 mm/s 0.1-0.3 mm from the target got a supply brake of ~60 N a pulse; the
+  friction stopped it within 0.05 mm and the brake's air, still in flight, pushed it back
+  through the band. The friction coast for the driving valve too failed more steps of
+  worn and cold trucks: it drives a seal whose friction is not the nominal on for longer.)
 * Detuning: a lightly damped or heavy actuator can fall into a limit cycle, supply and
   exhaust pulses alternating around the target at its mechanical period (~30 ms). Every
   ``detune_reversals`` reversals of the valve direction since the last new target multiply
   k by ``detune_factor``; a new target restores it. 2 reversals, one period of a cycle:
   against a stick-slip seal with adiabatic air a cycle with 6 used up a third of the 100 ms
-  before its first detuning (the figures are in the parameter file).
+  before its first detuning (the figures are in the parameter file). Factor 0.5: hot
+  trucks (thin grease, D ~1000-1800 N·s/m, hot polytropic air) swung ±0.4 mm around targets
+  for 100 ms and more with 0.7 (k·τ ~ 0.7-1 with τ the 3-4 ms of valve delay and lag: the
+  loop's phase margin is gone when the actuator adds little damping of its own).
 * Nudge: with ξ3 inside the dead band while the piston's coasting position x1 +
   ẏ·anticipation_s is outside the band (a wrong load model before the adaptation has
   converged, an air estimate off because the valves are not the model's, friction holding
@@ -76,6 +87,18 @@ Choices the paper leaves open, and why:
   a 12.9 mm target at 25 mm/s on chamber B's venting and took 380 ms to arrive; 200 runs of
   the default fleet: strict steps failed 7 before, 4 after. A nudge that doubled while the
   piston stayed stuck failed 7: the longer pulses overshoot once the seal lets go.)
+  At rest (|ẏ| below rest_speed_m_s) the nudges also come as often as
+  ``stuck_load_rate_n_per_s`` allows, a pulse's force A_A·Δx3/V_A(x1) per interval, without
+  waiting for the last to act: a stick-slip seal holding the piston just outside the band
+  needs its static friction plus up to the Coulomb friction the stop left in the air
+  balance, 60-400 N, and exhaust pulses are 15-30 N (supply pulses 60-70 N: at 8 kN/s
+  those keep one per action). One per action (7 ms) spent 20-50 ms of the 100 ms there.
+  Each pulse only loads the seal until it lets go; then the pulses in flight, a valve
+  delay's worth of the rate (~30 N), add to the slip, and the piston, moving, is back to
+  one pulse per action. (Seed 1 of the default fleet, its 16 runs with a failed strict
+  step: 18 failed before, 5 with exhaust nudges every 3 ms at rest; 6, 8, 11 with every 2,
+  4, 5 ms. Every 3 ms for supply nudges too broke the all-effects robustness test: a 60 N
+  pulse in flight as the seal lets go carries the piston through the band.)
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
   rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
   exceeds hold_exit_m or a new target arrives. In HOLD outside the precise area and off the
@@ -145,8 +168,8 @@ class ControllerOutput(NamedTuple):
 PRECISE_LO, PRECISE_HI, HOLD_ENTER, HOLD_EXIT, RELAXED_HOLD_ENTER, RELAXED_HOLD_EXIT = range(6)
 OMEGA1_POSITION, OMEGA1_VELOCITY, REST_SPEED, DEADBAND, ANTICIPATION, NUDGE_SAMPLES = range(6, 12)
 DETUNE_FACTOR, DETUNE_REVERSALS, STIFFNESS_RATIO, ALPHA2, LAMBDA2, HOLD_TRACKS = range(12, 18)
-PULSE_S = 18
-N_SETTINGS = 19
+PULSE_S, STUCK_LOAD_RATE = 18, 19
+N_SETTINGS = 20
 # ... and its memory (``cs``): the mode, whether there is a last target and its value, the
 # samples since the last pulse, the last valve direction (+1 supply, -1 exhaust), the
 # reversals since the last new target, and HOLD's A_B·p̂_B + A_0·P_0 at entry and the air its
@@ -217,6 +240,34 @@ def xi3(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
 
 
 @njit
+def supply_pulse(c: np.ndarray, cc: np.ndarray, p_a: float) -> float:
+    """The air one supply pulse moves into chamber A at p_A: R·T0·q(P_S, p_A)·T [J]."""
+    return c[kn.RT] * kn.orifice_flow(c, kn.SUPPLY, c[kn.P_S], p_a) * cc[PULSE_S]
+
+
+@njit
+def exhaust_pulse(c: np.ndarray, cc: np.ndarray, p_a: float) -> float:
+    """The air one exhaust pulse moves out of chamber A at p_A: R·T0·q(p_A, P_0)·T [J]."""
+    return c[kn.RT] * kn.orifice_flow(c, kn.EXHAUST, p_a, c[kn.P_0]) * cc[PULSE_S]
+
+
+@njit
+def coasting_position(c: np.ndarray, cc: np.ndarray, x1: float, ydot: float) -> float:
+    """Where the piston coasts to within anticipation_s, slowed by its Coulomb friction
+    alone (a = F_c/M): x1 + v·t - sgn(v)·a·t²/2, or x1 + sgn(v)·v²/(2a) when it stops
+    before t [m]. The air and the load are ξ3's part; the friction is what stops a slow
+    approach short of where a frictionless one would coast."""
+    t = cc[ANTICIPATION]
+    decel = c[kn.FRICTION] / c[kn.MASS]
+    speed = abs(ydot)
+    if speed < decel * t:
+        distance = speed * speed / (2.0 * decel)
+    else:
+        distance = speed * t - 0.5 * decel * t * t
+    return x1 + distance if ydot >= 0.0 else x1 - distance
+
+
+@njit
 def _hold(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, target: float, x1: float,
           p_b: float, pulse_in: float, pulse_out: float,
           x3_ref: float) -> tuple[bool, bool, int, float, float]:
@@ -272,8 +323,8 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         hold_enter, hold_exit = cc[HOLD_ENTER], cc[HOLD_EXIT]
     else:
         hold_enter, hold_exit = cc[RELAXED_HOLD_ENTER], cc[RELAXED_HOLD_EXIT]
-    pulse_in = c[kn.RT] * kn.orifice_flow(c, kn.SUPPLY, c[kn.P_S], p_a) * cc[PULSE_S]
-    pulse_out = c[kn.RT] * kn.orifice_flow(c, kn.EXHAUST, p_a, c[kn.P_0]) * cc[PULSE_S]
+    pulse_in = supply_pulse(c, cc, p_a)
+    pulse_out = exhaust_pulse(c, cc, p_a)
     if cs[MODE] == _HOLD and not new_target and error <= hold_exit:
         return _hold(c, cc, cs, target, x1, p_b, pulse_in, pulse_out, x3_ref)
     at_rest = abs(ydot) < cc[REST_SPEED]
@@ -309,12 +360,26 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
     # a valve that moves the piston away from the target is only right when the piston
     # would otherwise overshoot it: with the coasting position still short of the band,
     # such a command comes from the load model's error, not from a control need
+    # a valve that would drive the piston on must find it falling short of the hold band
+    # even coasting freely; one that would brake it must find it passing the exit band even
+    # against its friction (a brake's pulse, 60 N of supply, moves a piston the friction has
+    # stopped by more than it saves)
     coast = x1 + ydot * cc[ANTICIPATION]
-    supply = supply and coast < target - hold_enter
-    exhaust = exhaust and coast > target + hold_enter
-    if (in_omega1 and not supply and not exhaust and abs(coast - target) > hold_exit
-            and cs[SINCE_PULSE] >= cc[NUDGE_SAMPLES]
-            and committed_supply == 0.0 and committed_exhaust == 0.0):
+    coast_against_friction = coasting_position(c, cc, x1, ydot)
+    supply_band = hold_exit if ydot < -cc[REST_SPEED] else hold_enter
+    exhaust_band = hold_exit if ydot > cc[REST_SPEED] else hold_enter
+    supply = supply and max(coast, coast_against_friction) < target - supply_band
+    exhaust = exhaust and min(coast, coast_against_friction) > target + exhaust_band
+    # samples from the last pulse to this one (SINCE_PULSE counts those without a pulse)
+    since = cs[SINCE_PULSE] + 1.0
+    nudge_due = (since >= cc[NUDGE_SAMPLES]  # the last pulse has acted
+                 and committed_supply == 0.0 and committed_exhaust == 0.0)
+    if at_rest and not nudge_due:
+        # a seal may hold it: the pulses load it at stuck_load_rate until it lets go,
+        # the last one in flight or not
+        pulse_force = c[kn.AREA_A] * (pulse_in if coast < target else pulse_out) / kn.volume_a(c, x1)
+        nudge_due = since * cc[PULSE_S] * cc[STUCK_LOAD_RATE] >= pulse_force
+    if in_omega1 and not supply and not exhaust and abs(coast - target) > hold_exit and nudge_due:
         # not going to reach the band although ξ3 ~ 0: the model is off (or friction
         # holds the piston); position feedback with one small pulse towards the target
         supply = coast < target
@@ -348,6 +413,7 @@ class SwitchedController:
         cc[DETUNE_FACTOR], cc[DETUNE_REVERSALS] = c.detune_factor, c.detune_reversals
         cc[STIFFNESS_RATIO], cc[ALPHA2], cc[LAMBDA2] = c.stiffness_ratio, c.alpha2_j_kg, c.lambda2
         cc[HOLD_TRACKS], cc[PULSE_S] = float(c.hold_tracks_back_pressure), self.pulse_s
+        cc[STUCK_LOAD_RATE] = c.stuck_load_rate_n_per_s
         self.settings = cc
         self.memory = np.zeros(N_MEMORY)
         self.reset()
@@ -381,6 +447,10 @@ class SwitchedController:
         """The actuator's own stiffness at the target with the valves closed [N/m]."""
         return float(natural_stiffness(self.physics.constants, *self._basis(),
                                        np.asarray(theta, dtype=float), target_m, p_b_pa))
+
+    def exhaust_pulse_j(self, p_a_pa: float) -> float:
+        """The air one 1 ms exhaust pulse moves out of chamber A at p_A [J]."""
+        return float(exhaust_pulse(self.physics.constants, self.settings, p_a_pa))
 
     def gain_k(self, target_m: float, theta: tuple[float, ...] | np.ndarray, d: float,
                p_b_pa: float) -> float:

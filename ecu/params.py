@@ -169,7 +169,8 @@ class ControllerParams:
     anticipation_s: float = field(metadata=_num(0.0, 1.0, "s", False,
                                                 "horizon of the coasting position x1 + ẏ·t"))
     nudge_interval_s: float = field(metadata=_num(0.0, 1.0, "s", True,
-                                                  "stuck outside the band: one pulse per this"))
+                                                  "moving, not going to reach the band: one "
+                                                  "pulse per this, once the last has acted"))
     precise_area_m: tuple[float, ...] = field(metadata={"lo": 0.0, "hi": 0.5, "unit": "m"})
     relaxed_hold_enter_m: float = field(metadata=_num(0.0, 0.01, "m", True,
                                                       "hold_enter_m for targets outside the area"))
@@ -178,6 +179,10 @@ class ControllerParams:
     hold_tracks_back_pressure: bool = field(default=True, metadata={
         "doc": "in HOLD, pulses that keep A_A·p_A - A_B·p_B as it was on entering HOLD while "
                "chamber B relaxes through its vent"})
+    stuck_load_rate_n_per_s: float = field(default=0.0, metadata=_num(
+        0.0, 1e7, "N/s", False, "at rest outside the band (a seal holding the piston): the "
+        "nudges come as often as this rate of air force allows, in flight or not (0: as when "
+        "moving)"))
 
 
 @dataclass(frozen=True)

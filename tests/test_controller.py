@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import math
 
 import pytest
@@ -146,18 +148,110 @@ def test_outside_the_area_the_hold_band_is_the_relaxed_one(params: ParameterSet)
     assert SwitchedController(params)(state(4.0 - off_mm, 4.0)).mode == Mode.W1
 
 
+def speed_to_coast(params: ParameterSet, distance_m: float) -> float:
+    """The speed [m/s] at which a piston slowed by its Coulomb friction alone (a = F_c/M)
+    covers ``distance_m`` within anticipation_s: d = v·t - a·t²/2 (it is still moving)."""
+    t = params.controller.anticipation_s
+    decel = params.actuator.coulomb_friction_n / params.actuator.mass_kg
+    assert distance_m > decel * t * t / 2  # still moving at t
+    return (distance_m + decel * t * t / 2) / t
+
+
 def test_no_valve_pushes_a_resting_piston_away_from_the_target(params: ParameterSet) -> None:
     """0.9 mm short, at rest, with air that the (wrong) load model calls too much: no
-    exhaust; a nudge towards the target instead. Moving so fast towards it that it coasts
-    past it by more than the hold band (x1 + ẏ·anticipation_s = 4.3 mm), exhaust is right;
-    coasting only up to it (90 mm/s: 4.0 mm), it is not."""
+    exhaust; a nudge towards the target instead. Moving so fast towards it that it coasts,
+    against its Coulomb friction, past it by more than the exit band (to 4.3 mm within
+    anticipation_s), an exhaust brake is right; coasting only up to it (4.0 mm), it is not."""
     too_much = holding_air_j(4.0e-3) + 3.0
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much))
     assert (out.mode, out.supply, out.exhaust) == (Mode.W1, True, False)
-    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=0.12))
+    fast = speed_to_coast(params, 1.2e-3)
+    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=fast))
     assert (out.supply, out.exhaust) == (False, True)
-    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=0.09))
+    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=speed_to_coast(params, 0.9e-3)))
     assert not out.exhaust
+    # without the friction the same speed would coast 0.25 mm further, past the band
+    assert 3.1e-3 + fast * params.controller.anticipation_s > 4.4e-3
+
+
+def test_friction_stops_a_slow_approach_short_of_a_frictionless_coast(
+        params: ParameterSet) -> None:
+    """0.15 mm beyond the target at 40 mm/s towards it, with air ξ3 calls short: a
+    frictionless coast (x1 + ẏ·anticipation_s) would pass the target by 0.25 mm, beyond the
+    exit band; against the Coulomb friction the piston stops v²/(2·F_c/M) = 0.08 mm on,
+    still beyond the target: no supply brake, whose air would push it back once it stops.
+    Moving away from the target instead, the supply drives it back: the free coast decides."""
+    c = params.controller
+    short = holding_air_j(4.15e-3) - 3.0
+    out = SwitchedController(params)(state(4.15, 4.0, x3=short, x2=-0.04))
+    assert not out.supply
+    decel = params.actuator.coulomb_friction_n / params.actuator.mass_kg
+    assert 0.04**2 / (2 * decel) < 0.15e-3
+    assert 4.15e-3 - 0.04 * c.anticipation_s < 4.0e-3 - c.hold_exit_m
+    # 0.15 mm short, moving away at 30 mm/s: supply (the free coast ends 0.45 mm short)
+    out = SwitchedController(params)(state(3.85, 4.0, x3=short, x2=-0.03))
+    assert out.supply
+
+
+def test_a_piston_held_by_its_seal_gets_pulses_at_the_stuck_load_rate(
+        params: ParameterSet) -> None:
+    """0.25 mm beyond the target, at rest, with the air ξ3 calls right: a stick-slip seal
+    holds it. Each exhaust nudge only loads the seal, so at rest they come as often as
+    stuck_load_rate_n_per_s allows (a pulse's force A_A·Δx3/V_A(x1) per interval) although
+    the last one is still in flight; the same piston moving (3 mm/s, still coasting outside
+    the band) waits for each pulse to act: none while one is in flight, then one per
+    nudge_interval_s."""
+    c = params.controller
+    ctl = SwitchedController(params)
+    target, x1 = 4.0e-3, 4.25e-3
+
+    def balanced(x2: float, committed_exhaust_j: float) -> ControllerInput:
+        k = ctl.gain_k(target, THETA, D, P0)
+        x3 = holding_air_j(x1)
+        x3 -= ctl.xi3_j(x1, x2, x3, target, THETA, D, P0, k)  # ξ3 = 0
+        return dataclasses.replace(state(4.25, 4.0, x3=x3, x2=x2),
+                                   committed_exhaust_j=committed_exhaust_j)
+
+    in_flight = -0.05  # J, the tail of the last exhaust pulse (one is ~0.4 J)
+    u = balanced(0.0, in_flight)
+    pulse_j = ctl.exhaust_pulse_j(u.p_a_pa)
+    force_n = A_A * pulse_j / (V_A0 + A_A * x1)
+    interval = math.ceil(force_n / (c.stuck_load_rate_n_per_s * 1e-3))
+    assert 1 < interval < round(c.nudge_interval_s / 1e-3)
+    stuck = [ctl(u) for _ in range(30)]
+    assert not any(o.supply for o in stuck) and {o.mode for o in stuck} == {Mode.W1}
+    pulses = [i for i, o in enumerate(stuck) if o.exhaust]
+    assert {b - a for a, b in itertools.pairwise(pulses)} == {interval}
+
+    ctl = SwitchedController(params)
+    moving = [ctl(balanced(-0.003, in_flight)).exhaust for _ in range(30)]
+    assert not any(moving)  # a pulse still to act: wait
+    moving = [ctl(balanced(-0.003, 0.0)).exhaust for _ in range(30)]
+    pulses = [i for i, e in enumerate(moving) if e]
+    assert {b - a for a, b in itertools.pairwise(pulses)} == {round(c.nudge_interval_s / 1e-3)}
+
+
+@pytest.mark.parametrize("tracking", [True, False])
+def test_hold_keeps_the_net_air_force_while_chamber_b_relaxes(
+        params: ParameterSet, tracking: bool) -> None:
+    """In HOLD at 13 mm (outside the area, off the end stops) after a rising stroke, p̂_B
+    falls 10 kPa back to P_0 through the vent. To keep A_A·p_A - A_B·p̂_B, chamber A must
+    lose V_A(x1)·A_B·10 kPa/A_A of air: the exhaust pulses HOLD sends add up to that within
+    one pulse, and none while p̂_B is steady; with hold_tracks_back_pressure off, none."""
+    settings = dataclasses.replace(params.controller, hold_tracks_back_pressure=tracking)
+    ctl = SwitchedController(dataclasses.replace(params, controller=settings))
+    held = state(13.0, 13.0)
+    p_b = [P0 + 10e3 - 10e3 * min(i / 200, 1.0) for i in range(300)]
+    outs = [ctl(dataclasses.replace(held, p_b_pa=pb)) for pb in p_b]
+    assert {o.mode for o in outs} == {Mode.HOLD} and not any(o.supply for o in outs)
+    pulses = [i for i, o in enumerate(outs) if o.exhaust]
+    if not tracking:
+        assert pulses == []
+        return
+    due_j = (V_A0 + A_A * 13e-3) * params.actuator.area_b_m2 * 10e3 / A_A
+    pulse_j = ctl.exhaust_pulse_j(held.p_a_pa)
+    assert abs(len(pulses) * pulse_j - due_j) <= pulse_j
+    assert all(i <= 201 for i in pulses)  # p̂_B steady from sample 200: nothing more due
 
 
 def test_a_limit_cycle_detunes_the_gain_and_a_new_target_restores_it(

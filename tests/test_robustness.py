@@ -36,7 +36,7 @@ EFFECTS["all_together"] = {
     "valves": {**EFFECTS["valve_lag"]["valves"], **EFFECTS["delay_jitter"]["valves"]},
     **EFFECTS["supply_line"], **EFFECTS["load_table"], **EFFECTS["sensor"]}
 FILES = ("fig3-nominal.yaml", "fig3-perturbed.yaml", "area-sequence.yaml")
-# The observer gain, the detuning and the 6 ms nudge interval were chosen on seeds 1-3 of
+# The observer gain, the detuning and the nudge intervals were chosen on seeds 1-3 of
 # these files, and the nudge interval also on these two (see ecu/data/actuator.yaml): these
 # are regression points, the campaign (python -m sim_bus campaign) is the unseen test.
 SEEDS = (11, 12)
@@ -81,20 +81,21 @@ def test_the_nominal_ecu_meets_every_step_against_the_effect(effect: str, seed: 
     assert not failures, "\n".join(failures)
 
 
-def test_holding_the_net_air_force_while_chamber_b_relaxes_settles_worn_trucks_after_long_strokes(
-        ) -> None:
+def test_worn_and_cold_trucks_settle_after_long_strokes() -> None:
     """After a 0 -> 13 mm stroke chamber B, compressed by it, relaxes through its vent for a
-    few hundred ms (A_B ~ A_A: 10 kPa is ~115 N). With the valves simply closed in HOLD a
-    worn or cold truck's piston slides past the band on it and sticks there; HOLD's pulses
-    that keep A_A·p_A - A_B·p̂_B let it settle. The first 8 worn or cold trucks of the
-    default fleet's campaign seed 3 (a seed not used while choosing this)."""
+    few hundred ms (A_B ~ A_A: 10 kPa is ~115 N), and a worn or cold truck's seal sticks and
+    slips: the piston must still be inside the relaxed band within 0.3 s and stay there. The
+    first 8 worn or cold trucks of the default fleet's campaign seed 3 (a seed not used
+    while choosing the controller's settings); at most one may miss. (HOLD's pulses that keep
+    A_A·p_A - A_B·p̂_B were what made them settle, at most 4 of 8 without; since the nudges at the
+    stuck-load rate and the friction in the coasting position, 7-8 of 8 settle either way:
+    tests/test_controller.py checks those pulses themselves.)"""
     from sim_bus.campaign import RunSpec, draw_run
     from sim_bus.scenario import ReferencePoint
     from sim_bus.spread import load_spread
 
     spread = load_spread(None)
-    passed = {True: 0, False: 0}
-    trucks, index = 0, 0
+    passed, trucks, index = 0, 0, 0
     while trucks < 8:
         scenario, truck, _ = draw_run(RunSpec(3, index, spread, None, False))
         index += 1
@@ -103,10 +104,7 @@ def test_holding_the_net_air_force_while_chamber_b_relaxes_settles_worn_trucks_a
         trucks += 1
         scenario = dataclasses.replace(scenario, duration_s=0.5,
                            reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 13.0)))
-        for tracking in (True, False):
-            s = dataclasses.replace(scenario,
-                                    ecu={"controller": {"hold_tracks_back_pressure": tracking}})
-            plant, ecu = scenario_parameters(s)
-            trace = run_cosimulation(s, plant, ecu).trace
-            passed[tracking] += judge_steps(s, trace["t_s"], trace["y_m"])[1].passed
-    assert passed[True] >= 7 and passed[False] <= 4, passed
+        plant, ecu = scenario_parameters(scenario)
+        trace = run_cosimulation(scenario, plant, ecu).trace
+        passed += judge_steps(scenario, trace["t_s"], trace["y_m"])[1].passed
+    assert passed >= 7, f"{passed} of 8 long strokes settled"

@@ -85,17 +85,25 @@ controller:
   rest_speed_m_s: 0.002
   # Not going to reach the band with xi3 ~ 0 (a wrong load or air model, friction): one
   # 1 ms pulse towards the target per interval, once the last pulse has acted (valve delay
-  # up to 4 ms + opening lag; the piston answers within ~1/omega ~ 5 ms). 8 ms before;
-  # 6 ms: 200 runs of the default fleet failed 3 strict steps instead of 4, and no step of
-  # tests/test_robustness.py (8 ms: one, 116 ms).
-  nudge_interval_s: 0.006
+  # up to 4 ms + opening lag; the piston answers within ~1/omega ~ 5 ms). 9 ms before;
+  # 7 ms: 200 runs of the default fleet failed 3 strict steps instead of 4, and no step of
+  # tests/test_robustness.py (9 ms: one, 116 ms). (Those were called 8 and 6 ms: until
+  # 2026-12-14 a pulse came one sample after the interval.)
+  nudge_interval_s: 0.007
+  # At rest outside the band (a stick-slip seal holding the piston): nudges as often as this
+  # rate of air force allows, the last in flight or not; each loads the seal until it lets
+  # go (60-400 N). An exhaust pulse is 15-30 N: one per 2-4 ms; a supply pulse 60-70 N: one
+  # per action, as when moving. (A fixed 3 ms for both broke the all-effects test: a 60 N
+  # supply pulse in flight as the seal lets go carries the piston through the band.)
+  stuck_load_rate_n_per_s: 8000.0
   # A limit cycle around the target lowers its own gain: every 2 supply <-> exhaust
-  # reversals since the last new target (one period of a cycle, ~25-30 ms), k x 0.7.
+  # reversals since the last new target (one period of a cycle, ~25-30 ms), k x 0.5.
   # With 6 (the earlier value) a cycle lost a third of the 100 ms budget before the first
   # detuning: against stick-slip friction with adiabatic air 12 of 360 steps failed, with 2
-  # none (6 effects configurations x 3 scenarios x 5 seeds: 1 of 900 failed).
+  # none (6 effects configurations x 3 scenarios x 5 seeds: 1 of 900 failed). x 0.7 before:
+  # hot trucks (D 1000-1800 N s/m, hot polytropic air) swung +-0.4 mm for 100 ms and more.
   detune_reversals: 2
-  detune_factor: 0.7
+  detune_factor: 0.5
   # Push away from the target only when the piston would coast past it within this time
   # (~2/omega of the closed chamber).
   anticipation_s: 0.01

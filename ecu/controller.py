@@ -91,8 +91,9 @@ Choices the paper leaves open, and why:
   ``stuck_load_rate_n_per_s`` allows, a pulse's force A_A·Δx3/V_A(x1) per interval, without
   waiting for the last to act: a stick-slip seal holding the piston just outside the band
   needs its static friction plus up to the Coulomb friction the stop left in the air
-  balance, 60-400 N, and exhaust pulses are 15-30 N (supply pulses 60-70 N: at 8 kN/s
-  those keep one per action). One per action (7 ms) spent 20-50 ms of the 100 ms there.
+  balance, 60-400 N, and exhaust pulses are 15-30 N (supply pulses 60-70 N in the area:
+  at 8 kN/s those keep one per action; 40-45 N at 12-15 mm: one per 5-6 ms). One per
+  action (7 ms) spent 20-50 ms of the 100 ms there.
   Each pulse only loads the seal until it lets go; then the pulses in flight, a valve
   delay's worth of the rate (~30 N), add to the slip, and the piston, moving, is back to
   one pulse per action. (Seed 1 of the default fleet, its 16 runs with a failed strict
@@ -357,15 +358,19 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         xi3_e = (cc[LAMBDA2] * (x3_e - x3_ref) - alpha_over_m * log_ratio_e) / cc[LAMBDA2]
     supply = xi3_s < -cc[DEADBAND] * pulse_in
     exhaust = not supply and xi3_e > cc[DEADBAND] * pulse_out
-    # a valve that moves the piston away from the target is only right when the piston
+    # A valve that moves the piston away from the target is only right when the piston
     # would otherwise overshoot it: with the coasting position still short of the band,
-    # such a command comes from the load model's error, not from a control need
-    # a valve that would drive the piston on must find it falling short of the hold band
-    # even coasting freely; one that would brake it must find it passing the exit band even
-    # against its friction (a brake's pulse, 60 N of supply, moves a piston the friction has
-    # stopped by more than it saves)
+    # such a command comes from the load model's error, not from a control need. A valve
+    # that drives the piston on must find it falling short of the hold band coasting
+    # freely; one that brakes it (against its motion, before or after it passed the
+    # target) must find it ending beyond the exit band even against its friction: a brake's
+    # pulse, 60 N of supply, pushes a piston the friction has stopped back by more than it
+    # saves (with the brake for a piston moving away from the target judged like the
+    # driving valve, 3 steps of tests/test_robustness.py failed so).
     coast = x1 + ydot * cc[ANTICIPATION]
     coast_against_friction = coasting_position(c, cc, x1, ydot)
+    # moving down, supply brakes (and the friction coast is the higher of the two); moving
+    # up, exhaust brakes (the friction coast is the lower)
     supply_band = hold_exit if ydot < -cc[REST_SPEED] else hold_enter
     exhaust_band = hold_exit if ydot > cc[REST_SPEED] else hold_enter
     supply = supply and max(coast, coast_against_friction) < target - supply_band
@@ -374,11 +379,12 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
     since = cs[SINCE_PULSE] + 1.0
     nudge_due = (since >= cc[NUDGE_SAMPLES]  # the last pulse has acted
                  and committed_supply == 0.0 and committed_exhaust == 0.0)
-    if at_rest and not nudge_due:
+    if at_rest and not nudge_due and cc[STUCK_LOAD_RATE] > 0.0:
         # a seal may hold it: the pulses load it at stuck_load_rate until it lets go,
-        # the last one in flight or not
+        # the last one in flight or not (a pulse that moves no air, an exhaust at
+        # p_A <= P_0, loads nothing: never)
         pulse_force = c[kn.AREA_A] * (pulse_in if coast < target else pulse_out) / kn.volume_a(c, x1)
-        nudge_due = since * cc[PULSE_S] * cc[STUCK_LOAD_RATE] >= pulse_force
+        nudge_due = pulse_force > 0.0 and since * cc[PULSE_S] * cc[STUCK_LOAD_RATE] >= pulse_force
     if in_omega1 and not supply and not exhaust and abs(coast - target) > hold_exit and nudge_due:
         # not going to reach the band although ξ3 ~ 0: the model is off (or friction
         # holds the piston); position feedback with one small pulse towards the target

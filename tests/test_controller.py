@@ -159,9 +159,10 @@ def speed_to_coast(params: ParameterSet, distance_m: float) -> float:
 
 def test_no_valve_pushes_a_resting_piston_away_from_the_target(params: ParameterSet) -> None:
     """0.9 mm short, at rest, with air that the (wrong) load model calls too much: no
-    exhaust; a nudge towards the target instead. Moving so fast towards it that it coasts,
-    against its Coulomb friction, past it by more than the exit band (to 4.3 mm within
-    anticipation_s), an exhaust brake is right; coasting only up to it (4.0 mm), it is not."""
+    exhaust; a nudge towards the target instead. Moving so fast towards it (W2, above
+    omega1_velocity) that it coasts, against its Coulomb friction, past it by more than the
+    exit band (to 4.3 mm within anticipation_s), an exhaust brake is right; coasting only up
+    to it (4.0 mm), it is not."""
     too_much = holding_air_j(4.0e-3) + 3.0
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much))
     assert (out.mode, out.supply, out.exhaust) == (Mode.W1, True, False)
@@ -170,8 +171,6 @@ def test_no_valve_pushes_a_resting_piston_away_from_the_target(params: Parameter
     assert (out.supply, out.exhaust) == (False, True)
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=speed_to_coast(params, 0.9e-3)))
     assert not out.exhaust
-    # without the friction the same speed would coast 0.25 mm further, past the band
-    assert 3.1e-3 + fast * params.controller.anticipation_s > 4.4e-3
 
 
 def test_friction_stops_a_slow_approach_short_of_a_frictionless_coast(
@@ -188,9 +187,28 @@ def test_friction_stops_a_slow_approach_short_of_a_frictionless_coast(
     decel = params.actuator.coulomb_friction_n / params.actuator.mass_kg
     assert 0.04**2 / (2 * decel) < 0.15e-3
     assert 4.15e-3 - 0.04 * c.anticipation_s < 4.0e-3 - c.hold_exit_m
-    # 0.15 mm short, moving away at 30 mm/s: supply (the free coast ends 0.45 mm short)
+    # 0.15 mm short, moving away at 30 mm/s: the supply brakes it too, and even against the
+    # friction it would stop 0.195 mm short, beyond the exit band: supply
     out = SwitchedController(params)(state(3.85, 4.0, x3=short, x2=-0.03))
     assert out.supply
+
+
+def test_a_brake_needs_the_exit_band_and_a_drive_the_free_coast(params: ParameterSet) -> None:
+    """Coming down from 0.2 mm above at 81 mm/s, the friction stops the piston 0.13 mm
+    past the target: between the hold band (0.1 mm) and the exit band (0.16 mm), so no
+    supply brake. Rising 0.35 mm short at 40 mm/s, it coasts freely past the target (the
+    friction would stop it 0.27 mm short): no more supply, the drive is judged without the
+    friction, which may be less than the nominal."""
+    c = params.controller
+    decel = params.actuator.coulomb_friction_n / params.actuator.mass_kg
+    v = math.sqrt(2 * decel * 0.33e-3)  # stops 0.33 mm on: at 3.87 mm
+    assert v < decel * c.anticipation_s and c.hold_enter_m < 0.13e-3 < c.hold_exit_m
+    short = holding_air_j(4.2e-3) - 3.0
+    assert not SwitchedController(params)(state(4.2, 4.0, x3=short, x2=-v)).supply
+    assert SwitchedController(params)(state(4.2, 4.0, x3=short, x2=-1.5 * v)).supply
+    rising = holding_air_j(3.65e-3) - 3.0
+    assert not SwitchedController(params)(state(3.65, 4.0, x3=rising, x2=0.04)).supply
+    assert SwitchedController(params)(state(3.65, 4.0, x3=rising, x2=0.02)).supply
 
 
 def test_a_piston_held_by_its_seal_gets_pulses_at_the_stuck_load_rate(

@@ -86,10 +86,13 @@ def test_worn_and_cold_trucks_settle_after_long_strokes() -> None:
     few hundred ms (A_B ~ A_A: 10 kPa is ~115 N), and a worn or cold truck's seal sticks and
     slips: the piston must still be inside the relaxed band within 0.3 s and stay there. The
     first 8 worn or cold trucks of the default fleet's campaign seed 3 (a seed not used
-    while choosing the controller's settings); at most one may miss. (HOLD's pulses that keep
-    A_A·p_A - A_B·p̂_B were what made them settle, at most 4 of 8 without; since the nudges at the
-    stuck-load rate and the friction in the coasting position, 7-8 of 8 settle either way:
-    tests/test_controller.py checks those pulses themselves.)"""
+    while choosing the controller's settings); at most one may miss. (With the code of
+    2026-12-14 afternoon HOLD's pulses that keep A_A·p_A - A_B·p̂_B were what made them
+    settle: 8 of 8 with them, at most 4 without. With the nudges at the stuck-load rate and
+    the brakes judged against the friction, 7 of 8 settle with them and 8 of 8 without: this
+    test no longer shows what the tracking is for; tests/test_controller.py checks its
+    pulses, and a 1000-run campaign with it off failed 6 strict and 78 relaxed steps of
+    seed 1 against 8 and 76 with it.)"""
     from sim_bus.campaign import RunSpec, draw_run
     from sim_bus.scenario import ReferencePoint
     from sim_bus.spread import load_spread

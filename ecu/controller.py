@@ -93,13 +93,13 @@ Choices the paper leaves open, and why:
   needs its static friction plus up to the Coulomb friction the stop left in the air
   balance, 60-400 N, and exhaust pulses are 15-30 N (supply pulses 60-70 N in the area:
   at 8 kN/s those keep one per action; 40-45 N at 12-15 mm: one per 5-6 ms). One per
-  action (7 ms) spent 20-50 ms of the 100 ms there.
-  Each pulse only loads the seal until it lets go; then the pulses in flight, a valve
-  delay's worth of the rate (~30 N), add to the slip, and the piston, moving, is back to
-  one pulse per action. (Seed 1 of the default fleet, its 16 runs with a failed strict
-  step: 18 failed before, 5 with exhaust nudges every 3 ms at rest; 6, 8, 11 with every 2,
-  4, 5 ms. Every 3 ms for supply nudges too broke the all-effects robustness test: a 60 N
-  pulse in flight as the seal lets go carries the piston through the band.)
+  action (7 ms) spent 20-50 ms of the 100 ms there. Each pulse only loads the seal until
+  it lets go; then the pulses in flight, a valve delay's worth of the rate (~30 N), add to
+  the slip, and the piston, moving, is back to one pulse per action. (Seed 1 of the
+  default fleet, its 16 runs with a failed strict step: 18 failed before, 5 with exhaust
+  nudges every 3 ms at rest; 6, 8, 11 with every 2, 4, 5 ms. Every 3 ms for supply
+  nudges too broke the all-effects robustness test: a 60 N pulse in flight as the seal
+  lets go carries the piston through the band.)
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
   rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
   exceeds hold_exit_m or a new target arrives. In HOLD outside the precise area and off the

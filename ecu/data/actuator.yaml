@@ -94,8 +94,8 @@ controller:
   # rate of air force allows, the last in flight or not; each loads the seal until it lets
   # go (60-400 N). An exhaust pulse is 15-30 N: one per 2-4 ms; a supply pulse 60-70 N in
   # the area: one per action, as when moving (40-45 N at 12-15 mm: one per 5-6 ms).
-  # (A fixed 3 ms for both broke the all-effects test: a 60 N
-  # supply pulse in flight as the seal lets go carries the piston through the band.)
+  # (A fixed 3 ms for both broke the all-effects test: a 60 N supply pulse in flight as
+  # the seal lets go carries the piston through the band.)
   stuck_load_rate_n_per_s: 8000.0
   # A limit cycle around the target lowers its own gain: every 2 supply <-> exhaust
   # reversals since the last new target (one period of a cycle, ~25-30 ms), k x 0.5.

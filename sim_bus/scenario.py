@@ -66,7 +66,9 @@ judged; steps overlapped by a fault are reported but judged only by the expectat
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -185,15 +187,18 @@ class Scenario:
         """The requested position [mm] at time t (each request held until the next)."""
         return self.request_at(t_s)[0]
 
+    @cached_property
+    def _reference_times(self) -> tuple[float, ...]:
+        return tuple(point.t_s for point in self.reference)
+
     def request_at(self, t_s: float) -> tuple[float, bool]:
-        """(target [mm], enable) requested at time t (each request held until the next)."""
-        target, enable = self.initial_position_mm, True
-        for point in self.reference:
-            if point.t_s <= t_s + 1e-12:
-                target, enable = point.position_mm, point.enable
-            else:
-                break
-        return target, enable
+        """(target [mm], enable) requested at time t (each request held until the next);
+        a binary search of the reference times, which are increasing (``_check``)."""
+        k = bisect.bisect_right(self._reference_times, t_s + 1e-12)
+        if k == 0:
+            return self.initial_position_mm, True
+        point = self.reference[k - 1]
+        return point.position_mm, point.enable
 
     def fault_windows(self) -> list[tuple[float, float]]:
         return [(f.t_s, f.end_s(self.duration_s)) for f in self.faults]

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ecu.params import ParameterError
-from sim_bus.scenario import load_scenario, scenario_parameters
+from sim_bus.scenario import ReferencePoint, load_scenario, scenario_parameters
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -35,6 +37,25 @@ def test_defaults_fill_in(tmp_path: Path) -> None:
     assert s.requirement.settle_s == 0.1 and s.requirement.area_mm == (3.0, 6.0)
     assert s.feedback == "observer" and s.bitrate == 500_000 and s.observer_initial is None
     assert s.target_at(0.05) == 0.0 and s.target_at(0.1) == 5.0 and s.target_at(0.4) == 5.0
+
+
+def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
+    """A 60 s drive cycle of 6000 requests (one per 10 ms): at every reference time, just
+    before it and between two, the request in force is the last one at or before t, with
+    its enable; before the first, the initial position, enabled."""
+    rng = np.random.default_rng(4)
+    times = np.round(np.cumsum(rng.integers(1, 4, 6000)) * 0.01, 9)
+    points = tuple(ReferencePoint(float(t), float(rng.uniform(0, 15)), bool(rng.random() > 0.1))
+                   for t in times)
+    s = dataclasses.replace(load_scenario(SCENARIOS / "fig3-nominal.yaml"), reference=points,
+                            duration_s=float(times[-1]) + 1.0, initial_position_mm=2.0)
+    assert s.request_at(float(times[0]) - 1e-6) == (2.0, True)
+    for k in rng.integers(0, len(points), 500):
+        p = points[k]
+        assert s.request_at(p.t_s) == (p.position_mm, p.enable)
+        if k + 1 < len(points):
+            assert s.request_at((p.t_s + points[k + 1].t_s) / 2) == (p.position_mm, p.enable)
+            assert s.request_at(points[k + 1].t_s - 1e-6) == (p.position_mm, p.enable)
 
 
 @pytest.mark.parametrize(("edit", "message"), [

@@ -328,7 +328,8 @@ def _add_fault_options(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _add_realtime_options(p: argparse.ArgumentParser, priority: int) -> None:
-    p.add_argument("--no-realtime", dest="realtime", action="store_false",
+    # its own dest: ``run --realtime`` (play on a bus) is another option of the same parser
+    p.add_argument("--no-realtime", dest="rt_scheduling", action="store_false",
                    help="do not ask for SCHED_FIFO / mlockall (default: ask, warn if refused)")
     p.add_argument("--rt-priority", type=int, default=priority,
                    help=f"SCHED_FIFO priority (default {priority}; the ECU takes 50)")
@@ -340,7 +341,7 @@ def _enter_realtime(args: argparse.Namespace, logger: str) -> bool:
     when the process runs with SCHED_FIFO."""
     from ecu.realtime import enter_realtime
 
-    if not args.realtime:
+    if not args.rt_scheduling:
         return False
     warnings = enter_realtime(args.rt_priority, True, args.cpu)
     for warning in warnings:

@@ -54,3 +54,14 @@ def test_busload_prints_each_message_and_the_total() -> None:
     lines = out.stdout.splitlines()
     assert any(line.startswith("ClutchPosition") and "48.00%" in line for line in lines)
     assert any(line.startswith("total, production ") and "105.66%" in line for line in lines)  # incl. DM1
+
+
+def test_no_realtime_scheduling_keeps_a_run_on_the_bus() -> None:
+    """``run --realtime --no-realtime``: play on the bus, without SCHED_FIFO. With nobody on
+    the bus it must fail for want of the plant and the ECU, never fall back to a virtual-time
+    run that passes (the two options once shared one argparse dest)."""
+    out = run("sim_bus", "run", "fig3-nominal", "--realtime", "-i", "virtual", "-c",
+              "no-one-here", "--wait", "0.5", "--no-realtime")
+    assert out.returncode == 2, out.stdout
+    assert "no frames from the plant (ClutchPosition)" in out.stderr
+    assert "PASSED" not in out.stdout

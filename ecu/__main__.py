@@ -39,7 +39,7 @@ from ecu.core import EcuCore, Feedback, warm_up
 from ecu.j1939 import J1939Node
 from ecu.listen import ListenOnlyNode
 from ecu.node import EcuNode
-from ecu.params import ParameterError, load_parameters, parse_override
+from ecu.params import ParameterError, ParameterSet, load_parameters, parse_override
 from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
 from ecu.runner import WallClockRunner
 from ecu.systemd import SdNotifier, ServiceHeartbeat, configure_logging
@@ -94,6 +94,32 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: The options that set a parameter: (option, its dest, the parameter's key, the factor to
+#: the parameter's unit). They are validated as the parameter file's keys are.
+PARAMETER_OPTIONS = (("--watchdog-ms", "watchdog_ms", "safety.watchdog_s", 1e-3),
+                     ("--request-timeout-ms", "request_timeout_ms", "safety.request_timeout_s", 1e-3),
+                     ("--on-request-timeout", "on_request_timeout", "safety.request_timeout_action",
+                      None))
+
+
+def load_with_options(args: argparse.Namespace) -> ParameterSet:
+    """The parameter file with the ``--set`` overrides, then the options of
+    ``PARAMETER_OPTIONS``; a value out of its key's range is an error naming the option."""
+    overrides = dict(parse_override(s) for s in args.set)
+    options: dict[str, str] = {}
+    for option, dest, key, factor in PARAMETER_OPTIONS:
+        value = getattr(args, dest)
+        if value is not None:
+            overrides[key] = value * factor if factor is not None else value
+            options[key] = option
+    try:
+        return load_parameters(args.params, overrides, override_source="--set")
+    except ParameterError as exc:
+        if exc.key in options:
+            raise ParameterError(options[exc.key], exc.key, exc.problem) from None
+        raise
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -104,8 +130,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     configure_logging(args.log_level, "ecu")
     notifier = SdNotifier()
     try:
-        params = load_parameters(args.params, dict(parse_override(s) for s in args.set),
-                                 override_source="--set")
+        params = load_with_options(args)
         contract = load_contract()
         identity = j1939_config(args, contract, "ecu")
         config = resolved_config(args)
@@ -131,14 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # python-can's CanError and friends: name them, no traceback
         print(f"error: cannot open the bus: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
-    safety = params.safety
-    if args.watchdog_ms is not None:
-        safety = dataclasses.replace(safety, watchdog_s=args.watchdog_ms * 1e-3)
-    if args.request_timeout_ms is not None:
-        safety = dataclasses.replace(safety, request_timeout_s=args.request_timeout_ms * 1e-3)
-    if args.on_request_timeout is not None:
-        safety = dataclasses.replace(safety, request_timeout_action=args.on_request_timeout)
-    node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract, safety)
+    node = EcuNode(EcuCore(params, feedback=Feedback(args.feedback)), contract, params.safety)
     clock = WallClock(args.spin_us * 1e-6)
     network: J1939Node | None = None
     listener: ListenOnlyNode | None = None

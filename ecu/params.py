@@ -527,7 +527,13 @@ def parse_override(text: str) -> tuple[str, Any]:
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
         raise ParameterError("<command line>", text, "an override must look like section.key=value")
-    return key.strip(), yaml_load(raw)
+    try:
+        return key.strip(), yaml_load(raw)
+    except yaml.YAMLError as exc:
+        problem = " ".join(str(exc).split())
+        if isinstance(exc, yaml.MarkedYAMLError) and exc.problem and exc.problem_mark:
+            problem = f"{exc.problem}, at character {exc.problem_mark.column + 1}"
+        raise ParameterError("--set", key.strip(), f"{raw!r} is not a YAML value: {problem}") from None
 
 
 def merge_overrides(data: dict[str, Any], overrides: Mapping[str, Any], source: str) -> dict[str, Any]:

@@ -65,3 +65,31 @@ def test_no_realtime_scheduling_keeps_a_run_on_the_bus() -> None:
     assert out.returncode == 2, out.stdout
     assert "no frames from the plant (ClutchPosition)" in out.stderr
     assert "PASSED" not in out.stdout
+
+
+def test_the_ecus_timeout_options_are_parameters_with_their_ranges() -> None:
+    """``--watchdog-ms``, ``--request-timeout-ms`` and ``--on-request-timeout`` set
+    ``safety.*`` as the parameter file does, and a value out of the key's range is refused
+    naming the option (a negative watchdog was once accepted and the ECU started)."""
+    from ecu.__main__ import build_parser, load_with_options
+
+    args = build_parser().parse_args(["--watchdog-ms", "5", "--request-timeout-ms", "250",
+                                      "--on-request-timeout", "keep",
+                                      "--set", "safety.watchdog_s=0.002"])
+    safety = load_with_options(args).safety
+    assert (safety.watchdog_s, safety.request_timeout_s, safety.request_timeout_action) == (
+        pytest.approx(0.005), pytest.approx(0.25), "keep")
+    for option, value, key in (("--watchdog-ms", "-3", "safety.watchdog_s"),
+                               ("--request-timeout-ms", "0", "safety.request_timeout_s")):
+        out = run("ecu", "-i", "virtual", "-c", "cli-test", option, value, "--duration", "0.2")
+        assert out.returncode == 2
+        assert f"error: {option}: {key}: " in out.stderr and "out of range" in out.stderr
+
+
+def test_an_override_that_is_not_yaml_is_an_error_naming_it() -> None:
+    for module in ("sim_bus", "ecu"):
+        args = (("openloop", "--valve", "supply", "--duration", "0.1") if module == "sim_bus"
+                else ("-i", "virtual", "-c", "cli-test", "--duration", "0.2"))
+        out = run(module, *args, "--set", "observer.theta0=[5,9")
+        assert out.returncode == 2 and "Traceback" not in out.stderr
+        assert "error: --set: observer.theta0: '[5,9' is not a YAML value" in out.stderr

@@ -24,12 +24,12 @@ from typing import Any
 
 from ecu.busconfig import free_port, open_bus, wait_for_port
 from ecu.contract import load_contract
-from ecu.params import flatten_overrides
+from ecu.params import ParameterError, flatten_overrides
 from ecu.realtime import enter_realtime, measure_timer_jitter
 from sim_bus.buslog import BusRecorder
-from sim_bus.realtime_run import run_realtime
+from sim_bus.realtime_run import RealTimeRunError, run_realtime
 from sim_bus.report import build_report, format_table, write_plot, write_report
-from sim_bus.scenario import Scenario, load_scenario, scenario_path
+from sim_bus.scenario import Scenario, load_scenario, scenario_parameters, scenario_path
 
 CHANNEL = "clutch"
 
@@ -167,6 +167,12 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
         try:
             result = run_realtime(scenario, bus, load_contract(), wait_s=20.0,
                                   start=start if scenario.faults else None)
+        except RealTimeRunError as exc:
+            ended = [f"{name} exited with code {proc.returncode}"
+                     for name, proc in procs.children if proc.poll() is not None]
+            print(f"error: {exc}" + (f" ({'; '.join(ended)}: its error is above)"
+                                     if ended else ""), file=sys.stderr)
+            return 2
         finally:
             bus.shutdown()
             for timer in stalls:
@@ -226,7 +232,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         path = scenario_path(args.scenario)
-    except FileNotFoundError as exc:
+        # the scenario and its plant: and ecu: overrides, checked before any process starts
+        scenario_parameters(load_scenario(path))
+    except (FileNotFoundError, ParameterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return run_demo(path, args.out, not args.no_realtime, args.log)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -93,3 +94,21 @@ def test_an_override_that_is_not_yaml_is_an_error_naming_it() -> None:
         out = run(module, *args, "--set", "observer.theta0=[5,9")
         assert out.returncode == 2 and "Traceback" not in out.stderr
         assert "error: --set: observer.theta0: '[5,9' is not a YAML value" in out.stderr
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("name: t\nduraton_s: 0.5\nreference: [{t_s: 0.0, position_mm: 0.0}]\n",
+     "duraton_s: unknown key"),
+    ("name: t\nduration_s: 0.5\nreference: [{t_s: 0.0, position_mm: 0.0}]\n"
+     "plant: {actuator: {coulomb_frction_n: 150}}\n", "plant: actuator.coulomb_frction_n: unknown key"),
+])
+def test_demo_refuses_a_bad_scenario_before_starting_processes(tmp_path: Path, text: str,
+                                                               message: str) -> None:
+    """The demo checks the scenario and its overrides first: an error naming the file and
+    the key, exit 2 (once a traceback, or a plant process that died and a 20 s wait)."""
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    out = run("sim_bus", "demo", str(path), "--out", str(tmp_path / "out"), "--no-realtime")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert f"error: {path}: {message}" in out.stderr
+    assert "demo: hub on" not in out.stdout  # no process was started

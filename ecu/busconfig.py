@@ -12,6 +12,7 @@ stock client otherwise busy-retries for 10 s with a warning per try.
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import socket
 import time
@@ -174,12 +175,37 @@ def open_bus(args: argparse.Namespace, receive_own_messages: bool = False,
     if default_bitrate is not None and "bitrate" not in kwargs and not config.get("bitrate"):
         kwargs["bitrate"] = default_bitrate
     if config.get("interface") == "socketcand":
-        logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
         kwargs.setdefault("host", config.get("host", HUB_HOST))
         kwargs.setdefault("port", int(config.get("port", HUB_PORT)))
         kwargs.setdefault("tcp_tune", True)
         kwargs.setdefault("channel", config.get("channel") or "can0")
-        wait_for_port(kwargs["host"], int(kwargs["port"]), args.connect_timeout)
     if receive_own_messages:
         kwargs["receive_own_messages"] = True
-    return can.Bus(**kwargs)
+    return can_bus(kwargs, args.connect_timeout, config.get("interface"))
+
+
+def can_bus(kwargs: dict[str, Any], connect_timeout_s: float,
+            interface: str | None = None) -> can.BusABC:
+    """``can.Bus(**kwargs)``: a hub (socketcand) is waited for up to ``connect_timeout_s``
+    first; an OSError of the operating system becomes a ConnectionError that says what is
+    missing and how to get it."""
+    interface = interface or kwargs.get("interface")
+    channel = kwargs.get("channel")
+    if interface == "socketcand":
+        logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
+        wait_for_port(kwargs.get("host", HUB_HOST), int(kwargs.get("port", HUB_PORT)),
+                      connect_timeout_s)
+    try:
+        return can.Bus(**kwargs)
+    except OSError as exc:
+        if interface == "socketcan" and exc.errno == errno.EAFNOSUPPORT:
+            why = (f"this kernel has no SocketCAN (AF_CAN: {exc.strerror}): load it (sudo "
+                   f"modprobe can_raw vcan), or use the hub instead: python -m sim_bus hub, "
+                   f"then -i socketcand -c clutch")
+        elif interface == "socketcan" and exc.errno == errno.ENODEV:
+            why = (f"no network interface {channel} ({exc.strerror}): give the CAN channel with "
+                   f"-c, or create a virtual one: sudo ip link add dev {channel} type vcan; "
+                   f"sudo ip link set {channel} up")
+        else:
+            why = f"{type(exc).__name__}: {exc}"
+        raise ConnectionError(f"cannot open {interface} channel {channel}: {why}") from exc

@@ -30,7 +30,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     "INTERFACE:CHANNEL@HOST:PORT (socketcand:clutch@127.0.0.1:29536), "
                     "INTERFACE:CHANNEL (socketcan:vcan0) or a ~/.canrc section name")
     group.addoption("--clutch-bus-wait", metavar="S", type=float, default=15.0,
-                    help="wait this long for the plant and the ECU on the bus (default 15 s)")
+                    help="wait this long for the hub to listen (socketcand) and for the plant and "
+                    "the ECU on the bus (default 15 s)")
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -71,11 +72,15 @@ def clutch_rig(request: pytest.FixtureRequest) -> Iterator[Any]:
         spec = request.config.getoption("--clutch-bus")
         if not spec:
             pytest.skip("a clutch_bus test: give the bus with --clutch-bus")
-        import can
+        from ecu.busconfig import can_bus
 
-        bus = can.Bus(**bus_kwargs(spec))
+        wait_s = request.config.getoption("--clutch-bus-wait")
+        try:  # a bus that is not there fails the test with one line, not a traceback
+            bus = can_bus(bus_kwargs(spec), wait_s)
+        except ConnectionError as exc:
+            pytest.fail(f"--clutch-bus {spec}: {exc}", pytrace=False)
         try:
-            with ClutchRig.on_bus(bus, wait_s=request.config.getoption("--clutch-bus-wait"),
+            with ClutchRig.on_bus(bus, wait_s=wait_s,
                                   seed=seed_of(request.node.nodeid)) as rig:
                 yield rig
         finally:

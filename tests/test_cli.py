@@ -112,3 +112,32 @@ def test_demo_refuses_a_bad_scenario_before_starting_processes(tmp_path: Path, t
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert f"error: {path}: {message}" in out.stderr
     assert "demo: hub on" not in out.stdout  # no process was started
+
+
+def test_a_clutch_bus_that_is_not_there_fails_with_one_line(tmp_path: Path) -> None:
+    """pytest ``--clutch-bus`` at a port nobody listens on: the clutch_bus test fails with
+    the reason in one line within ``--clutch-bus-wait``, not python-can's 10 s timeout and
+    a traceback."""
+    from ecu.busconfig import free_port
+
+    test_file = Path(__file__).resolve().parent / "test_rig_api.py"
+    port = free_port()
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          str(test_file), "-m", "clutch_bus", "--clutch-bus-wait", "0.5",
+                          f"--clutch-bus=socketcand:clutch@127.0.0.1:{port}"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 1, out.stdout[-2000:]
+    assert f"no socketcand server at 127.0.0.1:{port} after 0.5 s" in out.stdout
+    assert "Traceback" not in out.stdout and "TimeoutError" not in out.stdout
+
+
+def test_a_socketcan_channel_that_cannot_be_opened_says_what_is_missing() -> None:
+    """Here the kernel has no AF_CAN; where it has, the channel does not exist: either way
+    one line that names the channel and how to get it (once a bare '[Errno 97]')."""
+    from ecu.busconfig import can_bus
+
+    with pytest.raises(ConnectionError, match=r"cannot open socketcan channel nosuchcan0: "
+                       r"(this kernel has no SocketCAN|no network interface nosuchcan0)"):
+        can_bus({"interface": "socketcan", "channel": "nosuchcan0"}, 1.0)
+    out = run("ecu", "-i", "socketcan", "-c", "nosuchcan0", "--duration", "0.1")
+    assert out.returncode == 2 and "error: cannot open socketcan channel nosuchcan0" in out.stderr

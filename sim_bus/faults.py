@@ -149,6 +149,7 @@ class FaultInjector:
         """The end of the stall of ``node`` that covers ``t_s``, or None."""
         for a in self.faults:
             if a.spec.kind == "stall" and a.spec.node == node and a.covers(t_s):
+                a.injected += 1  # a frame held or a tick put off
                 return a.end_s
         return None
 
@@ -158,6 +159,7 @@ class FaultInjector:
         for a in self.faults:
             if a.spec.kind == "stuck_valve" and a.covers(t_s) and a.spec.valve is not None:
                 stuck[a.spec.valve] = a.spec.state == "open"
+                a.injected = 1  # it acted
         return stuck
 
     def change_times(self) -> list[float]:
@@ -166,7 +168,9 @@ class FaultInjector:
                        for t in (a.start_s, a.end_s)})
 
     def counts(self) -> list[dict[str, object]]:
-        """Per fault: its kind, window and how many frames (or events) it changed."""
+        """Per fault: its kind, window and how many frames it changed (dropped, delayed,
+        corrupted, rewritten, silenced); for a stall the frames held and ticks put off, for
+        a stuck valve 1 once it acted."""
         return [{"kind": a.spec.kind, "t_s": a.start_s, "end_s": round(a.end_s, 9),
                  "injected": a.injected} for a in self.faults]
 

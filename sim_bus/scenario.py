@@ -223,12 +223,37 @@ def _check(s: Scenario) -> None:
         raise ParameterError(src, "bitrate", f"{s.bitrate} bit/s is outside 10000..1000000")
     for i, f in enumerate(s.faults):
         _check_fault(src, f"faults[{i}]", f)
+        if f.t_s >= s.duration_s:
+            raise ParameterError(src, f"faults[{i}].t_s", f"{f.t_s} s is not before duration_s "
+                                 f"({s.duration_s} s): the fault would never act")
     for i, e in enumerate(s.expect):
         _check_expectation(src, f"expect[{i}]", e)
+        start = e.window[0]
+        if start > s.duration_s:
+            raise ParameterError(src, f"expect[{i}].{'t_s' if e.t_s is not None else 'from_s'}",
+                                 f"{start} s is after duration_s ({s.duration_s} s): nothing "
+                                 f"would be observed")
+
+
+#: The keys each fault kind reads besides t_s, kind and duration_s; any other is an error
+#: (a key that does nothing is a mistake, e.g. ``valve:`` on a drop).
+FAULT_KEYS = {
+    "drop": {"message", "probability"}, "corrupt": {"message", "probability"},
+    "repeat_counter": {"message", "probability"}, "delay": {"message", "probability", "delay_s"},
+    "set": {"message", "probability", "signal", "value"},
+    "freeze": {"message", "probability", "signal"},
+    "stall": {"node"}, "silence": {"node"}, "stuck_valve": {"valve", "state"},
+}
 
 
 def _check_fault(src: str, key: str, f: FaultSpec) -> None:
     from ecu.contract import load_contract
+
+    defaults = FaultSpec(t_s=0.0, kind=f.kind)
+    for name in ("message", "signal", "value", "delay_s", "probability", "node", "valve", "state"):
+        if getattr(f, name) != getattr(defaults, name) and name not in FAULT_KEYS[f.kind]:
+            raise ParameterError(src, f"{key}.{name}", f"kind {f.kind} has no {name} (its keys: "
+                                 f"{', '.join(sorted({'t_s', 'duration_s', *FAULT_KEYS[f.kind]}))})")
 
     needs_message = f.kind in ("drop", "delay", "corrupt", "repeat_counter", "set", "freeze")
     if needs_message:

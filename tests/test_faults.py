@@ -127,6 +127,18 @@ def test_silence_and_stall_are_per_node(contract: BusContract) -> None:
     assert inj.outgoing("driver", fid, data, 0.5) is None
     assert inj.stall_end("ecu", 0.21) == pytest.approx(0.22)
     assert inj.stall_end("ecu", 0.23) is None and inj.stall_end("actuator", 0.21) is None
+    # counted: the silenced frame, and the one event the stall held
+    assert [c["injected"] for c in inj.counts()] == [1, 1]
+
+
+def test_a_stuck_valve_counts_as_injected_once_it_acted(contract: BusContract) -> None:
+    """The report's ``injected`` of a stuck valve (once 0 although the valve stuck)."""
+    inj = FaultInjector([FaultSpec(t_s=0.3, kind="stuck_valve", valve="supply", state="open")],
+                        contract, 1.0, 0)
+    assert inj.stuck_valves(0.1) == {"supply": None, "exhaust": None}
+    assert inj.counts()[0]["injected"] == 0
+    assert inj.stuck_valves(0.35) == {"supply": True, "exhaust": None}
+    assert inj.counts()[0]["injected"] == 1
 
 
 def test_the_shipped_fault_scenarios_cover_every_kind() -> None:

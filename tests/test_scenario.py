@@ -69,6 +69,14 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
     (GOOD.replace("position_mm: 5.0", "position_mm: five"), r"reference\[1\].position_mm: expected a number"),
     (GOOD + "requirement: {band_mm: 0.2, area_mm: [6, 3]}\n", r"requirement.area_mm: must be \[low, high\]"),
     (GOOD + "observer_initial: {theta: [1, 2]}\n", r"observer_initial.D: missing key"),
+    (GOOD + "faults: [{t_s: 0.6, kind: drop, message: ClutchPosition}]\n",
+     r"faults\[0\].t_s: 0.6 s is not before duration_s \(0.5 s\): the fault would never act"),
+    (GOOD + "faults: [{t_s: 0.2, kind: drop, message: ClutchPosition, valve: supply}]\n",
+     r"faults\[0\].valve: kind drop has no valve \(its keys: duration_s, message, probability, t_s\)"),
+    (GOOD + "faults: [{t_s: 0.2, kind: stall, node: ecu, duration_s: 0.01, probability: 0.5}]\n",
+     r"faults\[0\].probability: kind stall has no probability"),
+    (GOOD + "expect: [{from_s: 0.6, to_s: 0.7, valves: closed}]\n",
+     r"expect\[0\].from_s: 0.6 s is after duration_s \(0.5 s\): nothing would be observed"),
 ])
 def test_bad_scenarios_name_the_file_and_key(tmp_path: Path, edit: str, message: str) -> None:
     path = write(tmp_path, edit)

@@ -33,7 +33,7 @@ from ecu.busconfig import (
     open_bus,
     resolved_config,
 )
-from ecu.cliconfig import config_argv
+from ecu.cliconfig import config_argv, number
 from ecu.contract import ContractError, load_contract
 from ecu.core import EcuCore, Feedback, warm_up
 from ecu.j1939 import J1939Node
@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one parameter, e.g. observer.theta0=[5,9] (repeatable)")
     g.add_argument("--feedback", choices=[f.value for f in Feedback], default="observer",
                    help="feed the controller the observer (default) or a pressure sensor")
-    g.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    g.add_argument("--duration", type=number(float, 0.0, lo_open=True), metavar="S",
+                   help="stop after S seconds")
     g.add_argument("--watchdog-ms", type=float,
                    help="close the valves when no accepted position sample came for this long "
                    "(default: safety.watchdog_s of the parameter file, 3 ms)")
@@ -87,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="do not ask for SCHED_FIFO / mlockall (default: ask, warn if refused)")
     g.add_argument("--rt-priority", type=int, default=50)
     g.add_argument("--cpu", type=int, help="pin the process to this CPU")
-    g.add_argument("--spin-us", type=float, default=0.0,
+    g.add_argument("--spin-us", type=number(float, 0.0, 1000.0), default=0.0,
                    help="spin this long before each deadline instead of sleeping (default 0: "
                    "spinning helps on an idle machine and hurts a loaded one)")
     g.add_argument("--log-level", default="INFO")

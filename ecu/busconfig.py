@@ -20,6 +20,7 @@ from typing import Any
 
 import can
 
+from ecu.cliconfig import number
 from ecu.contract import BusContract
 from ecu.j1939 import NAME_LAYOUT, J1939Config, J1939Name, default_config
 from ecu.params import ParameterError, yaml_load
@@ -35,11 +36,12 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
                    "(default: CAN_INTERFACE or ~/.canrc)")
     g.add_argument("--channel", "-c", help="channel: the hub's channel name, vcan0, can0, ... "
                    "(default: CAN_CHANNEL or ~/.canrc)")
-    g.add_argument("--bitrate", "-b", type=int, help="bit rate, where the interface sets it")
+    g.add_argument("--bitrate", "-b", type=number(int, 0, lo_open=True),
+                   help="bit rate, where the interface sets it")
     g.add_argument("--bus-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="extra argument to can.Bus (repeatable), e.g. host=127.0.0.1, port=29536")
     g.add_argument("--context", help="section of ~/.canrc to read")
-    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+    g.add_argument("--connect-timeout", type=number(float, 0.0), default=10.0, metavar="S",
                    help="wait this long for a socketcand server to accept (default 10 s)")
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -63,10 +63,28 @@ def _args_for(option: str, action: argparse.Action, value: Any, where: str) -> l
     if isinstance(value, list):
         if not repeat:
             raise ParameterError(where, option, "takes one value, not a list")
-        return [a for v in value for a in (flag, str(v))]
+        return [a for v in value for a in (flag, _checked(action, v, where, option))]
     if isinstance(value, dict):
         raise ParameterError(where, option, "takes a value, not a mapping")
-    return [flag, str(value)]
+    return [flag, _checked(action, value, where, option)]
+
+
+def _checked(action: argparse.Action, value: Any, where: str, option: str) -> str:
+    """``value`` as the option's text, converted and checked here as argparse would, so
+    that a bad one names the file or the variable (argparse would name only the option)."""
+    text = str(value)
+    converted: Any = text
+    if callable(action.type):
+        try:
+            converted = action.type(text)
+        except (ValueError, TypeError, argparse.ArgumentTypeError) as exc:
+            kind = getattr(action.type, "__name__", "<lambda>")
+            what = "value" if kind.startswith("<") else kind
+            raise ParameterError(where, option, f"{value!r} is not a valid {what}: {exc}") from None
+    if action.choices is not None and converted not in action.choices:
+        raise ParameterError(where, option, f"{value!r} is not one of "
+                             f"{', '.join(map(str, action.choices))}")
+    return text
 
 
 def config_argv(parser: argparse.ArgumentParser, argv: Sequence[str],
@@ -120,3 +138,21 @@ def config_argv(parser: argparse.ArgumentParser, argv: Sequence[str],
             continue
         cleaned.append(a)
     return front + cleaned
+
+
+def number(kind: type[int] | type[float], lo: float | None = None, hi: float | None = None,
+           lo_open: bool = False) -> Callable[[str], Any]:
+    """An argparse ``type``: ``kind`` within [lo, hi] (``lo_open``: lo excluded); argparse
+    reports a value outside as ``argument --OPTION: VALUE is out of range: ...``."""
+    def parse(text: str) -> Any:
+        value = kind(text)  # a ValueError: argparse's "invalid int value"
+        below = lo is not None and (value <= lo if lo_open else value < lo)
+        if below or (hi is not None and value > hi):
+            bounds = (f"{'above' if lo_open else 'at least'} {lo:g}" if lo is not None else "")
+            bounds += (" and " if lo is not None and hi is not None else "")
+            bounds += f"at most {hi:g}" if hi is not None else ""
+            raise argparse.ArgumentTypeError(f"{text} is out of range: must be {bounds}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its own message
+    return parse

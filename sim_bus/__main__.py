@@ -13,6 +13,7 @@ from pathlib import Path
 import can
 
 from ecu.busconfig import add_bus_arguments, add_j1939_arguments
+from ecu.cliconfig import number
 from ecu.contract import ContractError, load_contract
 from ecu.params import ParameterError, flatten_overrides, load_parameters, parse_override
 
@@ -283,7 +284,14 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         print(f"plot: {args.plot}")
     if result["interrupted"]:
         return 130
-    return 0 if result["failed"] == 0 and not result["errors"] else 1
+    strict = 100.0 * result["strict_failed"] / max(result["strict_steps"], 1)
+    relaxed = 100.0 * result["relaxed_failed"] / max(result["relaxed_steps"], 1)
+    passed = (strict <= args.max_strict_failed and relaxed <= args.max_relaxed_failed
+              and not result["errors"])
+    print(f"campaign: {'PASSED' if passed else 'FAILED'} (failed strict steps {strict:.2f} % "
+          f"against at most {args.max_strict_failed:g} %, relaxed {relaxed:.2f} % against "
+          f"{args.max_relaxed_failed:g} %, {len(result['errors'])} runs with an error)")
+    return 0 if passed else 1
 
 
 def cmd_fuzz(args: argparse.Namespace) -> int:
@@ -354,20 +362,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("busload", help="bus load of the DBC's periodic frames")
-    p.add_argument("--bitrate", type=int, help="bit/s (default: the DBC's Baudrate, 500000)")
+    p.add_argument("--bitrate", type=number(int, 0, lo_open=True),
+                   help="bit/s (default: the DBC's Baudrate, 500000)")
     p.add_argument("--dbc", help="DBC file (default: the packaged dbc/clutch.dbc)")
     p.set_defaults(func=cmd_busload)
 
     p = sub.add_parser("openloop", help="run the plant alone with one valve command held")
     p.add_argument("--valve", choices=("supply", "exhaust", "hold"), required=True)
-    p.add_argument("--duration", type=float, required=True, metavar="S")
+    p.add_argument("--duration", type=number(float, 0.0, lo_open=True), required=True, metavar="S")
     p.add_argument("--from-mm", type=float, default=0.0,
                    help="start at rest, held in static equilibrium at this position")
     p.add_argument("--approach", choices=("rising", "falling", "none"), default="rising",
                    help="how the held position was reached (sets the friction state z = +1 / "
                    "-1 / 0 and the holding pressure); default rising")
     p.add_argument("--noise", action="store_true", help="sensor noise on (off by default)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=number(int, 0), default=0)
     p.add_argument("--mark", type=float, action="append", default=[], metavar="MM",
                    help="report when the position first crosses MM (repeatable)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
@@ -381,7 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="OUT.png", help="write the plot")
     p.add_argument("--log", metavar="OUT.log", help="write every frame of the bus to a log "
                    "(candump -L for .log; .asc, .blf, .csv by extension; python-can's writers)")
-    p.add_argument("--seed", type=int, help="override the scenario's seed")
+    p.add_argument("--seed", type=number(int, 0), help="override the scenario's seed")
     p.add_argument("--params", metavar="FILE", help="parameter file for plant and ECU "
                    "(default: the packaged ecu/data/actuator.yaml)")
     p.add_argument("--realtime", action="store_true", help="play the scenario on a bus, on the "
@@ -402,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--feedback", choices=("observer", "pressure_sensor"))
     p.add_argument("--report", metavar="OUT.json")
     p.add_argument("--plot", metavar="OUT.png")
-    p.add_argument("--min-agreement", type=float, metavar="PCT",
+    p.add_argument("--min-agreement", type=number(float, 0.0, 100.0), metavar="PCT",
                    help="exit 1 when the agreement is below PCT %%")
     p.set_defaults(func=cmd_shadow)
 
@@ -410,12 +419,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_bus_arguments(p)
     add_j1939_arguments(p, "actuator")
     _add_param_options(p)
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--seed", type=number(int, 0), default=0, help="sensor noise seed")
     p.add_argument("--no-noise", dest="noise", action="store_false")
     p.add_argument("--pressure-sensor", action="store_true",
                    help="also send the optional PressureSensor frame")
     p.add_argument("--from-mm", type=float, default=0.0, help="start at rest here")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=number(float, 0.0, lo_open=True), metavar="S",
+                   help="stop after S seconds")
     p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     _add_fault_options(p, "faults of its own frames and stuck valves")
     _add_realtime_options(p, 48)
@@ -423,8 +433,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("campaign", help="random clutch sequences over a fleet of random trucks, "
                        "in virtual time, on local processes or a Dask cluster")
-    p.add_argument("--runs", type=int, default=40)
-    p.add_argument("--seed", type=int, default=0, help="the campaign's seed: run i draws from "
+    p.add_argument("--runs", type=number(int, 1), default=40)
+    p.add_argument("--seed", type=number(int, 0), default=0, help="the campaign's seed: run i draws from "
                    "numpy SeedSequence(seed, spawn_key=(i,))")
     p.add_argument("--spread", metavar="FILE", help="the fleet the trucks are drawn from "
                    "(YAML; default: the shipped sim_bus/data/fleet.yaml)")
@@ -436,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executor", choices=("local", "dask"), default="local",
                    help="local: a process pool; dask: Dask distributed (pip install -e "
                    "'.[cluster]')")
-    p.add_argument("--workers", type=int, help="processes (local) or LocalCluster workers "
+    p.add_argument("--workers", type=number(int, 1), help="processes (local) or LocalCluster workers "
                    "(dask, without --scheduler); default: one per core")
     p.add_argument("--scheduler", metavar="ADDRESS", help="dask: an existing scheduler, e.g. "
                    "tcp://10.0.0.5:8786 (default: a LocalCluster on 127.0.0.1)")
@@ -445,13 +455,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="OUT.json")
     p.add_argument("--plot", metavar="OUT.png", help="settle-time histograms against the "
                    "requirement and the failed steps against the drawn parameters")
+    p.add_argument("--max-strict-failed", type=number(float, 0.0, 100.0), default=1.0,
+                   metavar="PCT", help="exit 1 when more than PCT %% of the strict steps fail "
+                   "(default 1)")
+    p.add_argument("--max-relaxed-failed", type=number(float, 0.0, 100.0), default=2.0,
+                   metavar="PCT", help="exit 1 when more than PCT %% of the relaxed steps fail "
+                   "(default 2)")
     p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("fuzz", help="feed the ECU node random and random-valued valid frames; "
                        "report exceptions, unsafe valve openings and memory")
-    p.add_argument("--frames", type=int, default=100_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--valid-fraction", type=float, default=0.7,
+    p.add_argument("--frames", type=number(int, 1), default=100_000)
+    p.add_argument("--seed", type=number(int, 0), default=0)
+    p.add_argument("--valid-fraction", type=number(float, 0.0, 1.0), default=0.7,
                    help="share of frames that are valid E2E frames with random values")
     _add_param_options(p)
     p.set_defaults(func=cmd_fuzz)

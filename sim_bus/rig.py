@@ -6,7 +6,8 @@
         rig.arm()                       # the Enable 0 -> 1 edge; returns once armed
         rig.request(4.5)                # mm (enable=True)
         rig.run_for(0.3)                # s of virtual time
-        assert rig.settle_time(band_mm=0.2) < 0.1
+        settle = rig.settle_time(band_mm=0.2)  # None while outside the band
+        assert settle is not None and settle < 0.1
         rig.inject({"kind": "drop", "message": "ClutchPosition", "duration_s": 0.02})
         rig.run_for(0.01)
         assert rig.valves() == (False, False)

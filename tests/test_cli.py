@@ -141,3 +141,22 @@ def test_a_socketcan_channel_that_cannot_be_opened_says_what_is_missing() -> Non
         can_bus({"interface": "socketcan", "channel": "nosuchcan0"}, 1.0)
     out = run("ecu", "-i", "socketcan", "-c", "nosuchcan0", "--duration", "0.1")
     assert out.returncode == 2 and "error: cannot open socketcan channel nosuchcan0" in out.stderr
+
+
+def test_a_campaign_exits_by_its_thresholds(tmp_path: Path) -> None:
+    """Exit 0 when the failed strict and relaxed steps are within ``--max-strict-failed`` and
+    ``--max-relaxed-failed`` (defaults 1 % and 2 %, the requirement's), 1 when above, in
+    the report's own counts (it once exited 1 on any failed step, i.e. on every large run)."""
+    report = tmp_path / "c.json"
+    out = run("sim_bus", "campaign", "--runs", "3", "--seed", "5", "--workers", "1",
+              "--max-strict-failed", "0", "--max-relaxed-failed", "0", "--report", str(report))
+    c = json.loads(report.read_text())
+    assert not c["errors"]
+    assert out.returncode == (1 if c["strict_failed"] or c["relaxed_failed"] else 0), out.stdout
+    out = run("sim_bus", "campaign", "--runs", "3", "--seed", "5", "--workers", "1",
+              "--max-strict-failed", "100", "--max-relaxed-failed", "100")
+    assert out.returncode == 0 and "campaign: PASSED" in out.stdout
+    for bad, message in (("--runs=0", "argument --runs: 0 is out of range: must be at least 1"),
+                         ("--max-strict-failed=101", "argument --max-strict-failed: 101 is out")):
+        out = run("sim_bus", "campaign", bad)
+        assert out.returncode == 2 and message in out.stderr

@@ -140,6 +140,13 @@ def test_options_come_from_the_file_then_the_environment_then_the_command_line(
     config.write_text("channel: [a\n")
     with pytest.raises(ParameterError, match=r"ecu\.yaml: .*not valid YAML"):
         config_argv(parser, ["--config", str(config)], {})
+    # a value of the wrong type or not among the choices names the file or the variable
+    config.write_text("watchdog-ms: fast\n")
+    with pytest.raises(ParameterError, match=r"ecu\.yaml: watchdog_ms: 'fast' is not a valid float"):
+        config_argv(parser, ["--config", str(config)], {})
+    with pytest.raises(ParameterError, match=r"CLUTCH_ECU_ON_REQUEST_TIMEOUT: on_request_timeout: "
+                       r"'maybe' is not one of close, keep"):
+        config_argv(parser, [], {"CLUTCH_ECU_ON_REQUEST_TIMEOUT": "maybe"})
 
 
 def test_under_journald_log_lines_carry_a_priority_and_no_timestamp_of_their_own() -> None:

@@ -402,7 +402,7 @@ class BusContract:
         self.path = Path(path)
         try:
             database = cantools.database.load_file(str(self.path), strict=True)
-        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+        except (OSError, ValueError, cantools.database.Error) as exc:  # ValueError: the format
             raise ContractError(f"{self.path}: cannot load the DBC: {exc}") from exc
         if not isinstance(database, cantools.database.can.Database):
             raise ContractError(f"{self.path}: not a CAN database")

@@ -470,12 +470,12 @@ def _convert(tp: Any, value: Any, key: str, meta: Mapping[str, Any], source: str
         if not math.isfinite(value):
             raise ParameterError(source, key, f"expected a finite number, got {value}")
         lo, hi = meta.get("lo"), meta.get("hi")
-        unit = meta.get("unit", "")
+        unit = f" {meta['unit']}" if meta.get("unit") else ""
         if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
             bound = "above" if meta.get("lo_open") else "at least"
-            raise ParameterError(source, key, f"{value} {unit} is out of range: must be {bound} {lo}")
+            raise ParameterError(source, key, f"{value}{unit} is out of range: must be {bound} {lo}")
         if hi is not None and value > hi:
-            raise ParameterError(source, key, f"{value} {unit} is out of range: must be at most {hi}")
+            raise ParameterError(source, key, f"{value}{unit} is out of range: must be at most {hi}")
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):

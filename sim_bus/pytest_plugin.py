@@ -89,5 +89,14 @@ def clutch_rig(request: pytest.FixtureRequest) -> Iterator[Any]:
     marker = request.node.get_closest_marker("clutch_rig")
     kwargs = dict(marker.kwargs) if marker is not None else {}
     kwargs.setdefault("seed", seed_of(request.node.nodeid))
-    with ClutchRig.virtual(**kwargs) as rig:
+    from ecu.params import ParameterError
+
+    problem = None
+    try:
+        rig = ClutchRig.virtual(**kwargs)
+    except (TypeError, ParameterError) as exc:  # a misspelt or bad argument of the marker
+        problem = f"@pytest.mark.clutch_rig: {exc} (its arguments are those of ClutchRig.virtual)"
+    if problem is not None:  # one line, not a traceback
+        pytest.fail(problem, pytrace=False)
+    with rig:
         yield rig

@@ -160,3 +160,15 @@ def test_a_campaign_exits_by_its_thresholds(tmp_path: Path) -> None:
                          ("--max-strict-failed=101", "argument --max-strict-failed: 101 is out")):
         out = run("sim_bus", "campaign", bad)
         assert out.returncode == 2 and message in out.stderr
+
+
+def test_a_bad_clutch_rig_marker_fails_its_test_in_one_line(tmp_path: Path) -> None:
+    (tmp_path / "test_marker.py").write_text(
+        "import pytest\n\n\n@pytest.mark.clutch_rig(sed=1)\n"
+        "def test_typo(clutch_rig):\n    pass\n")
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 1
+    assert ("@pytest.mark.clutch_rig: ClutchRig.virtual() got an unexpected keyword argument "
+            "'sed'") in out.stdout
+    assert "Traceback" not in out.stdout and "During handling" not in out.stdout

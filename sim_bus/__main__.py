@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -272,9 +273,16 @@ def cmd_shadow(args: argparse.Namespace) -> int:
 def cmd_campaign(args: argparse.Namespace) -> int:
     from sim_bus.campaign import format_campaign, run_campaign, write_campaign, write_campaign_plot
 
-    result = run_campaign(args.runs, args.seed, args.spread, args.params, args.calibrated,
-                          executor=args.executor, workers=args.workers,
-                          scheduler=args.scheduler, dashboard=args.dashboard)
+    def stop(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # SIGTERM (a CI job's timeout) stops it as Ctrl-C does
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        result = run_campaign(args.runs, args.seed, args.spread, args.params, args.calibrated,
+                              executor=args.executor, workers=args.workers,
+                              scheduler=args.scheduler, dashboard=args.dashboard)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(format_campaign(result))
     if args.report:
         write_campaign(result, args.report)

@@ -127,10 +127,13 @@ def test_a_run_that_raises_is_reported_and_the_campaign_goes_on(
     assert c["runs"][1]["steps"] and not c["runs"][0]["steps"]
 
 
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
 def test_ctrl_c_on_the_command_line_stops_the_workers_and_writes_a_partial_report(
-        tmp_path: Path) -> None:
-    """SIGINT to ``python -m sim_bus campaign`` with 2 worker processes: exit 130 within
-    seconds, the report says interrupted and lists only whole runs, no worker is left."""
+        tmp_path: Path, signame: str) -> None:
+    """SIGINT (Ctrl-C) or SIGTERM (a CI job's timeout, ``kill``) to ``python -m sim_bus
+    campaign`` with 2 worker processes: exit 130 within seconds, the report says interrupted
+    and lists only whole runs, no worker is left (SIGTERM once killed the campaign with the
+    pool's tracebacks and no report)."""
     import signal
     import subprocess
     import sys
@@ -151,7 +154,7 @@ def test_ctrl_c_on_the_command_line_stops_the_workers_and_writes_a_partial_repor
         workers = psutil.Process(proc.pid).children(recursive=True)
     assert len(workers) >= 2  # the pool's two processes (and its resource tracker)
     time.sleep(2.0)  # runs under way (none finished is fine too: the report then says 0)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, signame))
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, out
     c = json.loads(report.read_text())

@@ -40,7 +40,9 @@ enters only through one 1 ms pulse's air, R·T0·q(p̂_A)·1 ms, at the present 
 Choices the paper leaves open, and why:
 
 * Ω1 (the stability region of w1) = {|ξ1| < omega1_position_m, |x2| < omega1_velocity_m_s}:
-  near the target, where the backstepping law's linear position stiffness is valid.
+  near the target, where the backstepping law's linear position stiffness is valid; fast
+  enough (0.2 m/s) that a lightly damped actuator swinging through the target stays with
+  w1, whose velocity term damps it (w2's x3 -> x3* has none).
 * w2's surface with α2 = 0 is x3 = x3*: put the final air in at once and let the air mass
   place the piston (the paper's α2 is not given), the fastest the valves allow. With
   α2/(λ2·M) ≈ x3* it would be, to first order in ln(V_A/V_A*), "hold p_A at the target's
@@ -72,9 +74,10 @@ Choices the paper leaves open, and why:
 * Detuning: a lightly damped or heavy actuator can fall into a limit cycle, supply and
   exhaust pulses alternating around the target at its mechanical period (~30 ms). Every
   ``detune_reversals`` reversals of the valve direction since the last new target multiply
-  k by ``detune_factor``; a new target restores it. 2 reversals, one period of a cycle:
+  k by ``detune_factor``; a new target restores it. 1 reversal, half a period of a cycle:
   against a stick-slip seal with adiabatic air a cycle with 6 used up a third of the 100 ms
-  before its first detuning (the figures are in the parameter file). Factor 0.5: hot
+  before its first detuning, and with 2 a hot, heavy truck with adiabatic air still swung
+  for 4-8 reversals (the figures are in the parameter file). Factor 0.5: hot
   trucks (thin grease, D ~1000-1800 N·s/m, hot polytropic air) swung ±0.4 mm around targets
   for 100 ms and more with 0.7 (k·τ ~ 0.7-1 with τ the 3-4 ms of valve delay and lag: the
   loop's phase margin is gone when the actuator adds little damping of its own).

@@ -59,11 +59,36 @@ def limit_cycle(t: np.ndarray, y: np.ndarray, supply: np.ndarray, exhaust: np.nd
 @pytest.mark.parametrize("effect", list(EFFECTS))
 @pytest.mark.parametrize("seed", SEEDS)
 def test_the_nominal_ecu_meets_every_step_against_the_effect(effect: str, seed: int) -> None:
+    failures = requirement_failures(seed, {"effects": EFFECTS[effect]})
+    assert not failures, "\n".join(failures)
+
+
+@pytest.mark.parametrize("seed", (11, 12, 13))
+def test_a_lightly_damped_heavy_actuator_does_not_swing_around_the_target(seed: int) -> None:
+    """A hot truck at a corner of the default fleet: thin grease (D = 1000 N·s/m against the
+    design model's 2000), a heavy release (13 kg), air at 75 °C that is adiabatic (n = 1.4,
+    a stiffer air spring): the mass on its air spring rings at ~40 Hz with little damping.
+    Swinging through the target at more than 0.1 m/s took the loop to w2, which has no
+    velocity term, and the piston swung ±0.8 mm for 50-100 ms (4 of these 63 steps failed,
+    settling in 101-107 ms; an independent probe found 19 of 78 random steps in the area
+    failing on such a truck). Every step must meet the requirement, with no limit cycle."""
+    plant = {"actuator": {"temperature_k": 348.0, "coulomb_friction_n": 80.0,
+                          "damping_n_s_per_m": 1000.0, "supply_pressure_pa": 9.25e5,
+                          "mass_kg": 13.0},
+             "effects": {"air": {"polytropic_exponent": 1.4}}}
+    failures = requirement_failures(seed, plant)
+    assert not failures, "\n".join(failures)
+
+
+def requirement_failures(seed: int, plant_overrides: dict[str, Any]) -> list[str]:
+    """What fails on ``FILES`` with this plant (scenario ``plant:`` keys) and seed: steps
+    that miss the requirement, latched faults, limit cycles in the last 100 ms of a step."""
     failures = []
     for name in FILES:
         base = load_scenario(SCENARIOS / name)
-        scenario = dataclasses.replace(base, seed=seed, plant={"effects": EFFECTS[effect]})
+        scenario = dataclasses.replace(base, seed=seed, plant=plant_overrides)
         plant, ecu = scenario_parameters(scenario)
+        # the effects reach the plant; the ECU keeps its design model
         assert plant.effects.structural and ecu.effects.structural == []
         result = run_cosimulation(scenario, plant, ecu)
         tr = result.trace
@@ -78,7 +103,7 @@ def test_the_nominal_ecu_meets_every_step_against_the_effect(effect: str, seed: 
                                 max(step.t_s, end - 0.1), end)
             if cycle:
                 failures.append(f"{name}: step at {step.t_s} s: {cycle}")
-    assert not failures, "\n".join(failures)
+    return failures
 
 
 def test_worn_and_cold_trucks_settle_after_long_strokes() -> None:

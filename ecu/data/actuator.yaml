@@ -78,7 +78,12 @@ controller:
   lambda2: 1.0
   alpha2_j_kg: 0.0                     # w2 surface = x3 -> x3*: the final air in one shot
   omega1_position_m: 0.003             # Omega1: within 3 mm of the target ...
-  omega1_velocity_m_s: 0.1             # ... and slower than 0.1 m/s
+  # ... and slower than 0.2 m/s. A lightly damped heavy actuator (D 1000 N s/m, 13 kg,
+  # adiabatic air) rings at ~40 Hz: swinging through the target at 0.1-0.2 m/s took the loop
+  # to w2 (x3 -> x3*, no velocity term), which let it swing +-0.8 mm for 50-100 ms. w1's
+  # backstepping damps it. (0.1 m/s before; 0.2 and 0.3 gave the same: the fleet-edge
+  # trucks of an independent probe failed 36 of its 309 steps instead of 64.)
+  omega1_velocity_m_s: 0.2
   pulse_deadband_fraction: 0.5         # |xi3| < half a 1 ms pulse of air counts as 0
   hold_enter_m: 0.0001                 # valves closed within 0.1 mm, at rest
   hold_exit_m: 0.00016                 # control resumes beyond 0.16 mm (the band is 0.2)
@@ -97,13 +102,15 @@ controller:
   # (A fixed 3 ms for both broke the all-effects test: a 60 N supply pulse in flight as
   # the seal lets go carries the piston through the band.)
   stuck_load_rate_n_per_s: 8000.0
-  # A limit cycle around the target lowers its own gain: every 2 supply <-> exhaust
-  # reversals since the last new target (one period of a cycle, ~25-30 ms), k x 0.5.
-  # With 6 (the earlier value) a cycle lost a third of the 100 ms budget before the first
+  # A limit cycle around the target lowers its own gain: every supply <-> exhaust reversal
+  # since the last new target (half a period of a cycle, ~12-15 ms), k x 0.5.
+  # With 6 (an earlier value) a cycle lost a third of the 100 ms budget before the first
   # detuning: against stick-slip friction with adiabatic air 12 of 360 steps failed, with 2
-  # none (6 effects configurations x 3 scenarios x 5 seeds: 1 of 900 failed). x 0.7 before:
-  # hot trucks (D 1000-1800 N s/m, hot polytropic air) swung +-0.4 mm for 100 ms and more.
-  detune_reversals: 2
+  # none. With 2 (until 2026-12-15) a hot, heavy truck with adiabatic air (see
+  # omega1_velocity_m_s) still swung for 4-8 reversals: the probe's fleet-edge trucks failed
+  # 36 of 309 steps with 2, 22 with 1. x 0.7 before 0.5: hot
+  # trucks (D 1000-1800 N s/m, hot polytropic air) swung +-0.4 mm for 100 ms and more.
+  detune_reversals: 1
   detune_factor: 0.5
   # Push away from the target only when the piston would coast past it within this time
   # (~2/omega of the closed chamber).

@@ -28,6 +28,8 @@ A scenario file (every key but ``name``, ``duration_s`` and ``reference`` has a 
 The plant and the ECU read the same parameter file (``--params``); ``plant`` changes only
 the emulated actuator (the ECU keeps the nominal model), ``ecu`` only the ECU.
 
+Reference times lie on the driver's request grid (PositionRequest's cycle time, 10 ms): a
+request goes out at a driver tick, and a step is judged from its reference time.
 Reference points may carry ``enable: false`` (default true). Arming: with ``arm: auto`` the
 driver's first request (t = 0) carries Enable = 0 and every later one its reference point's
 ``enable``; with ``arm: manual`` every request carries its reference point's ``enable`` from
@@ -67,6 +69,7 @@ judged; steps overlapped by a fault are reported but judged only by the expectat
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -216,6 +219,16 @@ def _check(s: Scenario) -> None:
     if times[-1] >= s.duration_s:
         raise ParameterError(src, f"reference[{len(times) - 1}].t_s",
                              f"{times[-1]} s is not before duration_s ({s.duration_s} s)")
+    from ecu.contract import load_contract
+
+    period = load_contract()["PositionRequest"].cycle_s
+    for i, t in enumerate(times):
+        k = t / period
+        if abs(k - round(k)) > 1e-6:
+            raise ParameterError(src, f"reference[{i}].t_s", (
+                f"{t} s is not on the driver's {period * 1e3:g} ms request grid (PositionRequest's "
+                f"cycle time): the request would go out at {math.ceil(k) * period:.3f} s while "
+                f"the step is judged from {t} s"))
     r = s.requirement
     if len(r.area_mm) != 2 or r.area_mm[0] >= r.area_mm[1]:
         raise ParameterError(src, "requirement.area_mm", "must be [low, high] with low < high")

@@ -75,6 +75,9 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
      r"faults\[0\].valve: kind drop has no valve \(its keys: duration_s, message, probability, t_s\)"),
     (GOOD + "faults: [{t_s: 0.2, kind: stall, node: ecu, duration_s: 0.01, probability: 0.5}]\n",
      r"faults\[0\].probability: kind stall has no probability"),
+    (GOOD.replace("t_s: 0.1", "t_s: 0.105"),
+     r"reference\[1\].t_s: 0.105 s is not on the driver's 10 ms request grid \(PositionRequest's "
+     r"cycle time\): the request would go out at 0.110 s while the step is judged from 0.105 s"),
     (GOOD + "expect: [{from_s: 0.6, to_s: 0.7, valves: closed}]\n",
      r"expect\[0\].from_s: 0.6 s is after duration_s \(0.5 s\): nothing would be observed"),
 ])

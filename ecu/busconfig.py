@@ -183,20 +183,24 @@ def open_bus(args: argparse.Namespace, receive_own_messages: bool = False,
         kwargs.setdefault("channel", config.get("channel") or "can0")
     if receive_own_messages:
         kwargs["receive_own_messages"] = True
-    return can_bus(kwargs, args.connect_timeout, config.get("interface"))
+    return can_bus(kwargs, args.connect_timeout, config.get("interface"),
+                   kwargs.get("channel") or config.get("channel"))
 
 
 def can_bus(kwargs: dict[str, Any], connect_timeout_s: float,
-            interface: str | None = None) -> can.BusABC:
+            interface: str | None = None, channel: str | None = None) -> can.BusABC:
     """``can.Bus(**kwargs)``: a hub (socketcand) is waited for up to ``connect_timeout_s``
     first; an OSError of the operating system becomes a ConnectionError that says what is
-    missing and how to get it."""
-    interface = interface or kwargs.get("interface")
-    channel = kwargs.get("channel")
+    missing and how to get it. ``interface``, ``channel``: as python-can resolves them
+    (its environment and config files), for the messages; default: those of ``kwargs``."""
+    config = can.util.load_config(config=dict(kwargs), context=kwargs.get("context"))
+    interface = interface or config.get("interface")
+    channel = channel or config.get("channel")
     if interface == "socketcand":
         logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
-        wait_for_port(kwargs.get("host", HUB_HOST), int(kwargs.get("port", HUB_PORT)),
-                      connect_timeout_s)
+        kwargs = {**kwargs, "host": kwargs.get("host", config.get("host", HUB_HOST)),
+                  "port": int(kwargs.get("port", config.get("port", HUB_PORT)))}
+        wait_for_port(kwargs["host"], kwargs["port"], connect_timeout_s)
     try:
         return can.Bus(**kwargs)
     except OSError as exc:

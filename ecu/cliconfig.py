@@ -15,6 +15,7 @@ wrong shape, is an error naming the file (or the variable) and the key.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -77,7 +78,9 @@ def _checked(action: argparse.Action, value: Any, where: str, option: str) -> st
     if callable(action.type):
         try:
             converted = action.type(text)
-        except (ValueError, TypeError, argparse.ArgumentTypeError) as exc:
+        except argparse.ArgumentTypeError as exc:  # a range: its message says it all
+            raise ParameterError(where, option, str(exc)) from None
+        except (ValueError, TypeError) as exc:
             kind = getattr(action.type, "__name__", "<lambda>")
             what = "value" if kind.startswith("<") else kind
             raise ParameterError(where, option, f"{value!r} is not a valid {what}: {exc}") from None
@@ -146,6 +149,8 @@ def number(kind: type[int] | type[float], lo: float | None = None, hi: float | N
     reports a value outside as ``argument --OPTION: VALUE is out of range: ...``."""
     def parse(text: str) -> Any:
         value = kind(text)  # a ValueError: argparse's "invalid int value"
+        if not math.isfinite(value):  # nan passes every comparison, inf is no setting
+            raise argparse.ArgumentTypeError(f"{text} is not a finite number")
         below = lo is not None and (value <= lo if lo_open else value < lo)
         if below or (hi is not None and value > hi):
             bounds = (f"{'above' if lo_open else 'at least'} {lo:g}" if lo is not None else "")

@@ -480,6 +480,9 @@ def _convert(tp: Any, value: Any, key: str, meta: Mapping[str, Any], source: str
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ParameterError(source, key, f"expected an integer, got {_type_name(value)}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise ParameterError(source, key, f"{value} is out of range [{lo}, {hi}]")
         return value
     if tp is bool:
         if not isinstance(value, bool):

@@ -271,7 +271,13 @@ def cmd_shadow(args: argparse.Namespace) -> int:
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
-    from sim_bus.campaign import format_campaign, run_campaign, write_campaign, write_campaign_plot
+    from sim_bus.campaign import (
+        format_campaign,
+        run_campaign,
+        verdict,
+        write_campaign,
+        write_campaign_plot,
+    )
 
     def stop(_signum: int, _frame: object) -> None:
         raise KeyboardInterrupt  # SIGTERM (a CI job's timeout) stops it as Ctrl-C does
@@ -292,13 +298,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         print(f"plot: {args.plot}")
     if result["interrupted"]:
         return 130
-    strict = 100.0 * result["strict_failed"] / max(result["strict_steps"], 1)
-    relaxed = 100.0 * result["relaxed_failed"] / max(result["relaxed_steps"], 1)
-    passed = (strict <= args.max_strict_failed and relaxed <= args.max_relaxed_failed
-              and not result["errors"])
-    print(f"campaign: {'PASSED' if passed else 'FAILED'} (failed strict steps {strict:.2f} % "
-          f"against at most {args.max_strict_failed:g} %, relaxed {relaxed:.2f} % against "
-          f"{args.max_relaxed_failed:g} %, {len(result['errors'])} runs with an error)")
+    passed, line = verdict(result, args.max_strict_failed, args.max_relaxed_failed)
+    print(line)
     return 0 if passed else 1
 
 

@@ -312,6 +312,22 @@ def _pct(failed: int, total: int) -> str:
     return f"{failed}/{total} ({100.0 * failed / total:.1f} %)" if total else "0/0"
 
 
+def verdict(c: dict[str, Any], max_strict_failed_pct: float = 1.0,
+            max_relaxed_failed_pct: float = 2.0) -> tuple[bool, str]:
+    """(passed, the line that says so) of a campaign report: at most these percentages of
+    the strict and the relaxed steps failed, no run raised an error, and the ECU latched no
+    fault nor tripped its watchdog in any run (no fault is injected in a campaign)."""
+    strict = 100.0 * c["strict_failed"] / max(c["strict_steps"], 1)
+    relaxed = 100.0 * c["relaxed_failed"] / max(c["relaxed_steps"], 1)
+    errors, faulted = len(c["errors"]), len(c["runs_with_ecu_faults"])
+    passed = (strict <= max_strict_failed_pct and relaxed <= max_relaxed_failed_pct
+              and not errors and not faulted)
+    return passed, (f"campaign: {'PASSED' if passed else 'FAILED'} (failed strict steps "
+                    f"{strict:.2f} % against at most {max_strict_failed_pct:g} %, relaxed "
+                    f"{relaxed:.2f} % against {max_relaxed_failed_pct:g} %, {errors} runs with "
+                    f"an error, {faulted} with ECU faults)")
+
+
 def format_campaign(c: dict[str, Any]) -> str:
     lines = [f"campaign: {c['runs_completed']} of {c['runs_requested']} runs (seed {c['seed']}"
              f"{', INTERRUPTED' if c['interrupted'] else ''}), {c['steps']} steps, "

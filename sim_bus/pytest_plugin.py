@@ -16,6 +16,7 @@ runs that do not use it.
 
 from __future__ import annotations
 
+import inspect
 import zlib
 from collections.abc import Iterator
 from typing import Any
@@ -92,11 +93,17 @@ def clutch_rig(request: pytest.FixtureRequest) -> Iterator[Any]:
     from ecu.params import ParameterError
 
     problem = None
-    try:
-        rig = ClutchRig.virtual(**kwargs)
-    except (TypeError, ParameterError) as exc:  # a misspelt or bad argument of the marker
-        problem = f"@pytest.mark.clutch_rig: {exc} (its arguments are those of ClutchRig.virtual)"
+    try:  # a misspelt argument of the marker (a TypeError inside the rig stays an error)
+        inspect.signature(ClutchRig.virtual).bind(**kwargs)
+    except TypeError as exc:
+        problem = f"{exc}"
+    else:
+        try:  # a bad value: the rig's error names the key
+            rig = ClutchRig.virtual(**kwargs)
+        except ParameterError as exc:
+            problem = f"{exc}"
     if problem is not None:  # one line, not a traceback
+        problem = f"@pytest.mark.clutch_rig: {problem} (the arguments of ClutchRig.virtual)"
         pytest.fail(problem, pytrace=False)
     with rig:
         yield rig

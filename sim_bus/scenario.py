@@ -170,7 +170,7 @@ class Scenario:
     name: str
     duration_s: float = field(metadata={"lo": 0.0, "hi": 1e5, "unit": "s", "lo_open": True})
     reference: tuple[ReferencePoint, ...]
-    seed: int = 0
+    seed: int = field(default=0, metadata={"lo": 0, "hi": 2**63 - 1})
     description: str = ""
     observer_initial: ObserverInitial | None = None
     plant: dict[str, Any] = field(default_factory=dict)
@@ -242,9 +242,9 @@ def _check(s: Scenario) -> None:
     for i, e in enumerate(s.expect):
         _check_expectation(src, f"expect[{i}]", e)
         start = e.window[0]
-        if start > s.duration_s:
+        if start >= s.duration_s:
             raise ParameterError(src, f"expect[{i}].{'t_s' if e.t_s is not None else 'from_s'}",
-                                 f"{start} s is after duration_s ({s.duration_s} s): nothing "
+                                 f"{start} s is not before duration_s ({s.duration_s} s): nothing "
                                  f"would be observed")
 
 
@@ -268,7 +268,7 @@ def _check_fault(src: str, key: str, f: FaultSpec) -> None:
             raise ParameterError(src, f"{key}.{name}", f"kind {f.kind} has no {name} (its keys: "
                                  f"{', '.join(sorted({'t_s', 'duration_s', *FAULT_KEYS[f.kind]}))})")
 
-    needs_message = f.kind in ("drop", "delay", "corrupt", "repeat_counter", "set", "freeze")
+    needs_message = "message" in FAULT_KEYS[f.kind]
     if needs_message:
         if f.message is None:
             raise ParameterError(src, f"{key}.message", f"kind {f.kind} needs a message")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -141,18 +142,46 @@ def test_a_socketcan_channel_that_cannot_be_opened_says_what_is_missing() -> Non
         can_bus({"interface": "socketcan", "channel": "nosuchcan0"}, 1.0)
     out = run("ecu", "-i", "socketcan", "-c", "nosuchcan0", "--duration", "0.1")
     assert out.returncode == 2 and "error: cannot open socketcan channel nosuchcan0" in out.stderr
+    # the same from python-can's environment variables: the channel is named, not None
+    env = {**os.environ, "CAN_INTERFACE": "socketcan", "CAN_CHANNEL": "nosuchcan0"}
+    out = subprocess.run([sys.executable, "-m", "ecu", "--duration", "0.1"], capture_output=True,
+                         text=True, timeout=120, env=env)
+    assert out.returncode == 2 and "error: cannot open socketcan channel nosuchcan0" in out.stderr
+
+
+def test_a_number_option_refuses_nan_and_infinity() -> None:
+    """nan passes every comparison: ``--duration nan`` once ran the ECU until killed."""
+    import argparse
+
+    from ecu.cliconfig import number
+
+    for text in ("nan", "inf", "-inf"):
+        with pytest.raises(argparse.ArgumentTypeError, match="is not a finite number"):
+            number(float, 0.0, lo_open=True)(text)
+    assert number(float, 0.0, lo_open=True)("2.5") == 2.5
 
 
 def test_a_campaign_exits_by_its_thresholds(tmp_path: Path) -> None:
     """Exit 0 when the failed strict and relaxed steps are within ``--max-strict-failed`` and
     ``--max-relaxed-failed`` (defaults 1 % and 2 %, the requirement's), 1 when above, in
     the report's own counts (it once exited 1 on any failed step, i.e. on every large run)."""
+    from sim_bus.campaign import verdict
+
     report = tmp_path / "c.json"
     out = run("sim_bus", "campaign", "--runs", "3", "--seed", "5", "--workers", "1",
               "--max-strict-failed", "0", "--max-relaxed-failed", "0", "--report", str(report))
     c = json.loads(report.read_text())
     assert not c["errors"]
     assert out.returncode == (1 if c["strict_failed"] or c["relaxed_failed"] else 0), out.stdout
+    # the verdict on made-up counts: each limit, errors and ECU faults
+    ok = {"strict_failed": 10, "strict_steps": 1000, "relaxed_failed": 20,
+          "relaxed_steps": 1000, "errors": [], "runs_with_ecu_faults": []}
+    assert verdict(ok)[0] and "PASSED" in verdict(ok)[1]
+    assert not verdict({**ok, "strict_failed": 11})[0]
+    assert not verdict({**ok, "relaxed_failed": 21})[0]
+    assert verdict({**ok, "relaxed_failed": 21}, 1.0, 2.1)[0]
+    assert not verdict({**ok, "errors": [{"index": 3, "error": "x"}]})[0]
+    assert not verdict({**ok, "runs_with_ecu_faults": [{"index": 4}]})[0]
     out = run("sim_bus", "campaign", "--runs", "3", "--seed", "5", "--workers", "1",
               "--max-strict-failed", "100", "--max-relaxed-failed", "100")
     assert out.returncode == 0 and "campaign: PASSED" in out.stdout
@@ -169,6 +198,6 @@ def test_a_bad_clutch_rig_marker_fails_its_test_in_one_line(tmp_path: Path) -> N
     out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"],
                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 1
-    assert ("@pytest.mark.clutch_rig: ClutchRig.virtual() got an unexpected keyword argument "
+    assert ("@pytest.mark.clutch_rig: got an unexpected keyword argument "
             "'sed'") in out.stdout
     assert "Traceback" not in out.stdout and "During handling" not in out.stdout

@@ -159,16 +159,21 @@ def speed_to_coast(params: ParameterSet, distance_m: float) -> float:
 
 def test_no_valve_pushes_a_resting_piston_away_from_the_target(params: ParameterSet) -> None:
     """0.9 mm short, at rest, with air that the (wrong) load model calls too much: no
-    exhaust; a nudge towards the target instead. Moving so fast towards it (W2, above
-    omega1_velocity) that it coasts, against its Coulomb friction, past it by more than the
-    exit band (to 4.3 mm within anticipation_s), an exhaust brake is right; coasting only up
-    to it (4.0 mm), it is not."""
+    exhaust; a nudge towards the target instead. Moving so fast towards it that it coasts,
+    against its Coulomb friction, past it by more than the exit band (to 4.3 mm within
+    anticipation_s: 0.17 m/s, in W1), an exhaust brake is right; coasting only up to it
+    (4.0 mm), it is not. The gate is the same in W2 (above omega1_velocity: to 5.6 mm)."""
     too_much = holding_air_j(4.0e-3) + 3.0
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much))
     assert (out.mode, out.supply, out.exhaust) == (Mode.W1, True, False)
     fast = speed_to_coast(params, 1.2e-3)
+    assert fast < params.controller.omega1_velocity_m_s
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=fast))
-    assert (out.supply, out.exhaust) == (False, True)
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W1, False, True)
+    faster = speed_to_coast(params, 2.5e-3)
+    assert faster > params.controller.omega1_velocity_m_s
+    out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=faster))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W2, False, True)
     out = SwitchedController(params)(state(3.1, 4.0, x3=too_much, x2=speed_to_coast(params, 0.9e-3)))
     assert not out.exhaust
 

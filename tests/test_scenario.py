@@ -61,6 +61,7 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
 @pytest.mark.parametrize(("edit", "message"), [
     (GOOD + "colour: red\n", r"colour: unknown key"),
     (GOOD.replace("seed: 3", "seed: three"), r"seed: expected an integer"),
+    (GOOD.replace("seed: 3", "seed: -1"), r"seed: -1 is out of range \[0, "),
     (GOOD.replace("duration_s: 0.5", "duration_s: -1"), r"duration_s: -1.0 s is out of range"),
     (GOOD.replace("name: t\n", ""), r"name: missing key"),
     (GOOD + "feedback: telepathy\n", r"feedback: 'telepathy' is not one of"),
@@ -79,7 +80,7 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
      r"reference\[1\].t_s: 0.105 s is not on the driver's 10 ms request grid \(PositionRequest's "
      r"cycle time\): the request would go out at 0.110 s while the step is judged from 0.105 s"),
     (GOOD + "expect: [{from_s: 0.6, to_s: 0.7, valves: closed}]\n",
-     r"expect\[0\].from_s: 0.6 s is after duration_s \(0.5 s\): nothing would be observed"),
+     r"expect\[0\].from_s: 0.6 s is not before duration_s \(0.5 s\): nothing would be observed"),
 ])
 def test_bad_scenarios_name_the_file_and_key(tmp_path: Path, edit: str, message: str) -> None:
     path = write(tmp_path, edit)

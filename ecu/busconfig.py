@@ -177,25 +177,20 @@ def open_bus(args: argparse.Namespace, receive_own_messages: bool = False,
     if default_bitrate is not None and "bitrate" not in kwargs and not config.get("bitrate"):
         kwargs["bitrate"] = default_bitrate
     if config.get("interface") == "socketcand":
-        kwargs.setdefault("host", config.get("host", HUB_HOST))
-        kwargs.setdefault("port", int(config.get("port", HUB_PORT)))
         kwargs.setdefault("tcp_tune", True)
         kwargs.setdefault("channel", config.get("channel") or "can0")
     if receive_own_messages:
         kwargs["receive_own_messages"] = True
-    return can_bus(kwargs, args.connect_timeout, config.get("interface"),
-                   kwargs.get("channel") or config.get("channel"))
+    return can_bus(kwargs, args.connect_timeout)
 
 
-def can_bus(kwargs: dict[str, Any], connect_timeout_s: float,
-            interface: str | None = None, channel: str | None = None) -> can.BusABC:
+def can_bus(kwargs: dict[str, Any], connect_timeout_s: float) -> can.BusABC:
     """``can.Bus(**kwargs)``: a hub (socketcand) is waited for up to ``connect_timeout_s``
-    first; an OSError of the operating system becomes a ConnectionError that says what is
-    missing and how to get it. ``interface``, ``channel``: as python-can resolves them
-    (its environment and config files), for the messages; default: those of ``kwargs``."""
+    first, at the host and port python-can resolves (its environment and config files; the
+    hub's defaults); an OSError of the operating system becomes a ConnectionError that
+    names the interface and channel and says what is missing and how to get it."""
     config = can.util.load_config(config=dict(kwargs), context=kwargs.get("context"))
-    interface = interface or config.get("interface")
-    channel = channel or config.get("channel")
+    interface, channel = config.get("interface"), config.get("channel")
     if interface == "socketcand":
         logging.getLogger("can.interfaces.socketcand").setLevel(logging.ERROR)
         kwargs = {**kwargs, "host": kwargs.get("host", config.get("host", HUB_HOST)),

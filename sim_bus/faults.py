@@ -17,9 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ecu.contract import BusContract, MessageCodec
-from sim_bus.scenario import FaultSpec
-
-MESSAGE_KINDS = ("drop", "delay", "corrupt", "repeat_counter", "set", "freeze")
+from sim_bus.scenario import MESSAGE_KINDS, FaultSpec
 
 #: The fault scenarios' node names of the DBC's senders.
 SENDER_NODES = {"ClutchECU": "ecu", "ClutchActuator": "actuator", "TransmissionCtrl": "driver"}

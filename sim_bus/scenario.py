@@ -69,6 +69,7 @@ judged; steps overlapped by a fault are reported but judged only by the expectat
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -85,8 +86,21 @@ class ReferencePoint:
     enable: bool = True
 
 
-FAULT_KINDS = ("drop", "delay", "corrupt", "repeat_counter", "set", "freeze", "stall",
-               "silence", "stuck_valve")
+#: The fault kinds and the keys each reads besides t_s, kind and duration_s; any other is an
+#: error (a key that does nothing is a mistake, e.g. ``valve:`` on a drop). The message
+#: faults are the kinds that read a message.
+FAULT_KEYS: dict[str, frozenset[str]] = {
+    "drop": frozenset({"message", "probability"}),
+    "delay": frozenset({"message", "probability", "delay_s"}),
+    "corrupt": frozenset({"message", "probability"}),
+    "repeat_counter": frozenset({"message", "probability"}),
+    "set": frozenset({"message", "probability", "signal", "value"}),
+    "freeze": frozenset({"message", "probability", "signal"}),
+    "stall": frozenset({"node"}), "silence": frozenset({"node"}),
+    "stuck_valve": frozenset({"valve", "state"}),
+}
+FAULT_KINDS = tuple(FAULT_KEYS)
+MESSAGE_KINDS = tuple(kind for kind, keys in FAULT_KEYS.items() if "message" in keys)
 FAULT_NODES = ("ecu", "actuator", "driver")
 MODE_NAMES = ("Off", "Hold", "W1", "W2", "Fault", "Disarmed")
 
@@ -248,27 +262,18 @@ def _check(s: Scenario) -> None:
                                  f"would be observed")
 
 
-#: The keys each fault kind reads besides t_s, kind and duration_s; any other is an error
-#: (a key that does nothing is a mistake, e.g. ``valve:`` on a drop).
-FAULT_KEYS = {
-    "drop": {"message", "probability"}, "corrupt": {"message", "probability"},
-    "repeat_counter": {"message", "probability"}, "delay": {"message", "probability", "delay_s"},
-    "set": {"message", "probability", "signal", "value"},
-    "freeze": {"message", "probability", "signal"},
-    "stall": {"node"}, "silence": {"node"}, "stuck_valve": {"valve", "state"},
-}
-
-
 def _check_fault(src: str, key: str, f: FaultSpec) -> None:
     from ecu.contract import load_contract
 
     defaults = FaultSpec(t_s=0.0, kind=f.kind)
-    for name in ("message", "signal", "value", "delay_s", "probability", "node", "valve", "state"):
-        if getattr(f, name) != getattr(defaults, name) and name not in FAULT_KEYS[f.kind]:
+    for name in (fl.name for fl in dataclasses.fields(FaultSpec)):
+        if name in ("t_s", "kind", "duration_s") or name in FAULT_KEYS[f.kind]:
+            continue
+        if getattr(f, name) != getattr(defaults, name):
             raise ParameterError(src, f"{key}.{name}", f"kind {f.kind} has no {name} (its keys: "
                                  f"{', '.join(sorted({'t_s', 'duration_s', *FAULT_KEYS[f.kind]}))})")
 
-    needs_message = "message" in FAULT_KEYS[f.kind]
+    needs_message = f.kind in MESSAGE_KINDS
     if needs_message:
         if f.message is None:
             raise ParameterError(src, f"{key}.message", f"kind {f.kind} needs a message")

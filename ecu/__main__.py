@@ -107,17 +107,20 @@ def load_with_options(args: argparse.Namespace) -> ParameterSet:
     """The parameter file with the ``--set`` overrides, then the options of
     ``PARAMETER_OPTIONS``; a value out of its key's range is an error naming the option."""
     overrides = dict(parse_override(s) for s in args.set)
-    options: dict[str, str] = {}
+    options: dict[str, tuple[str, object]] = {}
     for option, dest, key, factor in PARAMETER_OPTIONS:
         value = getattr(args, dest)
         if value is not None:
             overrides[key] = value * factor if factor is not None else value
-            options[key] = option
+            options[key] = (option, value)
     try:
         return load_parameters(args.params, overrides, override_source="--set")
     except ParameterError as exc:
         if exc.key in options:
-            raise ParameterError(options[exc.key], exc.key, exc.problem) from None
+            option, given = options[exc.key]
+            # the key's message is in the key's unit (s): say what the option was given too
+            given_as = f" (given as {option} {given} ms)" if isinstance(given, float) else ""
+            raise ParameterError(option, exc.key, exc.problem + given_as) from None
         raise
 
 

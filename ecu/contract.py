@@ -168,6 +168,11 @@ class SignalLayout:
     maximum: float
     unit: str
     mask: int  # (1 << length) - 1
+
+    @property
+    def unit_text(self) -> str:
+        """The unit as it follows a value in a message: " mm", or nothing when unitless."""
+        return f" {self.unit}" if self.unit else ""
     #: the raw range the signal's bits hold
     raw_min: int = field(init=False)
     raw_max: int = field(init=False)
@@ -286,7 +291,7 @@ class MessageCodec:
                     value = min(max(value, minimum), maximum)
                 elif check_range or not math.isfinite(value):
                     raise ContractError(
-                        f"{self.name}.{name} = {value!r} {sig.unit} is outside "
+                        f"{self.name}.{name} = {value!r}{sig.unit_text} is outside "
                         f"[{minimum}, {maximum}]"
                     )
             if exact and isinstance(value, int):
@@ -297,7 +302,7 @@ class MessageCodec:
                     raw = min(max(raw, raw_min), raw_max)
             if not check_range and not raw_min <= raw <= raw_max:
                 raise ContractError(
-                    f"{self.name}.{name} = {value!r} {sig.unit} does not fit in "
+                    f"{self.name}.{name} = {value!r}{sig.unit_text} does not fit in "
                     f"{sig.length} bits")
             raw_frame |= (raw & mask) << start
         data = bytearray(raw_frame.to_bytes(self.dlc, "little"))
@@ -331,7 +336,7 @@ class MessageCodec:
             value = raw * scale + offset if scaled else raw
             if check_range and not low <= value <= high:
                 raise RangeError(
-                    f"{self.name}.{name} = {value:g} {sig.unit} is outside its DBC range "
+                    f"{self.name}.{name} = {value:g}{sig.unit_text} is outside its DBC range "
                     f"[{sig.minimum:g}, {sig.maximum:g}]")
             out[name] = value
         return out

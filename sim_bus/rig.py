@@ -97,6 +97,13 @@ class ClutchRig:
         self._by_pgn: dict[int, list[tuple[float, int, bytes]]] = {}
         self._decoded: dict[str, list[tuple[float, dict[str, Any]]]] = {}
         self._decoded_upto: dict[str, int] = {}
+        self.closed = False
+
+    def _require_open(self, call: str) -> None:
+        """A closed rig drives nothing more (its reads still work: frames, trace, report)."""
+        if self.closed:
+            raise RigError(f"{call}: the rig is closed (after close() or its with-block); "
+                           f"make a new one")
 
     # ----------------------------------------------------------------- constructors
     @classmethod
@@ -171,7 +178,8 @@ class ClutchRig:
         raise NotImplementedError
 
     def close(self) -> None:
-        pass
+        """End the rig: a bus rig's runner stops; run_for, request, arm and inject refuse."""
+        self.closed = True
 
     def __enter__(self) -> ClutchRig:
         return self
@@ -188,6 +196,7 @@ class ClutchRig:
 
     def request(self, position_mm: float, enable: bool = True) -> float:
         """Request ``position_mm`` [mm] from the driver's next request on; returns that time."""
+        self._require_open("request")
         limit = self.contract["PositionRequest"].signals
         hi = next(s.maximum for s in limit if s.name == "TargetPosition")
         if not (isinstance(position_mm, int | float) and 0.0 <= position_mm <= hi):
@@ -205,6 +214,7 @@ class ClutchRig:
         """The arming edge: Enable 0 (if the last request was enabled), then Enable 1 with the
         last target; returns once a ClutchECUStatus says Hold, W1 or W2. RigError naming
         the status when it does not within ``timeout_s``."""
+        self._require_open("arm")
         target = self.points[-1].position_mm if self.points else 0.0
         if self.points and self.points[-1].enable:
             self.request(target, enable=False)
@@ -282,6 +292,7 @@ class ClutchRig:
     def inject(self, fault: dict[str, Any]) -> FaultSpec:
         """A fault in the scenario format (``kind``, ``message``, ``duration_s``, ...) from now
         (or from ``t_s``, not before now); a bad one is an error naming the key."""
+        self._require_open("inject")
         now = round(self.now(), 9)
         data = {"t_s": now, **fault}
         spec = build(FaultSpec, data, "ClutchRig.inject")
@@ -319,6 +330,7 @@ class VirtualRig(ClutchRig):
         return self.sim.now_s
 
     def run_for(self, seconds: float) -> None:
+        self._require_open("run_for")
         if seconds < 0:
             raise RigError(f"run_for({seconds}): a duration is not negative")
         self.sim.run_until(self.sim.now_s + seconds)
@@ -411,6 +423,7 @@ class BusRig(ClutchRig):
         return 0.0 if t0 is None else self.runner.clock.now() - t0
 
     def run_for(self, seconds: float) -> None:
+        self._require_open("run_for")
         if seconds < 0:
             raise RigError(f"run_for({seconds}): a duration is not negative")
         end = time.perf_counter() + seconds
@@ -458,5 +471,6 @@ class BusRig(ClutchRig):
         return {"mode": "realtime", "driver": self.runner.summary().as_dict()}
 
     def close(self) -> None:
+        super().close()
         self.runner.stop_requested = True
         self._thread.join(timeout=5)

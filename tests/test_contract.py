@@ -159,6 +159,8 @@ def test_wrong_length_and_out_of_range_values_are_named(contract: BusContract) -
         contract.encode("PositionRequest", {"Enable": 1, "TargetPosition": 30.0}, 0)
     with pytest.raises(ContractError, match="alive counter is required"):
         contract.encode("ValveCommand", {"SupplyValve": 1, "ExhaustValve": 0})
+    with pytest.raises(ContractError, match=r"ValveCommand.SupplyValve = 2 is outside \[0"):
+        contract.encode("ValveCommand", {"SupplyValve": 2, "ExhaustValve": 0}, 0)  # unitless
     est = contract.encode("ObserverEstimates", {"EstPressureA": 2000.0, "EstPressureB": 100.0,
                                                  "EstTheta1": 4, "EstTheta2": 5,
                                                  "EstDamping": 2000}, saturate=True)

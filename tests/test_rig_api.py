@@ -112,3 +112,25 @@ def test_frames_seen_so_far_grow_by_the_new_ones_only() -> None:
                                 bool(after[-1][1]["ExhaustValve"]))
         status = rig.frames("ClutchECUStatus")[-1][1]
         assert rig.status() == status
+
+
+def test_a_closed_rig_drives_nothing_but_its_record_stays_readable() -> None:
+    """After its with-block a rig refuses run_for, request, arm and inject with an error
+    saying it is closed (a test that kept using it would otherwise go on in silence), while
+    what it recorded (frames, trace, report) can still be read."""
+    from sim_bus.rig import RigError
+
+    with ClutchRig.virtual(seed=3) as rig:
+        rig.arm()
+        rig.request(4.0)
+        rig.run_for(0.05)
+    t_closed = rig.now()
+    for call in (lambda: rig.run_for(0.01), lambda: rig.request(5.0), lambda: rig.arm(),
+                 lambda: rig.inject({"kind": "drop", "message": "ClutchPosition",
+                                     "duration_s": 0.01})):
+        with pytest.raises(RigError, match="the rig is closed"):
+            call()
+    assert rig.now() == t_closed
+    assert rig.points[-1].position_mm == 4.0
+    assert rig.frames("ValveCommand") and len(rig.trace["t_s"]) > 40
+    assert rig.report()["steps"]

@@ -136,3 +136,42 @@ def test_worn_and_cold_trucks_settle_after_long_strokes() -> None:
         trace = run_cosimulation(scenario, plant, ecu).trace
         passed += judge_steps(scenario, trace["t_s"], trace["y_m"])[1].passed
     assert passed >= 7, f"{passed} of 8 long strokes settled"
+
+
+def test_in_a_long_hold_the_valves_rest() -> None:
+    """A clutch held for seconds (a truck at a standstill with the clutch slipping, a
+    shift held) must not keep pulsing its valves: every opening wears the solenoid and
+    spends air, and a controller that hunts a stuck seal or chatters in its dead band does
+    so for as long as the hold lasts. Worn, cold and hot trucks of the default fleet (seed
+    4, not used while choosing the controller's settings), holds of 2 s in and beyond the
+    area: in the last second of each, at most 2 valve openings. (Measured 2026-12-15: 150
+    holds of 3 s on seed 1's first 30 trucks, at most 1 opening in the last 2 s of any.)"""
+    from sim_bus.campaign import RunSpec, draw_run
+    from sim_bus.scenario import ReferencePoint
+    from sim_bus.spread import load_spread
+
+    spread = load_spread(None)
+    targets = (4.5, 12.0, 3.5)
+    busy: list[str] = []
+    trucks, index = 0, 0
+    while trucks < 6:
+        scenario, truck, _ = draw_run(RunSpec(4, index, spread, None, False))
+        index += 1
+        if truck not in ("worn", "cold", "hot"):
+            continue
+        trucks += 1
+        reference = (ReferencePoint(0.0, 0.0), *(
+            ReferencePoint(round(0.1 + 2.0 * k, 2), x) for k, x in enumerate(targets)))
+        scenario = dataclasses.replace(scenario, reference=reference,
+                                       duration_s=round(0.1 + 2.0 * len(targets), 2))
+        plant, ecu = scenario_parameters(scenario)
+        tr = run_cosimulation(scenario, plant, ecu).trace
+        for point in reference[1:]:
+            last_second = (tr["t_s"] >= point.t_s + 1.0) & (tr["t_s"] < point.t_s + 2.0)
+            openings = sum(int(np.count_nonzero(np.diff(tr[valve][last_second] > 0.5)
+                                                .astype(int) == 1))
+                           for valve in ("supply", "exhaust"))
+            if openings > 2:
+                busy.append(f"run {index - 1} ({truck}), hold at {point.position_mm} mm: "
+                            f"{openings} valve openings in its last second")
+    assert not busy, "\n".join(busy)

@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -151,6 +152,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                     print(f"error: {problem} (or --force)", file=sys.stderr)
             if not args.force:
                 return 2
+        if args.summary_json:
+            check_writable(args.summary_json, "--summary-json")
+    except (ParameterError, ContractError, ConnectionError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    # warm up before the bus is open: the JIT-compiled kernels compile or load here, not in
+    # the first cycles, and no frames queue unread meanwhile
+    warm_up(params, Feedback(args.feedback))
+    try:
         bus = open_bus(args, can_filters=node_filters(contract, "ecu", args.listen_only),
                        default_bitrate=bitrate_to_set(config.get("interface"), args.bitrate,
                                                       contract))
@@ -171,8 +181,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         network = J1939Node(node, contract, identity)
         runner = WallClockRunner(bus, network, clock)
-    # warm up (JIT-compiled kernels compile or load here, not in the first cycles)
-    warm_up(params, Feedback(args.feedback))
     if args.realtime:
         warnings = enter_realtime(args.rt_priority, True, args.cpu)
         for w in warnings:
@@ -211,11 +219,28 @@ def main(argv: Sequence[str] | None = None) -> int:
             doc["j1939"] = {**dataclasses.asdict(network.status()), **network.counts()}
         if listener is not None:
             doc["listen"] = listener.summary().as_dict()
-        Path(args.summary_json).write_text(json.dumps(doc, indent=2) + "\n")
+        try:
+            Path(args.summary_json).write_text(json.dumps(doc, indent=2) + "\n")
+        except OSError as exc:  # checked at start; the folder may have gone since
+            print(f"error: --summary-json: cannot write {args.summary_json}: {exc}",
+                  file=sys.stderr)
+            return 1
     if summary.bus_error:
         print(f"error: the bus failed: {summary.bus_error}", file=sys.stderr)
         return 1
     return 0
+
+
+def check_writable(path: str, option: str) -> None:
+    """A file the run will write at its end: its folder must exist and be writable now,
+    not after the run (an error then is an exit 1, which systemd restarts)."""
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
+        raise ParameterError(option, path, f"the folder {folder} does not exist")
+    if Path(path).is_dir():
+        raise ParameterError(option, path, "is a folder, not a file")
+    if not os.access(folder, os.W_OK):
+        raise ParameterError(option, path, f"the folder {folder} is not writable")
 
 
 def service_status(node: EcuNode, network: J1939Node | None) -> str:

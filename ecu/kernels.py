@@ -91,6 +91,18 @@ def load_basis_into(kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray, y: 
 
 
 @njit
+def end_stop(y: float, v: float, stroke: float) -> tuple[float, float]:
+    """The end stops at 0 and ``stroke`` [m]: a piston that reaches one rests against it
+    (an inelastic stop: y held at the stop, its velocity [m/s] into the stop zeroed). The
+    plant's piston and the observer's estimate of it obey the same geometry."""
+    if y <= 0.0:
+        return 0.0, max(v, 0.0)
+    if y >= stroke:
+        return stroke, min(v, 0.0)
+    return y, v
+
+
+@njit
 def observer_steps(x: np.ndarray, theta: np.ndarray, n: int, h: float, y: float, ydot: float,
                    supply_open: bool, exhaust_open: bool, adapting: bool,
                    c: np.ndarray, g: np.ndarray, kinds: np.ndarray, gains: np.ndarray,
@@ -131,6 +143,10 @@ def observer_steps(x: np.ndarray, theta: np.ndarray, n: int, h: float, y: float,
         zh = min(max(zh, -1.0), 1.0)
         yh += h * (vh + g[L_Y] * (y - yh))
         vh += h * force / c[MASS]
+        # the estimate cannot pass the end stops either: against a stop the stop takes the
+        # model's force (without it, held at the stroke's end by ~2 kN of air, v̂ rose to
+        # ~F/L_V and ŷ ran ~v̂/L_Y past the stroke, tripping the divergence check)
+        yh, vh = end_stop(yh, vh, c[STROKE])
         m_a = max(m_a + h * (w_v + g[L_M] / v_a * v_err), 0.0)
         m_b += h * w_r
     x[0], x[1], x[2], x[3], x[4], x[5] = yh, vh, zh, m_a, m_b, d

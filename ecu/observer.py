@@ -26,6 +26,10 @@ Departures from the paper, each with its reason:
 * (8c) is advanced by its exact solution for v̂, |ẏ| held over the 0.1 ms step and ẑ is
   kept in [-1, 1]: standing still, (8c) integrates v̂ with no decay and tiny velocity
   errors would walk ẑ (and the friction force F·ẑ) without bound.
+* ŷ is kept within the end stops [0, stroke], v̂ into a stop zeroed there (the plant's
+  inelastic stop, ``ecu.kernels.end_stop``): held against the stroke's end by ~2 kN of
+  air, (8b) without the stop took v̂ to ~F/l_v ≈ 0.1 m/s and ŷ ~v̂/l_y ≈ 10 mm past the
+  stroke, and the divergence check latched a fault with the clutch held open.
 * D̂ is kept in [d_min, d_max] and each θ̂_i in ``theta_bounds`` (projection), so the
   estimates stay physical and cannot walk off under noise that opens the gate.
 * Time is the receive time of each sample, in whole integration ticks: the state is

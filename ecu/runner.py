@@ -91,9 +91,17 @@ class RunnerSummary:
     lateness_max_us: float
     realtime: bool
     bus_error: str | None
+    #: frames that had queued before the runner started (while the process set itself up),
+    #: dropped unanswered: a node joins the bus when it starts
+    frames_before_start: int = 0
+    #: remote (RTR) frames: they carry no data, no node here answers one; ignored
+    remote_frames: int = 0
 
     def as_dict(self) -> dict[str, object]:
-        return asdict(self)
+        """JSON-ready: a figure the run could not measure (no latency of a node that
+        answers nothing) is None, not NaN, which strict JSON readers refuse."""
+        return {k: None if isinstance(v, float) and math.isnan(v) else v
+                for k, v in asdict(self).items()}
 
     def format_timing(self) -> str:
         latency = ("  rx -> tx latency: none (this node answers no frame)\n"
@@ -107,8 +115,10 @@ class RunnerSummary:
                 f"{self.ticks + self.missed_deadlines} "
                 f"({'real-time priority' if self.realtime else 'ordinary scheduling'})\n"
                 f"  bus: {self.frames_in} frames in, {self.frames_out} out, {self.error_frames} "
-                f"error frames, {self.rx_errors} receive errors, {self.tx_failures} failed sends "
-                f"({self.tx_dropped} frames dropped), state {self.bus_state}")
+                f"error frames, {self.remote_frames} remote frames, {self.frames_before_start} "
+                f"dropped as queued before the start, {self.rx_errors} receive errors, "
+                f"{self.tx_failures} failed sends ({self.tx_dropped} frames dropped), state "
+                f"{self.bus_state}")
 
 
 class WallClockRunner:
@@ -132,6 +142,8 @@ class WallClockRunner:
         self.frames_in = 0
         self.frames_out = 0
         self.error_frames = 0
+        self.remote_frames = 0
+        self.frames_before_start = 0
         self.rx_errors = 0
         self.tx_failures = 0
         self.tx_dropped = 0
@@ -165,6 +177,7 @@ class WallClockRunner:
         t0 = now() if start_at is None else start_at
         self._t0 = t0
         self._epoch_offset = epoch_offset(now())
+        self._drop_waiting()
         k = 0
         deadline = t0
         end = math.inf if duration_s is None else t0 + duration_s
@@ -201,8 +214,21 @@ class WallClockRunner:
             self._trouble(exc)
             time.sleep(min(self.period_s, 0.001))  # no busy loop on a failing bus
             return None
-        self._failing_since = None
+        if msg is not None:  # a frame came: the bus works (a receive that times out says
+            self._failing_since = None  # nothing: with the hub gone socketcand's just do)
         return msg
+
+    def _drop_waiting(self, limit: int = 100_000) -> None:
+        """Drop the frames that queued before the loop started (opening the bus, setting up
+        the process): answering them would put a burst of commands for stale samples on the
+        bus (93 ValveCommands in one millisecond were seen after a slow start), and a
+        claim among them would be heard only after it. A node joins the bus when it starts;
+        what it missed before, it never saw."""
+        for _ in range(limit):
+            msg = self._recv(0.0)
+            if msg is None:
+                return
+            self.frames_before_start += 1
 
     def _drain(self) -> None:
         """Hand over the frames that are already waiting (bounded)."""
@@ -216,13 +242,16 @@ class WallClockRunner:
         if msg.is_error_frame:
             self.error_frames += 1
             return
+        if msg.is_remote_frame:  # no data: not a frame of the contract with a bad length
+            self.remote_frames += 1
+            return
         self.frames_in += 1
         now = self.clock.now()
         t_rx = self._receive_time(msg, now)
         answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx, now)
         if answers:
             self._send_all(answers)
-            if t_rx >= self._t0:  # not the frames that waited for the runner to start
+            if t_rx >= self._t0:  # not frames received before the first deadline
                 self.latency.add(self.clock.now() - t_rx)
 
     def _receive_time(self, msg: can.Message, now: float) -> float:
@@ -282,4 +311,5 @@ class WallClockRunner:
             latency_p50_us=p50, latency_p99_us=p99, latency_max_us=self.latency.maximum * 1e6,
             lateness_p50_us=l50, lateness_p99_us=l99, lateness_p999_us=l999,
             lateness_max_us=self.lateness.maximum * 1e6, realtime=self.realtime,
-            bus_error=self.bus_error)
+            bus_error=self.bus_error, frames_before_start=self.frames_before_start,
+            remote_frames=self.remote_frames)

@@ -60,6 +60,13 @@ class Fault(IntFlag):
     ADDRESS_LOST = 1 << 12
 
 
+#: The faults the ECU latches (``EcuNode._latch``: disarmed until the next arming edge).
+#: IMPLAUSIBLE_POSITION and REQUEST_TIMEOUT are also raised without latching (a rejected
+#: sample; a timeout with ``request_timeout_action: keep``).
+LATCHING_FAULTS = (Fault.IMPLAUSIBLE_POSITION | Fault.ESTIMATE_DIVERGED | Fault.NOT_FOLLOWING
+                   | Fault.REQUEST_TIMEOUT | Fault.ADDRESS_LOST | Fault.INTERNAL)
+
+
 def fault_names(flags: int) -> list[str]:
     """The names of the set bits, lowest first."""
     return [f.name for f in Fault if flags & f and f.name]

@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from ecu.jit import njit
-from ecu.kernels import orifice_flow
+from ecu.kernels import end_stop, orifice_flow
 from ecu.valves import OPEN as Q_OPEN
 from ecu.valves import queue_advance, queue_next_change
 
@@ -116,13 +116,7 @@ def actuator_steps(x: np.ndarray, n: int, h: float, supply_cmd: bool, exhaust_cm
             v_new = v + h * (net_force - friction_force(c, v, z)) / c[MASS]
             if v_new * v <= 0.0:
                 v_new = 0.0  # the velocity crossed zero: the seal sticks (Karnopp)
-        y_new = y + h * v
-        if y_new <= 0.0:
-            y_new = 0.0
-            v_new = max(v_new, 0.0)
-        elif y_new >= c[STROKE]:
-            y_new = c[STROKE]
-            v_new = min(v_new, 0.0)
+        y_new, v_new = end_stop(y + h * v, v_new, c[STROKE])
         # polytropic chambers: dp/dt = n/V (R T0 w - p dV/dt), n = 1 isothermal
         p_a += h * n_poly / v_a * (c[RT] * (w_s - w_e) - p_a * c[AREA_A] * v)
         p_b += h * n_poly / v_b * (c[RT] * w_r + p_b * c[AREA_B] * v)

@@ -16,8 +16,19 @@ Per step (one position request, held until the next):
 
 Expectations (``sim_bus.scenario``) are judged from the bus record of the scenario driver
 (ValveCommand and ClutchECUStatus frames with their times) and the true position of the
-trace; each gets ``passed`` and what was seen. The run passes when every judged step and
-every expectation passes.
+trace; each gets ``passed`` and what was seen.
+
+ECU faults (``ecu_faults``): the fault flags the ClutchECUStatus frames carried, each with
+the time it was first seen. In a scenario that injects no fault, a fault the ECU latches
+(``ecu.safety.LATCHING_FAULTS``: a diverged estimate, not following, an internal error, a
+lost address, a request timeout, an implausible position) is ``unexpected``: the run fails,
+whatever the steps did (a fault that disarmed the ECU after the last step was judged would
+pass otherwise). A timeout or a bad frame alone (on a loaded machine a late sample trips
+the 3 ms watchdog) is reported, not failed. Where faults are injected, the expectations
+judge what the ECU reports.
+
+The run passes when every judged step and every expectation passes and no fault is
+unexpected.
 
 Observer figures: ``pA_rms_error_kPa``, the RMS of p̂_A - p_A from the second step that
 moves the piston (the first has excited the observer) to the last request;
@@ -35,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from ecu.safety import fault_names, parse_fault
+from ecu.safety import LATCHING_FAULTS, fault_names, parse_fault
 from sim_bus.driver import BusRecord
 from sim_bus.scenario import MODE_NAMES, ReferencePoint, Scenario
 
@@ -183,6 +194,18 @@ def _finite_or_none(value: float, digits: int) -> float | None:
     return round(value, digits) if np.isfinite(value) else None
 
 
+def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
+    """The fault flags the ECU's status frames carried: ``seen`` {name: first time [s]},
+    and ``unexpected``, the latching ones of a scenario that injects no fault."""
+    seen: dict[str, float] = {}
+    for t_s, _mode, flags in record.status:
+        for name in fault_names(flags):
+            seen.setdefault(name, round(t_s, 4))
+    latching = set(fault_names(LATCHING_FAULTS))
+    unexpected = [] if scenario.faults else [n for n in seen if n in latching]
+    return {"seen": seen, "unexpected": unexpected}
+
+
 def build_report(scenario: Scenario, trace: dict[str, np.ndarray], wall_s: float,
                  record: BusRecord, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     steps = judge_steps(scenario, trace["t_s"], trace["y_m"])
@@ -190,16 +213,18 @@ def build_report(scenario: Scenario, trace: dict[str, np.ndarray], wall_s: float
     simulated = float(scenario.duration_s)
     failed_steps = sum(1 for s in steps if s.judged and not s.passed)
     failed_expectations = sum(1 for e in expectations if not e["passed"])
+    faults = ecu_faults(scenario, record)
     return {
         "scenario": scenario.name,
         "source": scenario.source,
         "seed": scenario.seed,
         "feedback": scenario.feedback,
-        "passed": failed_steps == 0 and failed_expectations == 0,
+        "passed": failed_steps == 0 and failed_expectations == 0 and not faults["unexpected"],
         "failed_steps": failed_steps,
         "failed_expectations": failed_expectations,
         "steps": [asdict(s) for s in steps],
         "expectations": expectations,
+        "ecu_faults": faults,
         "observer": observer_figures(scenario, trace),
         "timing": {"simulated_s": simulated, "wall_s": round(wall_s, 4),
                    "speed_x_real_time": round(simulated / wall_s, 1) if wall_s > 0 else None},
@@ -222,6 +247,12 @@ def format_table(report: dict[str, Any]) -> str:
     for e in report["expectations"]:
         lines.append(f"expect {e['expect']}: {'pass' if e['passed'] else 'FAIL'} "
                      f"(seen: {e['seen']})")
+    faults = report["ecu_faults"]
+    if faults["seen"]:
+        lines.append("ECU faults seen: " + ", ".join(
+            f"{name} from {t:.3f} s" for name, t in faults["seen"].items())
+            + (f" (unexpected, no fault injected: {', '.join(faults['unexpected'])})"
+               if faults["unexpected"] else ""))
     o = report["observer"]
     force = ("n/a (the true force is not on the bus)"
              if o["load_force_rms_error_in_area_N"] is None
@@ -232,9 +263,11 @@ def format_table(report: dict[str, Any]) -> str:
     tm = report["timing"]
     lines.append(f"timing: {tm['simulated_s']} s simulated in {tm['wall_s']} s wall "
                  f"({tm['speed_x_real_time']}x real time)")
+    unexpected = report["ecu_faults"]["unexpected"]
     lines.append("PASSED" if report["passed"] else
                  f"FAILED: {report['failed_steps']} steps and {report['failed_expectations']} "
-                 f"expectations not met")
+                 f"expectations not met" + (f"; the ECU latched {', '.join(unexpected)}"
+                                            if unexpected else ""))
     return "\n".join(lines)
 
 

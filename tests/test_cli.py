@@ -202,3 +202,21 @@ def test_a_bad_clutch_rig_marker_fails_its_test_in_one_line(tmp_path: Path) -> N
     assert ("@pytest.mark.clutch_rig: got an unexpected keyword argument "
             "'sed'") in out.stdout
     assert "Traceback" not in out.stdout and "During handling" not in out.stdout
+
+
+def test_an_unwritable_summary_file_is_refused_at_start_and_the_summary_is_strict_json(
+        tmp_path: Path) -> None:
+    """--summary-json into a folder that does not exist is a start error (exit 2, which
+    systemd does not restart), not a traceback and exit 1 after the whole run; a summary
+    written holds no NaN (a node that answered nothing has no latency: null)."""
+    missing = tmp_path / "no" / "such" / "s.json"
+    out = run("ecu", "-i", "virtual", "-c", "cli-test", "--no-realtime", "--duration", "5",
+              "--summary-json", str(missing))
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "--summary-json" in out.stderr and "does not exist" in out.stderr
+    good = tmp_path / "s.json"
+    out = run("ecu", "-i", "virtual", "-c", "cli-test", "--no-realtime", "--duration", "0.1",
+              "--summary-json", str(good))
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(good.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert doc["runner"]["latency_p50_us"] is None

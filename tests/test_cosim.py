@@ -68,6 +68,55 @@ def test_a_worn_clutch_still_meets_the_requirement() -> None:
     assert report["passed"], [(s["target_mm"], s["settle_s"], s["ss_error_mm"]) for s in report["steps"]]
 
 
+@pytest.mark.parametrize("seed", (1, 2))
+def test_a_request_to_the_end_of_the_stroke_is_held_without_a_fault(seed: int) -> None:
+    """TargetPosition 25 mm is the stroke's end: the piston rests against the stop with
+    ~600 kPa of air behind it, and the stop takes the force. The observer's estimate must
+    rest there too (without the end stop in its model v̂ rose to ~F/l_v ≈ 0.1 m/s, ŷ ran
+    ~10 mm past the stroke, and the ECU latched ESTIMATE_DIVERGED with the clutch held
+    open, while the run said PASSED). And the release that follows must bring it back."""
+    from sim_bus.scenario import ReferencePoint
+
+    report, trace = run("fig3-nominal.yaml", seed=seed, duration_s=1.6, reference=(
+        ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 25.0), ReferencePoint(0.8, 0.0)))
+    assert report["ecu_faults"]["seen"] == {}, report["ecu_faults"]
+    at_stop = (trace["t_s"] > 0.5) & (trace["t_s"] < 0.8)
+    assert np.all(trace["y_m"][at_stop] == 25e-3)
+    assert np.all(np.abs(trace["y_hat_m"][at_stop] - 25e-3) < 0.1e-3)
+    assert report["steps"][1]["passed"]
+    assert report["steps"][2]["settle_s"] is not None  # released: back to 0 mm and held
+
+
+def test_a_fault_the_ecu_latches_fails_a_run_that_injects_none() -> None:
+    """The run's verdict also reads the ECU's status frames: a latching fault in a
+    fault-free scenario fails it (steps may all pass when the fault comes after the last
+    was judged); a watchdog trip alone (a late sample on a loaded machine) is reported but
+    does not; where faults are injected the expectations judge."""
+    from ecu.safety import Fault
+    from sim_bus.driver import BusRecord
+    from sim_bus.scenario import FaultSpec
+
+    scenario = load_scenario(SCENARIOS / "fig3-nominal.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    clean = result.driver.record
+    assert build_report(scenario, result.trace, 1.0, clean)["passed"]
+
+    def with_flags(flags: int) -> BusRecord:
+        status = [*clean.status, (scenario.duration_s - 0.01, 4, flags)]
+        return BusRecord(valves=clean.valves, status=status, requests_sent=clean.requests_sent)
+
+    diverged = build_report(scenario, result.trace, 1.0, with_flags(Fault.ESTIMATE_DIVERGED))
+    assert not diverged["passed"] and diverged["failed_steps"] == 0
+    assert diverged["ecu_faults"]["unexpected"] == ["ESTIMATE_DIVERGED"]
+    late = build_report(scenario, result.trace, 1.0, with_flags(Fault.POSITION_TIMEOUT))
+    assert late["passed"] and "POSITION_TIMEOUT" in late["ecu_faults"]["seen"]
+    faulted = replace(scenario, faults=(FaultSpec(t_s=1.0, kind="stall", node="ecu",
+                                                  duration_s=0.01),))
+    assert build_report(faulted, result.trace, 1.0, with_flags(Fault.NOT_FOLLOWING)
+                        )["ecu_faults"]["unexpected"] == []
+
+
 def test_simulated_bus_arbitrates_by_id_and_occupies_bit_time() -> None:
     bus = SimulatedBus(500_000)
     bus.queue("a", 0x1CFF1521, bytes(8))

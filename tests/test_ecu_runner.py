@@ -8,6 +8,7 @@ reads what the ECU sends back (no mocks). Nothing here asserts a wall-clock time
 from __future__ import annotations
 
 import itertools
+import logging
 import threading
 import time
 import uuid
@@ -17,7 +18,7 @@ import can
 import pytest
 
 from ecu.contract import AliveCounter, BusContract
-from ecu.core import EcuCore
+from ecu.core import EcuCore, warm_up
 from ecu.node import EcuNode, Fault
 from ecu.params import ParameterSet
 from ecu.runner import RunnerSummary, WallClockRunner
@@ -46,6 +47,7 @@ def ecu(params: ParameterSet, contract: BusContract) -> Iterator[Running]:
     channel = f"test-{uuid.uuid4()}"
     ecu_bus = can.Bus(interface="virtual", channel=channel)
     tester = can.Bus(interface="virtual", channel=channel)
+    warm_up(params)  # as the service does: no JIT compilation inside the timed exchange
     node = EcuNode(EcuCore(params), contract)
     running = Running(WallClockRunner(ecu_bus, node), node, tester)
     running.thread.start()
@@ -179,22 +181,24 @@ class FailingBus(can.BusABC):
     """A bus whose sends fail ``send_failures`` times (the first ones), and whose receives
     fail for ever once ``lost``: a TX queue full for a moment, a hub gone."""
 
-    def __init__(self, send_failures: int = 0, lost: bool = False) -> None:
+    def __init__(self, send_failures: int = 0, lost: bool = False,
+                 quiet_when_lost: bool = False) -> None:
         super().__init__(channel="failing")
         self.send_failures = send_failures
         self.lost = lost
+        self.quiet_when_lost = quiet_when_lost  # receives just time out (python-can socketcand)
         self.sent: list[can.Message] = []
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if self.lost:
-            raise ConnectionResetError(104, "Connection reset by peer")
+            raise BrokenPipeError(32, "Broken pipe")
         if self.send_failures > 0:
             self.send_failures -= 1
             raise can.CanOperationError("Transmit buffer full")
         self.sent.append(msg)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        if self.lost:
+        if self.lost and not self.quiet_when_lost:
             raise can.CanOperationError("the socketcand server closed the connection")
         time.sleep(timeout or 0.0)
         return None, False
@@ -211,6 +215,23 @@ def test_a_lost_bus_ends_the_run_after_trying_the_safe_frame(params: ParameterSe
     assert summary.bus_error is not None and "failing for" in summary.bus_error
     assert summary.rx_errors > 0 and summary.tx_dropped >= 1
     assert node.counters.positions == 0
+
+
+def test_a_lost_bus_whose_receives_only_time_out_still_ends_the_run(
+        params: ParameterSet, contract: BusContract, caplog: pytest.LogCaptureFixture) -> None:
+    """With the hub gone python-can's socketcand interface fails every send (a broken
+    pipe) while its receives just time out. A receive that brings nothing is no sign of a
+    working bus: the run must end after bus_lost_s, with one warning, not one a millisecond
+    (it once ran to its --duration writing 1,000 warnings a second, and exited 0)."""
+    node = EcuNode(EcuCore(params), contract)
+    bus = FailingBus(lost=True, quiet_when_lost=True)
+    with caplog.at_level(logging.WARNING, logger="ecu.runner"):
+        summary = WallClockRunner(bus, node, bus_lost_s=0.1).run(duration_s=5.0)
+    bus.shutdown()
+    assert summary.bus_error is not None and "failing for" in summary.bus_error
+    assert "Broken pipe" in summary.bus_error and summary.rx_errors == 0
+    assert summary.ticks < 1000  # ended after ~0.1 s of a 5 s run, not at its end
+    assert sum("bus error" in r.getMessage() for r in caplog.records) == 1
 
 
 def test_a_transient_transmit_failure_is_retried_not_a_lost_bus(params: ParameterSet,
@@ -236,3 +257,54 @@ def test_a_frame_dropped_after_the_retries_is_flagged(params: ParameterSet,
     status = [contract.decode("ClutchECUStatus", bytes(m.data)) for m in bus.sent
               if m.arbitration_id == contract["ClutchECUStatus"].frame_id]
     assert any(int(s["FaultFlags"]) & Fault.TRANSMIT for s in status)
+
+
+def test_frames_queued_before_the_start_are_dropped_not_answered(
+        params: ParameterSet, contract: BusContract) -> None:
+    """Frames that queued while the process set itself up are stale when the loop starts:
+    answering each would put a burst of ValveCommands for old samples on the bus (93 in one
+    millisecond were seen on the hub after a slow start). They are dropped and counted; the
+    first frame after the start is answered as usual."""
+    channel = f"test-{uuid.uuid4()}"
+    ecu_bus = can.Bus(interface="virtual", channel=channel)
+    tester = can.Bus(interface="virtual", channel=channel)
+    counter = AliveCounter()
+    for _ in range(50):
+        send(tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 1.0},
+             counter.next())
+    node = EcuNode(EcuCore(params), contract)
+    runner = WallClockRunner(ecu_bus, node)
+    thread = threading.Thread(target=lambda: runner.run(duration_s=0.3), daemon=True)
+    thread.start()
+    time.sleep(0.1)
+    send(tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 1.0},
+         counter.next())
+    thread.join(10)
+    summary = runner.summary()
+    ecu_bus.shutdown()
+    tester.shutdown()
+    assert summary.frames_before_start == 50 and node.counters.positions == 1
+
+
+def test_a_remote_frame_is_ignored_not_a_bad_position_frame(
+        params: ParameterSet, contract: BusContract) -> None:
+    """A remote (RTR) frame carries no data: with the ClutchPosition identifier it is not
+    a position frame of the wrong length, and must not raise POSITION_E2E (a DTC against
+    the actuator, which did nothing wrong)."""
+    channel = f"test-{uuid.uuid4()}"
+    ecu_bus = can.Bus(interface="virtual", channel=channel)
+    tester = can.Bus(interface="virtual", channel=channel)
+    node = EcuNode(EcuCore(params), contract)
+    runner = WallClockRunner(ecu_bus, node)
+    thread = threading.Thread(target=lambda: runner.run(duration_s=0.3), daemon=True)
+    thread.start()
+    time.sleep(0.05)
+    tester.send(can.Message(arbitration_id=contract["ClutchPosition"].frame_id,
+                            is_remote_frame=True, dlc=4, is_extended_id=True))
+    thread.join(10)
+    summary = runner.summary()
+    ecu_bus.shutdown()
+    tester.shutdown()
+    assert summary.remote_frames == 1
+    assert sum(node.counters.bad_frames.values()) == 0
+    assert not node.fault_flags() & Fault.POSITION_E2E

@@ -69,6 +69,7 @@ class ListenOnlyNode:
         self.period_s = inner.period_s
         self.valve_codec = contract["ValveCommand"]
         self.valve_pgn = pgn_of(self.valve_codec.frame_id)
+        self.position_pgn = pgn_of(contract["ClutchPosition"].frame_id)
         self.channel = channel
         self.log_path = None if log_path is None else Path(log_path)
         if self.log_path is not None:
@@ -83,10 +84,14 @@ class ListenOnlyNode:
         self.internal_errors = 0
         self._decision: tuple[bool, bool] | None = None
 
-    def _capture(self, frames: list[Frame], t_s: float) -> list[Frame]:
+    def _capture(self, frames: list[Frame], t_s: float, decision: bool = False) -> list[Frame]:
+        """Log what the node would send; ``decision``: these answer a position frame, and
+        their ValveCommand is the decision a recorded one is compared with (the closed
+        frames of a tick, the watchdog's while no sample comes, are not: a log without
+        position frames would otherwise agree on every closed command)."""
         for frame_id, data in frames:
             self.would_be_frames += 1
-            if pgn_of(frame_id) == self.valve_pgn:
+            if decision and pgn_of(frame_id) == self.valve_pgn:
                 v = self.valve_codec.decode(data)
                 self._decision = (bool(v["SupplyValve"]), bool(v["ExhaustValve"]))
             if len(data) > 8 or self.logger is None:
@@ -135,7 +140,8 @@ class ListenOnlyNode:
                 self._compare(data, t_s)
                 return []
             now = t_s if now_s is None else now_s
-            self._capture(self.inner.on_frame(frame_id, data, t_s, now_s), now)
+            self._capture(self.inner.on_frame(frame_id, data, t_s, now_s), now,
+                          decision=pgn_of(frame_id) == self.position_pgn)
         except Exception:  # nothing ends the listening ECU; and it never transmits
             self.internal_errors += 1
             log.exception("listen-only: error on frame 0x%08X", frame_id)

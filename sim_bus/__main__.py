@@ -266,6 +266,9 @@ def cmd_shadow(args: argparse.Namespace) -> int:
         write_shadow_plot(report, messages, args.plot)
         print(f"plot: {args.plot}")
     if args.min_agreement is not None and (report["agreement_pct"] or 0.0) < args.min_agreement:
+        if report["agreement_pct"] is None:  # nothing to agree on: no gate passed
+            print("shadow: no recorded ValveCommand followed a replayed ClutchPosition: "
+                  "nothing was compared, --min-agreement fails", file=sys.stderr)
         return 1
     return 0
 

@@ -10,9 +10,12 @@ Per step (one position request, held until the next):
   request (or the end of the run).
 * ``passed``: settle_s not null, settle_s ≤ the limit and ss_error_mm ≤ the band.
 * ``judged``: false for a step requested with ``enable: false``, for a step whose window
-  overlaps a fault, and with ``arm: manual`` for a step before the first arming edge
-  (a point with ``enable: false`` followed by one with ``enable: true``); such a step is
-  reported but only the expectations judge it.
+  overlaps a fault, with ``arm: manual`` for a step before the first arming edge (a point
+  with ``enable: false`` followed by one with ``enable: true``), and for a step that moves
+  the target but is held for less than its settle limit (a request every 10 ms, a step
+  just before the end of the run: it cannot show that it settles within the limit, and
+  its 20 ms "steady state" would be its transient); such a step is reported, with
+  ``not_judged`` saying why, but only the expectations judge it.
 
 Expectations (``sim_bus.scenario``) are judged from the bus record of the scenario driver
 (ValveCommand and ClutchECUStatus frames with their times) and the true position of the
@@ -65,6 +68,7 @@ class StepResult:
     ss_error_mm: float
     passed: bool
     judged: bool = True
+    not_judged: str | None = None  # why, when not judged
 
 
 def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[StepResult]:
@@ -79,11 +83,15 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
         t_end = points[i + 1].t_s if i + 1 < len(points) else scenario.duration_s
         # auto / rearm: the driver's first request is the Enable = 0 of the edge
         armed = scenario.arm != "manual" or _edge_before(points, i)
-        judged = (point.enable and armed
-                  and not any(a < t_end and point.t_s < b for a, b in faults))
         in_area = lo <= previous <= hi and lo <= point.position_mm <= hi
         limit, band = ((req.settle_s, req.band_mm) if in_area
                        else (req.relaxed_settle_s, req.relaxed_band_mm))
+        held_s = t_end - point.t_s
+        why = ("requested with enable false" if not point.enable else
+               "before the first arming edge (arm: manual)" if not armed else
+               "a fault overlaps it" if any(a < t_end and point.t_s < b for a, b in faults)
+               else f"held {held_s * 1e3:.0f} ms, less than its {limit * 1e3:.0f} ms settle limit"
+               if point.position_mm != previous and held_s < limit - 1e-9 else None)
         window = (t >= point.t_s - 1e-9) & (t < t_end - 1e-9)
         tw, err = t[window], np.abs(y_m[window] * 1e3 - point.position_mm)
         settle: float | None = None
@@ -100,7 +108,8 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
             t_s=round(point.t_s, 9), from_mm=previous, target_mm=point.position_mm,
             in_area=in_area, limit_s=limit, band_mm=band,
             settle_s=None if settle is None else round(settle, 6),
-            ss_error_mm=round(ss_error, 4), passed=passed, judged=judged))
+            ss_error_mm=round(ss_error, 4), passed=passed, judged=why is None,
+            not_judged=why))
         previous = point.position_mm
     return out
 
@@ -243,7 +252,8 @@ def format_table(report: dict[str, Any]) -> str:
             f"{s['t_s']:6.2f} {s['from_mm']:6.2f} {s['target_mm']:6.2f} "
             f"{'yes' if s['in_area'] else 'no':>5} {s['limit_s'] * 1e3:5.0f}ms {s['band_mm']:5.2f} "
             f"{settle:>8} {s['ss_error_mm']:7.3f}  "
-            f"{('pass' if s['passed'] else 'FAIL') if s['judged'] else 'not judged'}")
+            f"{('pass' if s['passed'] else 'FAIL') if s['judged'] else 'not judged'}"
+            + ("" if s["judged"] or not s.get("not_judged") else f" ({s['not_judged']})"))
     for e in report["expectations"]:
         lines.append(f"expect {e['expect']}: {'pass' if e['passed'] else 'FAIL'} "
                      f"(seen: {e['seen']})")

@@ -210,6 +210,27 @@ def test_a_step_overlapped_by_a_fault_or_disabled_is_not_judged() -> None:
     assert [x.judged for x in steps] == [True, False, False]
 
 
+def test_a_step_held_shorter_than_its_limit_is_not_judged_and_says_why() -> None:
+    """A request every 10 ms, or one 50 ms before the end of the run, cannot show that it
+    settles within 100 ms, and its 20 ms "steady state" would be its transient (such steps
+    once failed as never settled, or read "settled, ss error 3x the band: FAIL"). A step
+    held exactly its limit (Fig. 3's 300 ms 12 -> 6 mm) and a rest that moves nothing are
+    still judged."""
+    s = scenario_with(duration_s=0.95, reference=(
+        ReferencePoint(0.0, 0.0), ReferencePoint(0.05, 0.0), ReferencePoint(0.1, 4.0),
+        ReferencePoint(0.4, 4.3), ReferencePoint(0.41, 4.6), ReferencePoint(0.5, 5.0),
+        ReferencePoint(0.9, 4.0)))
+    t = np.arange(0, 0.95, 1e-3)
+    y = np.interp(t, [0.0, 0.1, 0.15, 0.4, 0.45, 0.5, 0.52, 0.9, 0.95],
+                  [0.0, 0.0, 4.0, 4.0, 4.6, 4.6, 5.0, 5.0, 4.5])
+    steps = judge_steps(s, t, y * 1e-3)
+    assert [x.judged for x in steps] == [True, True, True, False, False, True, False]
+    assert steps[3].not_judged == "held 10 ms, less than its 100 ms settle limit"
+    assert steps[6].not_judged == "held 50 ms, less than its 100 ms settle limit"
+    assert steps[2].limit_s == 0.3 and steps[2].judged and steps[2].passed  # held 300 ms
+    assert steps[5].passed and steps[1].not_judged is None
+
+
 def test_judge_expectations_event_and_window_forms() -> None:
     record = BusRecord(valves=[(0.100, True, False), (0.101, False, False), (0.102, False, False)],
                        status=[(0.105, 4, 1), (0.115, 2, 0)])

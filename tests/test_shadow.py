@@ -101,3 +101,21 @@ def test_a_log_with_relative_stamps_replays_closely(tmp_path: Path) -> None:
     assert init is not None
     report = shadow(read_log(path), ecu, init.theta, init.D)
     assert report["compared"] >= 1890 and report["agreement_pct"] >= 99.0
+
+
+def test_a_log_without_position_frames_compares_nothing_and_fails_the_gate(
+        tmp_path: Path) -> None:
+    """With no ClutchPosition in the log the replayed ECU makes no decision: the recorded
+    ValveCommands are not compared with its watchdog's closed frames (they once all agreed:
+    100 %, and --min-agreement passed on a log with nothing to agree on)."""
+    scenario = load_scenario(ROOT / "scenarios" / "fig3-nominal.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu, record_frames=True)
+    position_id = result.ecu_node.position_codec.frame_id
+    path = tmp_path / "no-positions.log"
+    write_log(path, ((t, i, d) for t, _, i, d in result.frames if i != position_id))
+    report = shadow(read_log(path), ecu)
+    assert report["compared"] == 0 and report["agreement_pct"] is None
+    out = subprocess.run([sys.executable, "-m", "sim_bus", "shadow", str(path),
+                          "--min-agreement", "99"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1 and "nothing was compared" in out.stderr

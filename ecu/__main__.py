@@ -40,7 +40,7 @@ from ecu.core import EcuCore, Feedback, warm_up
 from ecu.j1939 import J1939Node
 from ecu.listen import ListenOnlyNode
 from ecu.node import EcuNode
-from ecu.params import ParameterError, ParameterSet, load_parameters, parse_override
+from ecu.params import ParameterError, ParameterSet, check_sample_period, load_parameters, parse_override
 from ecu.realtime import WallClock, enter_realtime, freeze_garbage_collector
 from ecu.runner import WallClockRunner
 from ecu.systemd import SdNotifier, ServiceHeartbeat, configure_logging
@@ -137,6 +137,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         params = load_with_options(args)
         contract = load_contract()
+        check_sample_period(params, contract["ClutchPosition"].cycle_s,
+                            "the DBC's ClutchPosition cycle time",
+                            "--set" if any(s.startswith("sensor.sample_period_s=")
+                                           for s in args.set) else None)
         identity = j1939_config(args, contract, "ecu")
         config = resolved_config(args)
         uses = {"production"} | ({"optional"} if args.feedback == "pressure_sensor" else set())

@@ -56,7 +56,7 @@ from ecu.controller import Mode
 from ecu.core import EcuCore
 from ecu.diagnostics import Dm1Reporter
 from ecu.j1939 import PGN_DM1
-from ecu.params import SafetyParams
+from ecu.params import SafetyParams, check_sample_period
 from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, Verdict, fault_names
 
 log = logging.getLogger("ecu.node")
@@ -125,6 +125,7 @@ class EcuNode:
         self.request_codec = contract["PositionRequest"]
         self.pressure_codec = contract["PressureSensor"]
         self.period_s = self.position_codec.cycle_s
+        check_sample_period(params, self.period_s, "the DBC's ClutchPosition cycle time")
         self._handlers = {
             self.position_codec.name: self._on_position,
             self.request_codec.name: self._on_request,

@@ -64,11 +64,11 @@ class ActuatorParams:
     presliding_stiffness_n_per_m: float = field(metadata=_num(0.0, 1e10, "N/m", True, "K_z"))
     supply_pressure_pa: float = field(metadata=_num(0.0, 5e6, "Pa", True, "P_S, absolute"))
     ambient_pressure_pa: float = field(metadata=_num(0.0, 5e6, "Pa", True, "P_0, absolute"))
-    temperature_k: float = field(metadata=_num(0.0, 1000.0, "K", True, "T_0, isothermal"))
+    temperature_k: float = field(metadata=_num(150.0, 1000.0, "K", False, "T_0, isothermal"))
     gas_constant_j_per_kg_k: float = field(metadata=_num(0.0, 1e4, "J/(kg K)", True, "R of air"))
     heat_capacity_ratio: float = field(metadata=_num(1.0, 2.0, "", True, "kappa, for the orifice flow"))
-    supply_valve_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", False, "C_d A_v of the supply valve"))
-    exhaust_valve_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", False, "C_d A_v, exhaust valve"))
+    supply_valve_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", True, "C_d A_v of the supply valve"))
+    exhaust_valve_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", True, "C_d A_v, exhaust valve"))
     vent_cda_m2: float = field(metadata=_num(0.0, 1e-3, "m^2", False, "C_d A_r of the chamber-B vent"))
     supply_delay_s: float = field(metadata=_num(0.0, 0.1, "s", False, "supply valve response delay"))
     exhaust_delay_s: float = field(metadata=_num(0.0, 0.1, "s", False, "exhaust valve response delay"))
@@ -379,6 +379,11 @@ def _check_consistency(p: ParameterSet) -> None:
     if not _is_multiple(p.sensor.sample_period_s, h):
         raise ParameterError(src, "sensor.sample_period_s",
                              f"must be a multiple of simulation.integration_step_s ({h})")
+    if a.command_timeout_s <= p.sensor.sample_period_s:
+        raise ParameterError(src, "actuator.command_timeout_s",
+                             f"{a.command_timeout_s} s is not longer than the command period "
+                             f"(sensor.sample_period_s, {p.sensor.sample_period_s} s): the "
+                             f"actuator would close its valves between every two commands")
     for i, term in enumerate(p.load.basis):
         if term.kind == "saturating_exp" and term.rate_per_m <= 0:
             raise ParameterError(src, f"load.basis[{i}].rate_per_m",
@@ -607,6 +612,17 @@ def read_yaml(path: Path | str) -> Any:
         raise ParameterError(str(path), "<file>", f"invalid YAML: {exc}") from exc
 
 
+def check_sample_period(params: ParameterSet, cycle_s: float, what: str,
+                        source: str | None = None) -> None:
+    """``sensor.sample_period_s`` must be the bus's sample period ``cycle_s`` [s] (``what``
+    names it): the nodes tick and sample on the bus's, the observer and the plant integrate
+    over the file's; two periods would put every sample off by their difference.
+    ``source``: where the value came from (default: the parameter file)."""
+    if abs(params.sensor.sample_period_s - cycle_s) > 1e-9:
+        raise ParameterError(source or params.source, "sensor.sample_period_s",
+                             f"{params.sensor.sample_period_s} s is not {what} ({cycle_s} s)")
+
+
 def load_parameters(
     path: Path | str | None = None,
     overrides: Mapping[str, Any] | None = None,
@@ -622,6 +638,7 @@ def load_parameters(
         params = dataclasses.replace(params, source=str(path))
         _check_consistency(params)
         return params
+    file_data = copy.deepcopy(data)
     data = merge_overrides(data, overrides, override_source)
     overridden = [key for key, _ in flatten_overrides(overrides)]
     try:
@@ -634,5 +651,14 @@ def load_parameters(
                or k.startswith(exc.key + ".")  # a section the override made up
                for k in overridden):
             raise ParameterError(override_source, exc.key, exc.problem) from None
-        raise
+        # a cross-field check on a key the overrides did not set: theirs too when the file
+        # alone passes it (an integration step of 0.3 ms makes the file's 2 ms valve delay
+        # "not a multiple": the override, not the file, is what to change)
+        try:
+            _check_consistency(build(ParameterSet, file_data, str(path)))
+        except ParameterError:
+            raise exc from None
+        raise ParameterError(override_source, exc.key, f"{exc.problem} (with "
+                             f"{', '.join(overridden)} from {override_source}; the file alone "
+                             f"passes)") from None
     return params

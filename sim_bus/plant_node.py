@@ -26,6 +26,7 @@ from collections.abc import Callable
 
 from ecu.contract import AliveCounterMonitor, BusContract, Frame, FrameError
 from ecu.j1939 import NULL_ADDRESS, J1939Name, pgn_of
+from ecu.params import check_sample_period
 from sim_bus.plant import ClutchPlant
 
 
@@ -48,6 +49,7 @@ class PlantNode:
         self.controller_name: int | None = None  # the NAME the valves follow, once claimed
         self.foreign_valve_frames = 0  # ValveCommand from another source: not applied
         self.period_s = self.position_codec.cycle_s
+        check_sample_period(plant.params, self.period_s, "the DBC's ClutchPosition cycle time")
         self.command_timeout_s = plant.params.actuator.command_timeout_s
         self._valve_monitor = AliveCounterMonitor()
         self.t_origin: float | None = None

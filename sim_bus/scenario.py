@@ -76,7 +76,15 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from ecu.params import ParameterError, ParameterSet, build, flatten_overrides, load_parameters, read_yaml
+from ecu.params import (
+    ParameterError,
+    ParameterSet,
+    build,
+    check_sample_period,
+    flatten_overrides,
+    load_parameters,
+    read_yaml,
+)
 
 
 @dataclass(frozen=True)
@@ -384,15 +392,46 @@ def scenario_parameters(scenario: Scenario, params_file: Path | str | None = Non
                                  "plant effects (set them under plant:)")
     plant = load_parameters(params_file, scenario.plant, f"{scenario.source}: plant")
     ecu = load_parameters(params_file, scenario.ecu, f"{scenario.source}: ecu")
+    from ecu.contract import load_contract
+
+    contract = load_contract()
+    for key, params, overrides in (("plant", plant, scenario.plant), ("ecu", ecu, scenario.ecu)):
+        overridden = {k for k, _ in flatten_overrides(overrides)}
+        check_sample_period(params, contract["ClutchPosition"].cycle_s,
+                            "the DBC's ClutchPosition cycle time",
+                            f"{scenario.source}: {key}" if "sensor.sample_period_s" in overridden
+                            else None)
+    target = next(sig for sig in contract["PositionRequest"].signals
+                  if sig.name == "TargetPosition")
+    for i, p in enumerate(scenario.reference):
+        if p.position_mm > target.maximum:
+            raise ParameterError(scenario.source, f"reference[{i}].position_mm",
+                                 f"{p.position_mm} mm is more than PositionRequest.TargetPosition "
+                                 f"carries ({target.minimum:g}-{target.maximum:g} mm, the DBC)")
     for key, params in (("plant", plant), ("ecu", ecu)):
         stroke_mm = params.actuator.stroke_m * 1e3
         for i, p in enumerate(scenario.reference):
             if p.position_mm > stroke_mm:
                 raise ParameterError(scenario.source, f"reference[{i}].position_mm",
                                      f"{p.position_mm} mm is beyond the {key} stroke ({stroke_mm} mm)")
-    if scenario.observer_initial is not None and \
-            len(scenario.observer_initial.theta) != len(ecu.load.basis):
-        raise ParameterError(scenario.source, "observer_initial.theta",
-                             f"has {len(scenario.observer_initial.theta)} values for "
-                             f"{len(ecu.load.basis)} load basis terms")
+        if scenario.initial_position_mm > stroke_mm:
+            raise ParameterError(scenario.source, "initial_position_mm",
+                                 f"{scenario.initial_position_mm} mm is beyond the {key} stroke "
+                                 f"({stroke_mm} mm)")
+    init = scenario.observer_initial
+    if init is not None:
+        if len(init.theta) != len(ecu.load.basis):
+            raise ParameterError(scenario.source, "observer_initial.theta",
+                                 f"has {len(init.theta)} values for {len(ecu.load.basis)} load "
+                                 f"basis terms")
+        lo, hi = ecu.observer.theta_bounds
+        if not all(lo <= t <= hi for t in init.theta):
+            raise ParameterError(scenario.source, "observer_initial.theta",
+                                 f"{list(init.theta)} must lie within the ECU's "
+                                 f"observer.theta_bounds [{lo:g}, {hi:g}]")
+        d_lo, d_hi = ecu.observer.d_min_n_s_per_m, ecu.observer.d_max_n_s_per_m
+        if not d_lo <= init.D <= d_hi:
+            raise ParameterError(scenario.source, "observer_initial.D",
+                                 f"{init.D:g} N·s/m must lie within the ECU's [observer.d_min, "
+                                 f"observer.d_max] = [{d_lo:g}, {d_hi:g}] N·s/m")
     return plant, ecu

@@ -94,3 +94,44 @@ def test_overrides_apply_and_are_validated() -> None:
         load_parameters(overrides={"nosection.x": 1})
     with pytest.raises(ParameterError, match=r"section\.key=value"):
         parse_override("actuator.mass_kg")
+
+
+def test_a_cross_field_error_an_override_caused_names_the_override() -> None:
+    """An integration step of 0.3 ms makes the file's 2 ms valve delay "not a multiple":
+    the error is on a key the override did not set, but the override is what to change
+    (it once named the untouched default file); an inconsistency of the file's own stays
+    the file's."""
+    with pytest.raises(ParameterError, match=r"^--set: actuator\.supply_delay_s: must be a "
+                       r"multiple of .*\(with simulation\.integration_step_s from --set; the "
+                       r"file alone passes\)"):
+        load_parameters(overrides={"simulation.integration_step_s": 0.0003},
+                        override_source="--set")
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ({"actuator.command_timeout_s": 0.0005},
+     r"actuator\.command_timeout_s: 0\.0005 s is not longer than the command period"),
+    ({"actuator.supply_valve_cda_m2": 0.0}, r"actuator\.supply_valve_cda_m2: 0\.0 m\^2 is out "
+                                             r"of range: must be above 0\.0"),
+    ({"actuator.temperature_k": 1e-9}, r"actuator\.temperature_k: 1e-09 K is out of range: "
+                                        r"must be at least 150\.0"),
+])
+def test_values_that_make_no_physical_sense_are_refused(override: dict[str, float],
+                                                         message: str) -> None:
+    """Accepted before, and each made bad control without saying why (a command timeout
+    shorter than the command period closed the valves between every two commands)."""
+    with pytest.raises(ParameterError, match=message):
+        load_parameters(overrides=override)
+
+
+def test_the_sample_period_must_be_the_buss() -> None:
+    """The nodes tick on the DBC's ClutchPosition cycle, the observer integrates over
+    sensor.sample_period_s: two periods put every sample off by their difference."""
+    from ecu.contract import load_contract
+    from ecu.core import EcuCore
+    from ecu.node import EcuNode
+
+    params = load_parameters(overrides={"sensor.sample_period_s": 0.0015})
+    with pytest.raises(ParameterError, match=r"sensor\.sample_period_s: 0\.0015 s is not the "
+                                             r"DBC's ClutchPosition cycle time \(0\.001 s\)"):
+        EcuNode(EcuCore(params), load_contract())

@@ -97,9 +97,35 @@ def test_bad_plant_override_names_the_scenario(tmp_path: Path) -> None:
     path = write(tmp_path, GOOD + "plant: {actuator: {coulomb_friction_n: -3}}\n")
     with pytest.raises(ParameterError, match=rf"{path}: plant: actuator.coulomb_friction_n: -3.0 N"):
         scenario_parameters(load_scenario(path))
-    path = write(tmp_path, GOOD.replace("position_mm: 5.0", "position_mm: 40.0"))
-    with pytest.raises(ParameterError, match=r"reference\[1\].position_mm: 40.0 mm is beyond"):
+    path = write(tmp_path, GOOD.replace("position_mm: 5.0", "position_mm: 24.0"))
+    with pytest.raises(ParameterError, match=r"reference\[1\].position_mm: 24.0 mm is beyond "
+                                             r"the plant stroke \(20.0 mm\)"):
+        scenario_parameters(dataclasses.replace(load_scenario(path),
+                                                plant={"actuator": {"stroke_m": 0.02}}))
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    # the bus cannot carry it, whatever the stroke of the parameter file (a longer stroke
+    # once passed the scenario check and failed inside the run, naming neither)
+    (GOOD.replace("position_mm: 5.0", "position_mm: 30.0")
+     + "plant: {actuator: {stroke_m: 0.04, volume_b0_m3: 4.9e-4}}\n"
+     + "ecu: {actuator: {stroke_m: 0.04, volume_b0_m3: 4.9e-4}}\n",
+     r"reference\[1\].position_mm: 30.0 mm is more than PositionRequest.TargetPosition carries "
+     r"\(0-25 mm, the DBC\)"),
+    (GOOD + "initial_position_mm: 30.0\n", r"initial_position_mm: 30.0 mm is beyond the plant "
+                                           r"stroke \(25.0 mm\)"),
+    # the observer's projection bounds hold for a scenario's start as for the file's
+    (GOOD + "observer_initial: {theta: [50.0, 9.0], D: 2500}\n",
+     r"observer_initial.theta: \[50.0, 9.0\] must lie within the ECU's observer.theta_bounds"),
+    (GOOD + "observer_initial: {theta: [5.0, 9.0], D: 0.0}\n",
+     r"observer_initial.D: 0 N·s/m must lie within the ECU's \[observer.d_min"),
+])
+def test_values_the_bus_or_the_ecu_cannot_take_name_the_key(tmp_path: Path, edit: str,
+                                                             message: str) -> None:
+    path = write(tmp_path, edit)
+    with pytest.raises(ParameterError, match=message) as info:
         scenario_parameters(load_scenario(path))
+    assert str(path) in str(info.value)
 
 
 def test_run_command_prints_the_table_writes_the_report_and_the_plot(tmp_path: Path) -> None:

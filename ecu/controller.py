@@ -86,6 +86,11 @@ Choices the paper leaves open, and why:
   converged, an air estimate off because the valves are not the model's, friction holding
   or slowing the piston), one 1 ms pulse towards the coasting position's side of the target
   every ``nudge_interval_s``: position feedback with small pulses, whatever the model says.
+  In Ω1, and at rest anywhere: a load estimate far too low (θ̂1 = 0) made w2 content with
+  a piston resting 4 mm short of a 4 mm target, the exhaust it asked for vetoed, and the
+  adaptation, gated by speed, never saw it move (1.6 s to arrive; with θ̂1 ≤ -2 never). The
+  pulses move it, and its motion lets θ̂ adapt (0.43 s, then every step met; 300 runs of
+  the default fleet, seed 2: 32 of 2400 settle times changed, no verdict).
   (Only at rest, as before, a worn actuator whose air estimate was 50 kPa high crept towards
   a 12.9 mm target at 25 mm/s on chamber B's venting and took 380 ms to arrive; 200 runs of
   the default fleet: strict steps failed 7 before, 4 after. A nudge that doubled while the
@@ -388,9 +393,11 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         # p_A <= P_0, loads nothing: never)
         pulse_force = c[kn.AREA_A] * (pulse_in if coast < target else pulse_out) / kn.volume_a(c, x1)
         nudge_due = pulse_force > 0.0 and since * cc[PULSE_S] * cc[STUCK_LOAD_RATE] >= pulse_force
-    if in_omega1 and not supply and not exhaust and abs(coast - target) > hold_exit and nudge_due:
+    if ((in_omega1 or at_rest) and not supply and not exhaust and abs(coast - target) > hold_exit
+            and nudge_due):
         # not going to reach the band although ξ3 ~ 0: the model is off (or friction
-        # holds the piston); position feedback with one small pulse towards the target
+        # holds the piston); position feedback with one small pulse towards the target (at
+        # rest outside Ω1 too: a load estimate far too low leaves w2 content short of it)
         supply = coast < target
         exhaust = not supply
     cs[SINCE_PULSE] = 0.0 if (supply or exhaust) else cs[SINCE_PULSE] + 1.0

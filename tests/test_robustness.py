@@ -175,3 +175,28 @@ def test_in_a_long_hold_the_valves_rest() -> None:
                 busy.append(f"run {index - 1} ({truck}), hold at {point.position_mm} mm: "
                             f"{openings} valve openings in its last second")
     assert not busy, "\n".join(busy)
+
+
+@pytest.mark.parametrize("theta1", (0.0, -1.0))
+def test_from_too_low_a_load_estimate_the_piston_still_reaches_its_targets(
+        theta1: float) -> None:
+    """With θ̂1 = 0 (or below: no clutch spring at all in the design model) w2 stops the
+    supply at a far too low x3*, the exhaust it then asks for would pull the piston away from
+    the target, and the adaptation needs motion: the piston rested 4 mm short of a 4 mm
+    target for 1.6 s (θ̂1 = 0) or for ever (θ̂1 ≤ -2), found by a control-engineer probe.
+    At rest short of the target with the model content, position feedback nudges it on:
+    every step settles, and after the first (which moved θ̂) every one meets the
+    requirement."""
+    from sim_bus.scenario import ObserverInitial, ReferencePoint
+
+    base = load_scenario(SCENARIOS / "fig3-nominal.yaml")
+    scenario = dataclasses.replace(
+        base, duration_s=2.2, observer_initial=ObserverInitial(theta=(theta1, 6.0), D=2500.0),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.2, 4.0), ReferencePoint(1.0, 5.5),
+                   ReferencePoint(1.4, 3.2), ReferencePoint(1.8, 12.0)))
+    plant, ecu = scenario_parameters(scenario)
+    tr = run_cosimulation(scenario, plant, ecu).trace
+    steps = judge_steps(scenario, tr["t_s"], tr["y_m"])
+    assert all(s.settle_s is not None for s in steps), steps
+    assert steps[1].settle_s is not None and steps[1].settle_s < 0.6, steps[1]
+    assert all(s.passed for s in steps[2:]), steps[2:]

@@ -111,7 +111,7 @@ Choices the paper leaves open, and why:
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
   rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
   exceeds hold_exit_m or a new target arrives. In HOLD outside the precise area and off the
-  end stops (``hold_tracks_back_pressure``), 1 ms pulses keep the net air force A_A·p_A -
+  0 mm stop (``hold_tracks_back_pressure``), 1 ms pulses keep the net air force A_A·p_A -
   A_B·p̂_B where it was on entering HOLD, while chamber B, compressed (or expanded) by a long
   stroke, relaxes through its vent: without them the piston slid past the band on the
   relaxing p_B and stuck there against a worn seal for hundreds of ms. For
@@ -287,13 +287,18 @@ def _hold(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, target: float, x1: floa
     still due (counted when commanded) is a whole pulse or more. Only for targets outside
     the precise area, where the long strokes end and chamber B has most to relax, and
     where one pulse (~0.2 mm at 12 mm) is well inside the relaxed 0.5 mm band; inside the
-    area a pulse moves the piston by a good part of the 0.2 mm band. Not at an end stop
-    (a release to 0 mm: B recovering from below P_0 would ask for supply)."""
+    area a pulse moves the piston by a good part of the 0.2 mm band. Not at the 0 mm stop
+    (a release to 0 mm: B recovering from below P_0 would ask for supply). At the far stop
+    the stop holds the piston whatever the balance, but the air a relaxing B leaves behind
+    it would wait for the exhaust at the next release: from 25 mm the piston left the stop
+    ~200 ms after the request, ~40 ms with the tracking."""
     supply = exhaust = False
     precise = cc[PRECISE_LO] <= target <= cc[PRECISE_HI]
-    # at an end stop the stop holds the piston: nothing to keep in balance
-    free = cc[RELAXED_HOLD_EXIT] < target < c[kn.STROKE] - cc[RELAXED_HOLD_EXIT]
-    if cc[HOLD_TRACKS] != 0.0 and not precise and free:
+    # at the 0 mm stop nothing to keep in balance (B recovering from below P_0 would ask for
+    # supply); at the far stop the stop holds the piston too, but the air a relaxing B
+    # leaves behind it would have to be exhausted before a release
+    off_zero = cc[RELAXED_HOLD_EXIT] < target
+    if cc[HOLD_TRACKS] != 0.0 and not precise and off_zero:
         due = kn.volume_a(c, x1) / c[kn.AREA_A] * (back_force(c, p_b) - cs[HOLD_BACK_FORCE])
         pending = due - cs[HOLD_AIR]
         if pending < -cc[DEADBAND] * pulse_out * 2:

@@ -85,6 +85,11 @@ def test_a_request_to_the_end_of_the_stroke_is_held_without_a_fault(seed: int) -
     assert np.all(np.abs(trace["y_hat_m"][at_stop] - 25e-3) < 0.1e-3)
     assert report["steps"][1]["passed"]
     assert report["steps"][2]["settle_s"] is not None  # released: back to 0 mm and held
+    # no air stored behind the stop: while chamber B, compressed by the stroke, relaxes,
+    # HOLD lets out what A_A·p_A - A_B·p_B no longer needs (without it ~200 kPa too much
+    # stayed, and the release waited ~180 ms for the exhaust before the piston moved)
+    left = trace["t_s"][(trace["t_s"] > 0.8) & (trace["y_m"] < 24.5e-3)][0]
+    assert left - 0.8 < 0.08, f"the piston left the stop {left - 0.8:.3f} s after the release"
 
 
 def test_a_fault_the_ecu_latches_fails_a_run_that_injects_none() -> None:

@@ -124,7 +124,7 @@ controller:
   # After a long stroke chamber B, compressed by it, relaxes through its small vent for a
   # few hundred ms (A_B ~ A_A: 10 kPa is ~115 N); with the valves closed in HOLD the piston
   # then slid past the band and stuck there against a worn seal. In HOLD (targets outside
-  # the area, off the end stops) pulses keep A_A p_A - A_B p_B as it was on entering HOLD.
+  # the area, off the 0 mm stop) pulses keep A_A p_A - A_B p_B as it was on entering HOLD.
   # Campaign of 1000 runs (seed 1, default fleet): relaxed steps failed 156 -> 78, strict
   # 19 -> 18; long rising strokes that failed 84 -> 8.
   hold_tracks_back_pressure: true

@@ -74,7 +74,9 @@ Choices the paper leaves open, and why:
 * Detuning: a lightly damped or heavy actuator can fall into a limit cycle, supply and
   exhaust pulses alternating around the target at its mechanical period (~30 ms). Every
   ``detune_reversals`` reversals of the valve direction since the last new target multiply
-  k by ``detune_factor``; a new target restores it. 1 reversal, half a period of a cycle:
+  k by ``detune_factor``; a new target restores it, and so does settling (entering HOLD:
+  the cycle is over; before, each disturbance of one long hold detuned k further, to 1/32
+  after five 4 ms valve kicks, for as long as the target stood). 1 reversal, half a period of a cycle:
   against a stick-slip seal with adiabatic air a cycle with 6 used up a third of the 100 ms
   before its first detuning, and with 2 a hot, heavy truck with adiabatic air still swung
   for 4-8 reversals (the figures are in the parameter file). Factor 0.5: hot
@@ -346,6 +348,9 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         cs[MODE] = _HOLD
         cs[HOLD_BACK_FORCE] = back_force(c, p_b)
         cs[HOLD_AIR] = 0.0
+        # settled: whatever cycle detuned k has ended; the next disturbance starts afresh
+        cs[REVERSALS] = 0.0
+        cs[LAST_DIRECTION] = 0.0
         return False, False, _HOLD, 0.0, x3_ref
 
     x3_s = x3 + committed_supply

@@ -277,8 +277,11 @@ def test_hold_keeps_the_net_air_force_while_chamber_b_relaxes(
     assert all(i <= 201 for i in pulses)  # p̂_B steady from sample 200: nothing more due
 
 
-def test_a_limit_cycle_detunes_the_gain_and_a_new_target_restores_it(
+def test_a_limit_cycle_detunes_the_gain_and_a_new_target_or_settling_restores_it(
         params: ParameterSet) -> None:
+    """Reversals detune k; a new target restores it, and so does settling into HOLD (a
+    long hold's disturbances each detuned k further, to 1/32 after five, until the next
+    target)."""
     c = SwitchedController(params)
     n = params.controller.detune_reversals
     assert c.gain_scale == 1.0
@@ -286,6 +289,13 @@ def test_a_limit_cycle_detunes_the_gain_and_a_new_target_restores_it(
         c(state(3.7 if i % 2 == 0 else 4.3, 4.0))
     assert c.gain_scale == pytest.approx(params.controller.detune_factor ** 2)
     c(state(3.7, 4.5))  # a new target
+    assert c.gain_scale == 1.0
+    for i in range(2 * n + 1):
+        c(state(4.2 if i % 2 == 0 else 4.8, 4.5))
+    assert c.gain_scale < 1.0
+    assert c(state(4.5, 4.5)).mode == Mode.HOLD  # settled: at the target, at rest
+    assert c.gain_scale == 1.0
+    c(state(4.8, 4.5))  # a disturbance: control resumes with the full gain
     assert c.gain_scale == 1.0
 
 

@@ -34,7 +34,7 @@ from ecu.busconfig import (
     open_bus,
     resolved_config,
 )
-from ecu.cliconfig import config_argv, number
+from ecu.cliconfig import config_argv, number, option_source
 from ecu.contract import ContractError, load_contract
 from ecu.core import EcuCore, Feedback, warm_up
 from ecu.j1939 import J1939Node
@@ -104,9 +104,10 @@ PARAMETER_OPTIONS = (("--watchdog-ms", "watchdog_ms", "safety.watchdog_s", 1e-3)
                       None))
 
 
-def load_with_options(args: argparse.Namespace) -> ParameterSet:
+def load_with_options(args: argparse.Namespace, argv: Sequence[str] = ()) -> ParameterSet:
     """The parameter file with the ``--set`` overrides, then the options of
-    ``PARAMETER_OPTIONS``; a value out of its key's range is an error naming the option."""
+    ``PARAMETER_OPTIONS``; a value out of its key's range is an error naming where the option
+    came from (``argv``: the command line; else its variable or the config file)."""
     overrides = dict(parse_override(s) for s in args.set)
     options: dict[str, tuple[str, object]] = {}
     for option, dest, key, factor in PARAMETER_OPTIONS:
@@ -121,21 +122,23 @@ def load_with_options(args: argparse.Namespace) -> ParameterSet:
             option, given = options[exc.key]
             # the key's message is in the key's unit (s): say what the option was given too
             given_as = f" (given as {option} {given} ms)" if isinstance(given, float) else ""
-            raise ParameterError(option, exc.key, exc.problem + given_as) from None
+            raise ParameterError(option_source(option[2:], argv), exc.key,
+                                 exc.problem + given_as) from None
         raise
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
     try:
-        args = parser.parse_args(config_argv(parser, sys.argv[1:] if argv is None else argv))
+        args = parser.parse_args(config_argv(parser, argv))
     except ParameterError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     configure_logging(args.log_level, "ecu")
     notifier = SdNotifier()
     try:
-        params = load_with_options(args)
+        params = load_with_options(args, argv)
         contract = load_contract()
         check_sample_period(params, contract["ClutchPosition"].cycle_s,
                             "the DBC's ClutchPosition cycle time",

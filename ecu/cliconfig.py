@@ -143,6 +143,25 @@ def config_argv(parser: argparse.ArgumentParser, argv: Sequence[str],
     return front + cleaned
 
 
+def option_source(option: str, argv: Sequence[str], env: Mapping[str, str] | None = None
+                  ) -> str:
+    """Where the value of ``--option`` came from, as an error should name it: the option on
+    the command line (which wins), else its ``CLUTCH_ECU_...`` variable, else the key in the
+    ``--config`` file (or ``$CLUTCH_ECU_CONFIG``'s)."""
+    env = os.environ if env is None else env
+    flag = "--" + option
+    if any(a == flag or a.startswith(flag + "=") for a in argv):
+        return flag
+    variable = ENV_PREFIX + option.replace("-", "_").upper()
+    if variable in env:
+        return variable
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config")
+    known, _ = pre.parse_known_args(argv)
+    path = known.config or env.get(CONFIG_ENV)
+    return f"{path}: {option}" if path else flag
+
+
 def number(kind: type[int] | type[float], lo: float | None = None, hi: float | None = None,
            lo_open: bool = False) -> Callable[[str], Any]:
     """An argparse ``type``: ``kind`` within [lo, hi] (``lo_open``: lo excluded); argparse

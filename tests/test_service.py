@@ -149,6 +149,31 @@ def test_options_come_from_the_file_then_the_environment_then_the_command_line(
         config_argv(parser, [], {"CLUTCH_ECU_ON_REQUEST_TIMEOUT": "maybe"})
 
 
+def test_a_timeout_out_of_range_names_where_it_was_set(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """--watchdog-ms 0 is refused naming what the operator wrote: the option, the
+    CLUTCH_ECU_ variable or the config file's key (a variable's value was blamed on the
+    option, which nobody had typed)."""
+    from ecu.__main__ import build_parser, load_with_options
+
+    parser = build_parser()
+    config = tmp_path / "ecu.yaml"
+    config.write_text("watchdog-ms: 0\n")
+    for name in [k for k in os.environ if k.startswith("CLUTCH_ECU_")]:
+        monkeypatch.delenv(name)
+    cases = (([], {"CLUTCH_ECU_WATCHDOG_MS": "0"}, "CLUTCH_ECU_WATCHDOG_MS"),
+             (["--config", str(config)], {}, f"{config}: watchdog-ms"),
+             (["--watchdog-ms", "0"], {"CLUTCH_ECU_WATCHDOG_MS": "5"}, "--watchdog-ms"))
+    for argv, env, where in cases:
+        with monkeypatch.context() as m:
+            for name, value in env.items():
+                m.setenv(name, value)
+            args = parser.parse_args(config_argv(parser, argv))
+            with pytest.raises(ParameterError, match=r"safety\.watchdog_s") as info:
+                load_with_options(args, argv)
+        assert str(info.value).startswith(f"{where}: safety.watchdog_s: "), str(info.value)
+
+
 def test_under_journald_log_lines_carry_a_priority_and_no_timestamp_of_their_own() -> None:
     env = dict(os.environ, JOURNAL_STREAM="8:12345")
     out = subprocess.run([PYTHON, "-m", "ecu", "-i", "virtual", "-c", "jd", "--duration", "0.2",

@@ -407,8 +407,8 @@ class EcuNode:
                 if not out:
                     out.append(self._closed(t_s, Mode.FAULT))
         self.dm1.observe(t_s, self.fault_flags(), self.latched)  # before the status clears events
-        if self.dm1.due(t_s):
-            out.append(self.dm1_frame(t_s))
+        if self.dm1.due(t_s) and self.address_ok:  # not while the claim is pending: the
+            out.append(self.dm1_frame(t_s))          # layer would swallow it, due in 1 s
         elapsed = t_s - self.t_origin + 1e-9
         if elapsed >= self._next_status * self.status_period_s:
             out.append(self.status_frame())

@@ -119,7 +119,9 @@ class FaultSpec:
 
     t_s: float = field(metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
     kind: str = field(metadata={"choices": FAULT_KINDS})
-    duration_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
+    # above 0: an empty fault injects nothing, yet would un-judge the step it falls in
+    duration_s: float | None = field(default=None, metadata={
+        "lo": 0.0, "hi": 1e5, "unit": "s", "lo_open": True})
     message: str | None = None
     signal: str | None = None
     value: float | None = field(default=None, metadata={"lo": -1e9, "hi": 1e9})

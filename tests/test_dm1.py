@@ -148,6 +148,17 @@ def test_two_faults_at_once_go_out_as_a_bam_that_a_client_reassembles() -> None:
     assert DB.decode_message("DM1", payload, allow_truncated=False)["RedStopLampStatus"] == 1
 
 
+def test_the_first_dm1_goes_out_once_the_address_claim_stands() -> None:
+    """At t = 0 the claim is still pending and the J1939 layer sends nothing: the first DM1
+    waits for the claim (it was built then, swallowed, counted as sent and the next one
+    not due for a second), then one a second."""
+    result = simulate(ROOT / "scenarios" / "fig3-nominal.yaml")
+    seen = dm1s(result)
+    assert seen and seen[0][0] < 0.01, seen[:2]
+    assert [round(t) for t, _ in seen[1:]] == [1]
+    assert result.ecu_node.counters.dm1_sent == len(seen)
+
+
 def test_dm1_every_second_and_empty_again_a_second_after_a_fault_has_gone() -> None:
     result = simulate(ROOT / "scenarios" / "faults" / "drop-position.yaml", duration_s=3.2)
     seen = dm1s(result)

@@ -27,7 +27,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Protocol
 
@@ -55,6 +55,23 @@ class Node(Protocol):
     def on_tick(self, t_s: float) -> list[Frame]: ...  # t_s: the tick's deadline
 
     def on_stop(self, t_s: float) -> list[Frame]: ...
+
+
+def superseded(received: Sequence[tuple[float, int]], now: float, period: float) -> list[bool]:
+    """Which of the frames a node could not read in time are superseded: ``received`` holds
+    each frame's (receive time, identifier) in bus order, ``now`` and ``period`` are in the
+    same unit. A frame is superseded when it waited longer than a sample period and a later
+    frame of its identifier waits too, as in a CAN controller's receive mailbox, which keeps
+    an identifier's newest frame: after a stall the node reads the newest sample, not every
+    stale one (answering each put a burst of ~150 valve commands for old samples on the bus
+    after a 150 ms stall, moving the piston 1.3 mm and holding the requests off the bus).
+    Frames that are fresh, or the last of their identifier, are read; a request and a claim
+    of another identifier are never lost."""
+    last_of: dict[int, int] = {}
+    for i, (_, frame_id) in enumerate(received):
+        last_of[frame_id] = i
+    return [now - t > period and last_of[frame_id] != i
+            for i, (t, frame_id) in enumerate(received)]
 
 
 def epoch_offset(now_s: float, grid_s: float = 1e-4) -> float:
@@ -96,6 +113,9 @@ class RunnerSummary:
     frames_before_start: int = 0
     #: remote (RTR) frames: they carry no data, no node here answers one; ignored
     remote_frames: int = 0
+    #: frames that waited longer than a period and had a newer one of their identifier
+    #: waiting too (after a stall): not handled (``superseded``)
+    frames_superseded: int = 0
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready: a figure the run could not measure (no latency of a node that
@@ -116,7 +136,8 @@ class RunnerSummary:
                 f"({'real-time priority' if self.realtime else 'ordinary scheduling'})\n"
                 f"  bus: {self.frames_in} frames in, {self.frames_out} out, {self.error_frames} "
                 f"error frames, {self.remote_frames} remote frames, {self.frames_before_start} "
-                f"dropped as queued before the start, {self.rx_errors} receive errors, "
+                f"dropped as queued before the start, {self.frames_superseded} superseded, "
+                f"{self.rx_errors} receive errors, "
                 f"{self.tx_failures} failed sends ({self.tx_dropped} frames dropped), state "
                 f"{self.bus_state}")
 
@@ -144,6 +165,7 @@ class WallClockRunner:
         self.error_frames = 0
         self.remote_frames = 0
         self.frames_before_start = 0
+        self.frames_superseded = 0
         self.rx_errors = 0
         self.tx_failures = 0
         self.tx_dropped = 0
@@ -231,14 +253,27 @@ class WallClockRunner:
             self.frames_before_start += 1
 
     def _drain(self) -> None:
-        """Hand over the frames that are already waiting (bounded)."""
+        """Hand over the frames that are already waiting (bounded), less those superseded
+        by a newer frame of their identifier after waiting longer than a period (a stall)."""
+        waiting: list[can.Message] = []
         for _ in range(self.drain_max):
             msg = self._recv(0.0)
             if msg is None:
-                return
-            self._handle(msg)
+                break
+            waiting.append(msg)
+        if not waiting:
+            return
+        now = self.clock.now()
+        stamps = [self._receive_time(m, now) for m in waiting]
+        skip = superseded([(t, m.arbitration_id) for t, m in zip(stamps, waiting, strict=True)],
+                          now, self.period_s)
+        for msg, t_rx, stale in zip(waiting, stamps, skip, strict=True):
+            if stale:
+                self.frames_superseded += 1
+            else:
+                self._handle(msg, t_rx)
 
-    def _handle(self, msg: can.Message) -> None:
+    def _handle(self, msg: can.Message, t_rx: float | None = None) -> None:
         if msg.is_error_frame:
             self.error_frames += 1
             return
@@ -247,7 +282,7 @@ class WallClockRunner:
             return
         self.frames_in += 1
         now = self.clock.now()
-        t_rx = self._receive_time(msg, now)
+        t_rx = self._receive_time(msg, now) if t_rx is None else t_rx
         answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx, now)
         if answers:
             self._send_all(answers)
@@ -312,4 +347,4 @@ class WallClockRunner:
             lateness_p50_us=l50, lateness_p99_us=l99, lateness_p999_us=l999,
             lateness_max_us=self.lateness.maximum * 1e6, realtime=self.realtime,
             bus_error=self.bus_error, frames_before_start=self.frames_before_start,
-            remote_frames=self.remote_frames)
+            remote_frames=self.remote_frames, frames_superseded=self.frames_superseded)

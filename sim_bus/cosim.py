@@ -31,7 +31,7 @@ from ecu.core import EcuCore, Feedback
 from ecu.j1939 import J1939Config, J1939Node, default_config
 from ecu.node import EcuNode
 from ecu.params import ParameterSet
-from ecu.runner import Node
+from ecu.runner import Node, superseded
 from sim_bus import plant_kernels as pk
 from sim_bus.driver import ScenarioDriver
 from sim_bus.faults import FaultInjector
@@ -121,8 +121,10 @@ class CoSimulation:
     ``ScenarioDriver``): each ticks on its own period at t = k·period (integer ns), and
     gets every frame of the others at the end of its time on the wire. A stalled node
     processes nothing: frames to it wait (and keep their receive times), and at the end of
-    the stall it gets them and the ticks of the deadlines then at most two periods old (the
-    older ones skipped, never a burst), as from the wall-clock runner.
+    the stall it gets them, less those superseded by a newer frame of their identifier
+    (``ecu.runner.superseded``: the newest sample, not every stale one), and the ticks of
+    the deadlines then at most two periods old (the older ones skipped, never a burst), as
+    from the wall-clock runner.
 
     ``j1939``: the J1939 identity of "ecu" and "actuator" (default: the DBC's addresses and
     ``ecu.j1939.DEFAULT_NAMES``). ``extra_nodes``: more nodes on the bus by name (a second
@@ -166,6 +168,7 @@ class CoSimulation:
         self.next_tick = dict.fromkeys(self.nodes, 0)
         self.held: dict[str, list[tuple[int, int, bytes]]] = {name: [] for name in self.nodes}
         self.late_deadlines: dict[str, list[int]] = {}  # a stalled node's deadlines at wake-up
+        self.superseded: dict[str, int] = {}  # frames a stalled node never read (newer ones came)
         self.delayed: list[tuple[int, int, str, int, bytes]] = []
         self.stuck_changes = [round(t * NS) for t in self.injector.change_times()]
         self.now_ns = 0       # every event before this time has been processed
@@ -270,9 +273,15 @@ class CoSimulation:
                     latest = wake // period * period
                     self.late_deadlines[name] = [d for d in (latest - period, latest) if d >= t]
                     continue
-                for t_rx, frame_id, data in held[name]:
-                    send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
-                held[name].clear()
+                waiting = held[name]  # what a stall kept from the node (usually nothing)
+                if waiting:
+                    skip = superseded([(t_rx, i) for t_rx, i, _ in waiting], t, period)
+                    for (t_rx, frame_id, data), stale in zip(waiting, skip, strict=True):
+                        if stale:  # a newer frame of its identifier waits too: never read
+                            self.superseded[name] = self.superseded.get(name, 0) + 1
+                            continue
+                        send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
+                    waiting.clear()
                 deadlines = self.late_deadlines.pop(name, None) or [t]
                 for deadline in deadlines:  # each tick with its deadline's time
                     send(name, node.on_tick(deadline / NS), t)

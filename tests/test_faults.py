@@ -168,6 +168,43 @@ def test_a_stalled_ecu_is_cut_off_by_the_actuator_command_timeout() -> None:
     assert result.plant_node.command_timeouts >= 1
 
 
+@pytest.mark.parametrize("stall_s", (0.15, 0.3))
+def test_after_a_stall_the_ecu_reads_the_newest_sample_not_every_stale_one(
+        stall_s: float) -> None:
+    """An ECU stalled at a 4.5 mm hold wakes to ~stall_s/1 ms queued position samples. It
+    answers the newest, as a CAN controller's mailbox keeps an identifier's newest frame
+    (answering each put ~150 valve commands on the bus at once after 150 ms: the piston
+    fell from 4.7 to 3.4 mm; after 300 ms the burst held the requests off the bus for
+    120 ms, and the ECU timed the requests out and disarmed itself; a test-engineer probe)."""
+    base = load_scenario(FAULT_DIR / "stall-ecu.yaml")
+    scenario = dataclasses.replace(
+        base, duration_s=1.0, seed=3, reference=(ReferencePoint(0.0, 0.0),
+                                                 ReferencePoint(0.1, 4.5)),
+        faults=(FaultSpec(t_s=0.3, kind="stall", node="ecu", duration_s=stall_s),), expect=())
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu, record_frames=True)
+    wake = 0.3 + stall_s
+    valve_id = result.ecu_node.valve_codec.frame_id
+    burst = [t for t, sender, i, _ in result.frames
+             if sender == "ecu" and i == valve_id and wake <= t < wake + 0.01]
+    assert len(burst) <= 12, f"{len(burst)} ValveCommands in the 10 ms after the stall"
+    t, y = result.trace["t_s"], result.trace["y_m"]
+    after = (t >= wake) & (t < wake + 0.15)
+    assert np.all(np.abs(y[after] - 4.5e-3) < 0.5e-3), (y[after].min(), y[after].max())
+    assert result.ecu_node.counters.request_timeouts == 0
+    assert result.ecu_node.armed
+
+
+def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:
+    from ecu.runner import superseded
+
+    waiting = [(0.0, 7), (0.001, 9), (0.002, 7), (0.0095, 7), (0.0098, 9), (0.0099, 7)]
+    # at 10 ms, period 1 ms: 7 at 0, 2 and 9.5 ms are superseded by 7 at 9.9 ms... except
+    # 9.5 ms, which is fresh; 9 at 1 ms by 9 at 9.8 ms
+    assert superseded(waiting, 0.010, 0.001) == [True, True, True, False, False, False]
+    assert superseded([(0.0, 1), (0.0, 2)], 0.010, 0.001) == [False, False]  # each the last
+
+
 def test_a_stuck_supply_is_detected_in_virtual_time_only_when_stuck() -> None:
     scenario = load_scenario(FAULT_DIR / "stuck-supply.yaml")
     plant, ecu = scenario_parameters(scenario)

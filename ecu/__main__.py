@@ -120,8 +120,8 @@ def load_with_options(args: argparse.Namespace, argv: Sequence[str] = ()) -> Par
     except ParameterError as exc:
         if exc.key in options:
             option, given = options[exc.key]
-            # the key's message is in the key's unit (s): say what the option was given too
-            given_as = f" (given as {option} {given} ms)" if isinstance(given, float) else ""
+            # the key's message is in the key's unit (s): say what was given too
+            given_as = f" (given: {given} ms)" if isinstance(given, float) else ""
             raise ParameterError(option_source(option[2:], argv), exc.key,
                                  exc.problem + given_as) from None
         raise
@@ -142,8 +142,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         contract = load_contract()
         check_sample_period(params, contract["ClutchPosition"].cycle_s,
                             "the DBC's ClutchPosition cycle time",
-                            "--set" if any(s.startswith("sensor.sample_period_s=")
-                                           for s in args.set) else None)
+                            "--set" if "sensor.sample_period_s" in dict(
+                                parse_override(s) for s in args.set) else None)
         identity = j1939_config(args, contract, "ecu")
         config = resolved_config(args)
         uses = {"production"} | ({"optional"} if args.feedback == "pressure_sensor" else set())

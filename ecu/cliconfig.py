@@ -150,7 +150,9 @@ def option_source(option: str, argv: Sequence[str], env: Mapping[str, str] | Non
     ``--config`` file (or ``$CLUTCH_ECU_CONFIG``'s)."""
     env = os.environ if env is None else env
     flag = "--" + option
-    if any(a == flag or a.startswith(flag + "=") for a in argv):
+    # as argparse reads it: the flag, --flag=value, or an abbreviation of it
+    given = [a.split("=", 1)[0] for a in argv if a.startswith("--") and len(a) > 2]
+    if any(flag.startswith(a) for a in given):
         return flag
     variable = ENV_PREFIX + option.replace("-", "_").upper()
     if variable in env:

@@ -24,6 +24,7 @@ or the tick (with the time) to the node, send what comes back.
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import time
@@ -72,6 +73,14 @@ def superseded(received: Sequence[tuple[float, int]], now: float, period: float)
         last_of[frame_id] = i
     return [now - t > period and last_of[frame_id] != i
             for i, (t, frame_id) in enumerate(received)]
+
+
+def connection_gone(exc: BaseException) -> bool:
+    """A failure that says the bus itself is gone (the hub's socket closed, the interface
+    down), not a moment's trouble (a full transmit queue: alone on a CAN bus nobody
+    acknowledges, and the node waits for its partner)."""
+    return isinstance(exc, ConnectionError) or getattr(exc, "errno", None) in (
+        errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF)
 
 
 def epoch_offset(now_s: float, grid_s: float = 1e-4) -> float:
@@ -172,6 +181,7 @@ class WallClockRunner:
         self.stop_requested = False
         self.bus_error: str | None = None
         self._failing_since: float | None = None
+        self._connection_gone = False  # the last failure said the bus itself is gone
         self._epoch_offset = epoch_offset(self.clock.now())
         self._t0 = self.clock.now()
         self._transmit_failed: Callable[[int], None] | None = getattr(node, "transmit_failed", None)
@@ -224,7 +234,12 @@ class WallClockRunner:
                 continue
             msg = self._recv(max(deadline - t - self.clock.spin_s, 0.0))
             if msg is not None:
-                self._handle(msg)
+                t = now()
+                t_rx = self._receive_time(msg, t)
+                if t - t_rx <= period:
+                    self._handle(msg, t_rx)  # the usual case: a fresh frame, answered at once
+                else:  # a stale frame: others came with it (the process was held up)
+                    self._handle_batch([msg])
             elif self.clock.spin_s:
                 self.clock.sleep_until(min(deadline, now() + 50e-6))
 
@@ -236,8 +251,12 @@ class WallClockRunner:
             self._trouble(exc)
             time.sleep(min(self.period_s, 0.001))  # no busy loop on a failing bus
             return None
-        if msg is not None:  # a frame came: the bus works (a receive that times out says
-            self._failing_since = None  # nothing: with the hub gone socketcand's just do)
+        # a frame came: the bus works; a receive that times out also shows the interface
+        # alive, unless the last failure said the connection is gone (with the hub gone
+        # socketcand's receives just time out while every send breaks its pipe)
+        if msg is not None or not self._connection_gone:
+            self._failing_since = None
+            self._connection_gone = False
         return msg
 
     def _drop_waiting(self, limit: int = 100_000) -> None:
@@ -253,9 +272,13 @@ class WallClockRunner:
             self.frames_before_start += 1
 
     def _drain(self) -> None:
-        """Hand over the frames that are already waiting (bounded), less those superseded
-        by a newer frame of their identifier after waiting longer than a period (a stall)."""
-        waiting: list[can.Message] = []
+        """Hand over the frames that are already waiting (bounded)."""
+        self._handle_batch([])
+
+    def _handle_batch(self, waiting: list[can.Message]) -> None:
+        """``waiting`` and the frames already queued behind them (bounded), less those
+        superseded by a newer frame of their identifier after waiting longer than a period
+        (after a stall: ``superseded``)."""
         for _ in range(self.drain_max):
             msg = self._recv(0.0)
             if msg is None:
@@ -280,9 +303,12 @@ class WallClockRunner:
         if msg.is_remote_frame:  # no data: not a frame of the contract with a bad length
             self.remote_frames += 1
             return
-        self.frames_in += 1
         now = self.clock.now()
         t_rx = self._receive_time(msg, now) if t_rx is None else t_rx
+        if t_rx < self._t0:  # sent before this node joined the bus (a hub delivers a new
+            self.frames_before_start += 1  # client's first frames late, with their stamps)
+            return
+        self.frames_in += 1
         answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx, now)
         if answers:
             self._send_all(answers)
@@ -324,6 +350,7 @@ class WallClockRunner:
     def _trouble(self, exc: Exception) -> None:
         """A failed send or receive: the bus is lost once failures last ``bus_lost_s``."""
         now = self.clock.now()
+        self._connection_gone = connection_gone(exc)
         if self._failing_since is None:
             self._failing_since = now
             log.warning("bus error: %s: %s", type(exc).__name__, exc)

@@ -265,8 +265,9 @@ def cmd_shadow(args: argparse.Namespace) -> int:
     if args.plot:
         write_shadow_plot(report, messages, args.plot)
         print(f"plot: {args.plot}")
-    if args.min_agreement is not None and (report["agreement_pct"] or 0.0) < args.min_agreement:
-        if report["agreement_pct"] is None:  # nothing to agree on: no gate passed
+    pct = report["agreement_pct"]
+    if args.min_agreement is not None and (pct is None or pct < args.min_agreement):
+        if pct is None:  # nothing to agree on: no gate passed, not even --min-agreement 0
             print("shadow: no recorded ValveCommand followed a replayed ClutchPosition: "
                   "nothing was compared, --min-agreement fails", file=sys.stderr)
         return 1

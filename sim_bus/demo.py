@@ -98,13 +98,18 @@ def format_jitter(j: dict[str, float]) -> str:
             f"max {j['max_us']:.0f} us")
 
 
+def _us(value: float | None) -> str:
+    """A figure of the summary JSON in whole µs; n/a where the run could not measure it."""
+    return "n/a" if value is None else f"{value:.0f}"
+
+
 def format_timing(ecu: dict[str, Any], plant: dict[str, Any]) -> str:
     er, en, pr, pn = ecu["runner"], ecu["node"], plant["runner"], plant["node"]
-    return (f"timing: ECU rx -> tx p50 {er['latency_p50_us']:.0f} us, p99 "
-            f"{er['latency_p99_us']:.0f} us; ECU ticks late p99.9 {er['lateness_p999_us']:.0f} us, "
+    return (f"timing: ECU rx -> tx p50 {_us(er['latency_p50_us'])} us, p99 "
+            f"{_us(er['latency_p99_us'])} us; ECU ticks late p99.9 {_us(er['lateness_p999_us'])} us, "
             f"{er['missed_deadlines']} missed deadlines, {en['watchdog_trips']} watchdog trips, "
             f"{sum(en['lost_frames'].values())} position frames lost; plant ticks late p99.9 "
-            f"{pr['lateness_p999_us']:.0f} us, {pn['skipped_samples']} sample slots skipped, "
+            f"{_us(pr['lateness_p999_us'])} us, {pn['skipped_samples']} sample slots skipped, "
             f"{pn['command_timeouts']} command timeouts")
 
 

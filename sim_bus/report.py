@@ -22,16 +22,20 @@ Expectations (``sim_bus.scenario``) are judged from the bus record of the scenar
 trace; each gets ``passed`` and what was seen.
 
 ECU faults (``ecu_faults``): the fault flags the ClutchECUStatus frames carried, each with
-the time it was first seen. In a scenario that injects no fault, a fault the ECU latches
-(``ecu.safety.LATCHING_FAULTS``: a diverged estimate, not following, an internal error, a
-lost address, a request timeout, an implausible position) is ``unexpected``: the run fails,
-whatever the steps did (a fault that disarmed the ECU after the last step was judged would
-pass otherwise). A timeout or a bad frame alone (on a loaded machine a late sample trips
-the 3 ms watchdog) is reported, not failed. Where faults are injected, the expectations
-judge what the ECU reports.
+the time it was first seen. In a scenario that injects no fault, a flag of a kind the ECU
+latches (``ecu.safety.LATCHING_FAULTS``: a diverged estimate, not following, an internal
+error, a lost address, a request timeout, an implausible position) seen once the ECU was
+armed in this run is ``unexpected``: the run fails, whatever the steps did (a fault that
+disarmed the ECU after the last step was judged would pass otherwise). Flags before the
+arming (a latch left by an earlier run in an ECU process, the wait for the first request),
+a watchdog trip or a bad frame alone (on a loaded machine a late sample trips the 3 ms
+watchdog) are reported, not failed. Where faults are injected, the expectations judge what
+the ECU reports.
 
-The run passes when every judged step and every expectation passes and no fault is
-unexpected.
+The run passes when every judged step and every expectation passes, no fault is
+unexpected, and something was judged (``judged``: the judged steps that move the target,
+and the expectations; a run that judged nothing, such as a rig's report before any step's
+limit has come, fails saying so).
 
 Observer figures: ``pA_rms_error_kPa``, the RMS of p̂_A - p_A from the second step that
 moves the piston (the first has excited the observer) to the last request;
@@ -54,6 +58,7 @@ from sim_bus.driver import BusRecord
 from sim_bus.scenario import MODE_NAMES, ReferencePoint, Scenario
 
 SS_WINDOW_S = 0.020
+ARMED_MODES = tuple(MODE_NAMES.index(m) for m in ("Hold", "W1", "W2"))  # status Mode values
 
 
 @dataclass(frozen=True)
@@ -205,13 +210,22 @@ def _finite_or_none(value: float, digits: int) -> float | None:
 
 def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
     """The fault flags the ECU's status frames carried: ``seen`` {name: first time [s]},
-    and ``unexpected``, the latching ones of a scenario that injects no fault."""
+    and ``unexpected``: in a scenario that injects no fault, the latching ones
+    (``LATCHING_FAULTS``) seen after the ECU was armed in this run (a status with Mode Hold,
+    W1 or W2). Before that, a flag may come from before the run (a latch an earlier run
+    left in an ECU process, cleared by this run's arming edge) or from the wait for the
+    first request (REQUEST_TIMEOUT is flagged, not latched, while none has come)."""
     seen: dict[str, float] = {}
-    for t_s, _mode, flags in record.status:
+    after_arming: set[str] = set()
+    armed = False
+    for t_s, mode, flags in record.status:
+        armed = armed or mode in ARMED_MODES
         for name in fault_names(flags):
             seen.setdefault(name, round(t_s, 4))
+            if armed:
+                after_arming.add(name)
     latching = set(fault_names(LATCHING_FAULTS))
-    unexpected = [] if scenario.faults else [n for n in seen if n in latching]
+    unexpected = [] if scenario.faults else [n for n in seen if n in after_arming & latching]
     return {"seen": seen, "unexpected": unexpected}
 
 
@@ -223,12 +237,18 @@ def build_report(scenario: Scenario, trace: dict[str, np.ndarray], wall_s: float
     failed_steps = sum(1 for s in steps if s.judged and not s.passed)
     failed_expectations = sum(1 for e in expectations if not e["passed"])
     faults = ecu_faults(scenario, record)
+    # a run that judged nothing did not pass (a rig asked for its report 0.2 s into a 12 mm
+    # step, whose 0.3 s limit had not come: not judged, and "passed" would say nothing); a
+    # rest that moves no target is met by standing still and does not count
+    judged = sum(1 for s in steps if s.judged and s.target_mm != s.from_mm) + len(expectations)
     return {
         "scenario": scenario.name,
         "source": scenario.source,
         "seed": scenario.seed,
         "feedback": scenario.feedback,
-        "passed": failed_steps == 0 and failed_expectations == 0 and not faults["unexpected"],
+        "passed": (failed_steps == 0 and failed_expectations == 0 and not faults["unexpected"]
+                   and judged > 0),
+        "judged": judged,
         "failed_steps": failed_steps,
         "failed_expectations": failed_expectations,
         "steps": [asdict(s) for s in steps],
@@ -275,6 +295,8 @@ def format_table(report: dict[str, Any]) -> str:
                  f"({tm['speed_x_real_time']}x real time)")
     unexpected = report["ecu_faults"]["unexpected"]
     lines.append("PASSED" if report["passed"] else
+                 "FAILED: nothing was judged (no judged step, no expectation)"
+                 if not report["judged"] else
                  f"FAILED: {report['failed_steps']} steps and {report['failed_expectations']} "
                  f"expectations not met" + (f"; the ECU latched {', '.join(unexpected)}"
                                             if unexpected else ""))

@@ -86,7 +86,7 @@ def test_the_ecus_timeout_options_are_parameters_with_their_ranges() -> None:
         out = run("ecu", "-i", "virtual", "-c", "cli-test", option, value, "--duration", "0.2")
         assert out.returncode == 2
         assert f"error: {option}: {key}: " in out.stderr and "out of range" in out.stderr
-        assert f"(given as {option} {float(value)} ms)" in out.stderr  # the key's unit is s
+        assert f"(given: {float(value)} ms)" in out.stderr  # the key's unit is s
 
 
 def test_an_override_that_is_not_yaml_is_an_error_naming_it() -> None:

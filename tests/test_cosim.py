@@ -93,10 +93,11 @@ def test_a_request_to_the_end_of_the_stroke_is_held_without_a_fault(seed: int) -
 
 
 def test_a_fault_the_ecu_latches_fails_a_run_that_injects_none() -> None:
-    """The run's verdict also reads the ECU's status frames: a latching fault in a
-    fault-free scenario fails it (steps may all pass when the fault comes after the last
-    was judged); a watchdog trip alone (a late sample on a loaded machine) is reported but
-    does not; where faults are injected the expectations judge."""
+    """The run's verdict also reads the ECU's status frames: a latching fault seen after the
+    arming in a fault-free scenario fails it (steps may all pass when the fault comes after
+    the last was judged); a watchdog trip alone (a late sample on a loaded machine), or a
+    flag from before the arming, is reported but does not; where faults are injected the
+    expectations judge."""
     from ecu.safety import Fault
     from sim_bus.driver import BusRecord
     from sim_bus.scenario import FaultSpec
@@ -116,6 +117,14 @@ def test_a_fault_the_ecu_latches_fails_a_run_that_injects_none() -> None:
     assert diverged["ecu_faults"]["unexpected"] == ["ESTIMATE_DIVERGED"]
     late = build_report(scenario, result.trace, 1.0, with_flags(Fault.POSITION_TIMEOUT))
     assert late["passed"] and "POSITION_TIMEOUT" in late["ecu_faults"]["seen"]
+    # before this run armed the ECU: a latch an earlier run left in an ECU process, or the
+    # wait for the first request, is reported, not failed
+    left_over = BusRecord(valves=clean.valves, status=[(0.0, 5, int(Fault.REQUEST_TIMEOUT)),
+                                                       *clean.status],
+                          requests_sent=clean.requests_sent)
+    carried = build_report(scenario, result.trace, 1.0, left_over)
+    assert carried["passed"] and carried["ecu_faults"]["unexpected"] == []
+    assert carried["ecu_faults"]["seen"] == {"REQUEST_TIMEOUT": 0.0}
     faulted = replace(scenario, faults=(FaultSpec(t_s=1.0, kind="stall", node="ecu",
                                                   duration_s=0.01),))
     assert build_report(faulted, result.trace, 1.0, with_flags(Fault.NOT_FOLLOWING)

@@ -12,7 +12,7 @@ import logging
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import can
 import pytest
@@ -51,6 +51,7 @@ def ecu(params: ParameterSet, contract: BusContract) -> Iterator[Running]:
     node = EcuNode(EcuCore(params), contract)
     running = Running(WallClockRunner(ecu_bus, node), node, tester)
     running.thread.start()
+    wait_for_ticks(running.runner)  # frames sent before a node's start are not for it
     yield running
     running.runner.stop_requested = True
     running.thread.join(10)
@@ -86,7 +87,8 @@ def receive(bus: can.BusABC, contract: BusContract, name: str,
 def test_each_position_frame_is_answered_with_valves(ecu: Running, contract: BusContract) -> None:
     """Five samples, each answered (the ECU's valve frames: one per sample, and the
     watchdog's closed frames whenever no sample came for 3 ms, which on a loaded machine
-    interleave): the supply opens towards 5 mm, one alive-counter sequence throughout."""
+    interleave; a sample already superseded by the next when read is not): the supply
+    opens towards 5 mm, one alive-counter sequence throughout."""
     counter = AliveCounter()
     arm(ecu.tester, contract, 5.0)
     for _ in range(5):
@@ -99,8 +101,11 @@ def test_each_position_frame_is_answered_with_valves(ecu: Running, contract: Bus
         msg = ecu.tester.recv(timeout=0.05)
         if msg is not None and msg.arbitration_id == contract["ValveCommand"].frame_id:
             frames.append(contract.decode("ValveCommand", bytes(msg.data)))
-    ecu.stop()
-    assert ecu.node.counters.accepted_samples == 5 and len(frames) >= 5
+    summary = ecu.stop()
+    # each answered, but for a sample superseded by the next while the runner thread was
+    # held up longer than a period (a loaded machine): the newest is answered, not both
+    assert ecu.node.counters.accepted_samples + summary.frames_superseded == 5
+    assert len(frames) >= ecu.node.counters.accepted_samples >= 1
     # 5 mm requested from 0 mm: the supply valve opens, the exhaust stays shut
     assert any(f["SupplyValve"] == 1 for f in frames)
     assert not any(f["ExhaustValve"] for f in frames)
@@ -234,6 +239,19 @@ def test_a_lost_bus_whose_receives_only_time_out_still_ends_the_run(
     assert sum("bus error" in r.getMessage() for r in caplog.records) == 1
 
 
+def test_alone_on_the_bus_a_full_transmit_queue_is_not_a_lost_bus(
+        params: ParameterSet, contract: BusContract) -> None:
+    """An ECU alone on a CAN bus (the actuator not powered yet) gets no acknowledgement:
+    every send fails with a full transmit queue while the receives time out. The interface
+    is there and the node waits for its partner, valves closed; it does not end the run
+    (and get restarted by systemd every second) as it does when the connection is gone."""
+    node = EcuNode(EcuCore(params), contract)
+    bus = FailingBus(send_failures=10**9)
+    summary = WallClockRunner(bus, node, bus_lost_s=0.1).run(duration_s=0.5)
+    bus.shutdown()
+    assert summary.bus_error is None and summary.tx_dropped > 100
+
+
 def test_a_transient_transmit_failure_is_retried_not_a_lost_bus(params: ParameterSet,
                                                                 contract: BusContract) -> None:
     bus = FailingBus(send_failures=2)
@@ -259,6 +277,19 @@ def test_a_frame_dropped_after_the_retries_is_flagged(params: ParameterSet,
     assert any(int(s["FaultFlags"]) & Fault.TRANSMIT for s in status)
 
 
+def wait_until(condition: Callable[[], bool], timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.001)
+
+
+def wait_for_ticks(runner: WallClockRunner) -> None:
+    """Until the runner's loop has ticked (it has started: a frame sent now is after its
+    start, however late a loaded machine ran its thread)."""
+    wait_until(lambda: runner.ticks > 0)
+    assert runner.ticks > 0, "the runner did not start"
+
+
 def test_frames_queued_before_the_start_are_dropped_not_answered(
         params: ParameterSet, contract: BusContract) -> None:
     """Frames that queued while the process set itself up are stale when the loop starts:
@@ -274,11 +305,13 @@ def test_frames_queued_before_the_start_are_dropped_not_answered(
              counter.next())
     node = EcuNode(EcuCore(params), contract)
     runner = WallClockRunner(ecu_bus, node)
-    thread = threading.Thread(target=lambda: runner.run(duration_s=0.3), daemon=True)
+    thread = threading.Thread(target=lambda: runner.run(duration_s=20.0), daemon=True)
     thread.start()
-    time.sleep(0.1)
+    wait_for_ticks(runner)
     send(tester, contract, "ClutchPosition", {"SensorStatus": 0, "PistonPosition": 1.0},
          counter.next())
+    wait_until(lambda: node.counters.positions >= 1)
+    runner.stop_requested = True
     thread.join(10)
     summary = runner.summary()
     ecu_bus.shutdown()
@@ -296,11 +329,13 @@ def test_a_remote_frame_is_ignored_not_a_bad_position_frame(
     tester = can.Bus(interface="virtual", channel=channel)
     node = EcuNode(EcuCore(params), contract)
     runner = WallClockRunner(ecu_bus, node)
-    thread = threading.Thread(target=lambda: runner.run(duration_s=0.3), daemon=True)
+    thread = threading.Thread(target=lambda: runner.run(duration_s=20.0), daemon=True)
     thread.start()
-    time.sleep(0.05)
+    wait_for_ticks(runner)
     tester.send(can.Message(arbitration_id=contract["ClutchPosition"].frame_id,
                             is_remote_frame=True, dlc=4, is_extended_id=True))
+    wait_until(lambda: runner.remote_frames >= 1)
+    runner.stop_requested = True
     thread.join(10)
     summary = runner.summary()
     ecu_bus.shutdown()

@@ -134,3 +134,21 @@ def test_a_closed_rig_drives_nothing_but_its_record_stays_readable() -> None:
     assert rig.points[-1].position_mm == 4.0
     assert rig.frames("ValveCommand") and len(rig.trace["t_s"]) > 40
     assert rig.report()["steps"]
+
+
+def test_a_report_that_judged_nothing_does_not_pass() -> None:
+    """0.2 s into a 12 mm step the relaxed 0.3 s limit has not come: the step is not judged,
+    and a report with nothing judged must not say PASSED (it did, though the piston might
+    never have moved)."""
+    from sim_bus.report import format_table
+
+    with ClutchRig.virtual(seed=4) as rig:
+        rig.arm()
+        rig.request(12.0)
+        rig.run_for(0.2)
+        report = rig.report()
+        assert report["judged"] == 0 and not report["passed"]
+        assert "nothing was judged" in format_table(report)
+        rig.run_for(0.2)  # past the limit: judged, and met
+        later = rig.report()
+        assert later["judged"] >= 1 and later["passed"], later["steps"]

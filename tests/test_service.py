@@ -163,7 +163,8 @@ def test_a_timeout_out_of_range_names_where_it_was_set(tmp_path: Path,
         monkeypatch.delenv(name)
     cases = (([], {"CLUTCH_ECU_WATCHDOG_MS": "0"}, "CLUTCH_ECU_WATCHDOG_MS"),
              (["--config", str(config)], {}, f"{config}: watchdog-ms"),
-             (["--watchdog-ms", "0"], {"CLUTCH_ECU_WATCHDOG_MS": "5"}, "--watchdog-ms"))
+             (["--watchdog-ms", "0"], {"CLUTCH_ECU_WATCHDOG_MS": "5"}, "--watchdog-ms"),
+             (["--watchdog=0"], {"CLUTCH_ECU_WATCHDOG_MS": "5"}, "--watchdog-ms"))  # abbreviated
     for argv, env, where in cases:
         with monkeypatch.context() as m:
             for name, value in env.items():
@@ -172,6 +173,7 @@ def test_a_timeout_out_of_range_names_where_it_was_set(tmp_path: Path,
             with pytest.raises(ParameterError, match=r"safety\.watchdog_s") as info:
                 load_with_options(args, argv)
         assert str(info.value).startswith(f"{where}: safety.watchdog_s: "), str(info.value)
+        assert str(info.value).endswith("(given: 0.0 ms)")
 
 
 def test_under_journald_log_lines_carry_a_priority_and_no_timestamp_of_their_own() -> None:

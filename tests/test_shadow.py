@@ -117,5 +117,5 @@ def test_a_log_without_position_frames_compares_nothing_and_fails_the_gate(
     report = shadow(read_log(path), ecu)
     assert report["compared"] == 0 and report["agreement_pct"] is None
     out = subprocess.run([sys.executable, "-m", "sim_bus", "shadow", str(path),
-                          "--min-agreement", "99"], capture_output=True, text=True, timeout=120)
+                          "--min-agreement", "0"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 1 and "nothing was compared" in out.stderr

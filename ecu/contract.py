@@ -342,6 +342,12 @@ class MessageCodec:
         return out
 
 
+#: An alive-counter step this many frames beyond the time elapsed (in sender periods) is an
+#: old counter, not frames lost: room for receive stamps bunched by a queue (a burst of
+#: frames delayed together), not for a counter stepping back.
+OLD_FRAME_MARGIN = 3
+
+
 class AliveCounterMonitor:
     """Receiver side of the alive counter: how many frames were lost, or a repeat.
 
@@ -354,7 +360,9 @@ class AliveCounterMonitor:
     frames for 1): of the frame counts that the counter step allows (step, step + 16, ...),
     the one closest to the time elapsed in periods since the last frame received (stale
     ones included) is taken; a step of 0 is a repeat when less than half a counter cycle
-    (8 periods) has passed since that frame.
+    (8 periods) has passed since that frame. A step more than ``OLD_FRAME_MARGIN`` frames
+    beyond the time elapsed is an old counter (a frame replayed, a counter stepping back):
+    stale too, and the next frame is judged against the last good one.
     """
 
     def __init__(self) -> None:
@@ -368,8 +376,17 @@ class AliveCounterMonitor:
         self.last_t = None
 
     def update(self, counter: int, t_s: float | None = None, period_s: float | None = None) -> int:
-        last, self.last = self.last, counter
-        last_t, self.last_t = self.last_t, t_s
+        last, last_t = self.last, self.last_t
+        if last is not None and t_s is not None and last_t is not None and period_s:
+            step = (counter - last) % COUNTER_MODULO
+            if step > (t_s - last_t) / period_s + OLD_FRAME_MARGIN:
+                # more frames than the clock allows since the last one: not a jump ahead
+                # but an old counter again (a replayed or repeated frame, a counter stepping
+                # back by one read as 15 lost frames 1 ms later): stale, and the sequence's
+                # head stays where it was
+                self.repeated += 1
+                return -1
+        self.last, self.last_t = counter, t_s
         if last is None:
             return 0
         step = (counter - last) % COUNTER_MODULO

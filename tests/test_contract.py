@@ -152,6 +152,23 @@ def test_alive_counter_detects_lost_and_repeated_frames() -> None:
     assert monitor.lost == 3 and monitor.repeated == 1
 
 
+def test_an_old_counter_is_stale_not_fifteen_lost_frames() -> None:
+    """A frame whose counter steps back by one (a replayed frame, a repeat_counter fault
+    with probability < 1) 1 ms after the last read as a step of 15: 14 lost frames, and
+    accepted (a probe counted 315 lost ClutchPosition frames in 100 ms with none lost).
+    With the receive times, more frames than the clock allows is an old counter: stale,
+    and the sequence goes on from the last good frame."""
+    monitor, period = AliveCounterMonitor(), 1e-3
+    assert [monitor.update(c, k * period, period) for k, c in enumerate(range(5))] == [0] * 5
+    assert monitor.update(3, 5 * period, period) == -1  # back by one, 1 ms later
+    assert monitor.update(5, 6 * period, period) == 0  # the sequence goes on
+    assert monitor.update(8, 7.2 * period, period) == 2  # bunched stamps: still frames lost
+    assert monitor.update(8 + 6, 7.3 * period, period) == -1  # 6 frames in 0.1 ms: old
+    assert monitor.lost == 2 and monitor.repeated == 2
+    # a long gap is still read on the clock: 20 frames lost over a counter cycle
+    assert monitor.update((8 + 21) % 16, 28.2 * period, period) == 20
+
+
 def test_wrong_length_and_out_of_range_values_are_named(contract: BusContract) -> None:
     with pytest.raises(FrameError, match="ValveCommand: 3 data bytes, the DBC says 2"):
         contract.decode("ValveCommand", b"\x00\x00\x00")

@@ -146,6 +146,9 @@ def judge_expectations(scenario: Scenario, record: BusRecord,
             if e.fault is not None:
                 flag = int(parse_fault(e.fault))
                 ok = [bool(f & flag) for _, _, f in obs_s]
+            elif e.no_fault is not None:
+                flag = int(parse_fault(e.no_fault))
+                ok = [not f & flag for _, _, f in obs_s]
             else:
                 ok = [MODE_LABELS.get(m, "").lower() == str(e.mode).lower() for _, m, _ in obs_s]
             seen = [{"t_s": round(t, 6), "mode": MODE_LABELS.get(m, str(m)),
@@ -153,11 +156,13 @@ def judge_expectations(scenario: Scenario, record: BusRecord,
         if not ok and e.every and e.valves == "closed":
             # "no ValveCommand opens a valve here": true where none was sent at all
             passed, seen = True, ["no ValveCommand in the window"]
-        else:
-            passed = bool(ok) and (all(ok) if e.every else any(ok))
-        if e.every and not passed and len(seen) == len(ok):  # show what broke it
+        else:  # an absence holds on every observation, in the event form too
+            every = e.every or e.no_fault is not None
+            passed = bool(ok) and (all(ok) if every else any(ok))
+        every = e.every or e.no_fault is not None
+        if every and not passed and len(seen) == len(ok):  # show what broke it
             seen = [x for x, good in zip(seen, ok, strict=True) if not good]
-        first_match = None if e.every or not passed else seen[ok.index(True)]
+        first_match = None if every or not passed else seen[ok.index(True)]
         out.append({"expect": e.describe(), "passed": passed, "observations": len(ok),
                     "seen": first_match if first_match is not None else _summary(seen)})
     return out

@@ -61,9 +61,11 @@ Expectations: ``{t_s, within_s, X}`` holds when at least one observation in
 [t_s, t_s + within_s] shows X; ``{from_s, to_s, X}`` when every observation in
 [from_s, to_s] does. X is one of ``valves: closed | open`` (ValveCommand frames on the bus;
 open: either valve), ``fault: NAME`` (a ClutchECUStatus frame with that flag),
-``mode: NAME`` (its Mode: Off, Hold, W1, W2, Fault, Disarmed), ``position_mm: [lo, hi]``
-(the true position, every 1 ms sample). A step requested with ``enable: false`` is not
-judged; steps overlapped by a fault are reported but judged only by the expectations.
+``no_fault: NAME`` (no ClutchECUStatus frame with it: every observation, in either form,
+and at least one), ``mode: NAME`` (its Mode: Off, Hold, W1, W2, Fault, Disarmed),
+``position_mm: [lo, hi]`` (the true position, every 1 ms sample). A step requested with
+``enable: false`` is not judged; steps overlapped by a fault are reported but judged only
+by the expectations.
 """
 
 from __future__ import annotations
@@ -145,6 +147,7 @@ class Expectation:
     to_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1e5, "unit": "s"})
     valves: str | None = field(default=None, metadata={"choices": ("closed", "open")})
     fault: str | None = None
+    no_fault: str | None = None  # no status frame in the window carries this flag
     mode: str | None = field(default=None, metadata={"choices": MODE_NAMES})
     position_mm: tuple[float, ...] | None = field(default=None, metadata={"lo": -100.0, "hi": 100.0})
 
@@ -163,11 +166,11 @@ class Expectation:
 
     def describe(self) -> str:
         what = next(f"{k}: {v}" for k, v in (("valves", self.valves), ("fault", self.fault),
-                                              ("mode", self.mode),
+                                              ("no_fault", self.no_fault), ("mode", self.mode),
                                               ("position_mm", self.position_mm))
                     if v is not None)
         lo, hi = self.window
-        return (f"{what} throughout [{lo:g}, {hi:g}] s" if self.every
+        return (f"{what} throughout [{lo:g}, {hi:g}] s" if self.every or self.no_fault
                 else f"{what} within [{lo:g}, {hi:g}] s")
 
 
@@ -334,15 +337,17 @@ def _check_expectation(src: str, key: str, e: Expectation) -> None:
         raise ParameterError(src, f"{key}.within_s", "t_s needs within_s")
     if window and (e.from_s is None or e.to_s is None or e.to_s < e.from_s):
         raise ParameterError(src, f"{key}.to_s", "needs from_s <= to_s")
-    given = [k for k in ("valves", "fault", "mode", "position_mm") if getattr(e, k) is not None]
+    kinds = ("valves", "fault", "no_fault", "mode", "position_mm")
+    given = [k for k in kinds if getattr(e, k) is not None]
     if len(given) != 1:
-        raise ParameterError(src, key, "needs exactly one of valves, fault, mode, position_mm "
+        raise ParameterError(src, key, f"needs exactly one of {', '.join(kinds)} "
                              f"(got {given or 'none'})")
-    if e.fault is not None:
-        try:
-            parse_fault(e.fault)
-        except ValueError as exc:
-            raise ParameterError(src, f"{key}.fault", str(exc)) from None
+    for k in ("fault", "no_fault"):
+        if getattr(e, k) is not None:
+            try:
+                parse_fault(getattr(e, k))
+            except ValueError as exc:
+                raise ParameterError(src, f"{key}.{k}", str(exc)) from None
     if e.position_mm is not None and (len(e.position_mm) != 2 or e.position_mm[0] > e.position_mm[1]):
         raise ParameterError(src, f"{key}.position_mm", "must be [low, high]")
 

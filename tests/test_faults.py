@@ -268,6 +268,24 @@ def test_a_step_held_shorter_than_its_limit_is_not_judged_and_says_why() -> None
     assert steps[5].passed and steps[1].not_judged is None
 
 
+def test_an_absent_fault_is_expected_on_every_status_of_its_window() -> None:
+    """``no_fault: NAME`` holds when no status frame of the window carries the flag (in the
+    event form too: an absence is never shown by one frame), and fails on the first that
+    does; with no status frame it fails (nothing seen, nothing shown). Once a scenario
+    injects a fault, this is how it says which flags must not come."""
+    record = BusRecord(valves=[], status=[(0.105, 2, 0), (0.115, 4, 4), (0.125, 2, 0)])
+    expect = tuple(Expectation(**e) for e in (  # type: ignore[arg-type]
+        {"from_s": 0.1, "to_s": 0.11, "no_fault": "REQUEST_TIMEOUT"},
+        {"from_s": 0.1, "to_s": 0.13, "no_fault": "REQUEST_TIMEOUT"},
+        {"t_s": 0.1, "within_s": 0.03, "no_fault": "REQUEST_TIMEOUT"},
+        {"t_s": 0.1, "within_s": 0.03, "no_fault": "NOT_FOLLOWING"},
+        {"from_s": 0.5, "to_s": 0.6, "no_fault": "NOT_FOLLOWING"}))
+    results = judge_expectations(scenario_with(expect=expect), record, trace_of(
+        np.array([0.0]), np.array([0.0])))
+    assert [r["passed"] for r in results] == [True, False, False, True, False]
+    assert results[1]["seen"] == [{"t_s": 0.115, "mode": "Fault", "faults": ["REQUEST_TIMEOUT"]}]
+
+
 def test_judge_expectations_event_and_window_forms() -> None:
     record = BusRecord(valves=[(0.100, True, False), (0.101, False, False), (0.102, False, False)],
                        status=[(0.105, 4, 1), (0.115, 2, 0)])

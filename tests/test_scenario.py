@@ -81,6 +81,10 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
      r"cycle time\): the request would go out at 0.110 s while the step is judged from 0.105 s"),
     (GOOD + "faults: [{t_s: 0.2, kind: drop, message: ClutchPosition, duration_s: 0}]\n",
      r"faults\[0\].duration_s: 0.0 s is out of range: must be above 0.0"),
+    (GOOD + "expect: [{from_s: 0.1, to_s: 0.2, no_fault: SPARKS}]\n",
+     r"expect\[0\].no_fault: unknown fault 'SPARKS' \(known: POSITION_TIMEOUT"),
+    (GOOD + "expect: [{from_s: 0.1, to_s: 0.2, fault: INTERNAL, no_fault: INTERNAL}]\n",
+     r"expect\[0\]: needs exactly one of valves, fault, no_fault, mode, position_mm"),
     (GOOD + "expect: [{from_s: 0.6, to_s: 0.7, valves: closed}]\n",
      r"expect\[0\].from_s: 0.6 s is not before duration_s \(0.5 s\): nothing would be observed"),
 ])

@@ -162,13 +162,17 @@ class NotFollowingMonitor:
     command's time plus the longest valve delay and the bus latency). Once the supply has
     been off for ``not_following_settle_s`` longer, the piston must not rise faster than
     ``not_following_speed_m_s``; once the exhaust has, it must not fall faster. A speed
-    beyond that on ``samples_needed`` consecutive samples, over which the piston has also
-    travelled ``not_following_travel_m`` in that direction, means air is flowing that the
-    ECU did not command (a valve stuck open, a burst line): the actuator is not following.
-    The travel condition tells it from a stick-slip jump: a seal that sticks and slips
-    releases the force difference between static and Coulomb friction, 2·(F_s - F_c)/k
-    ≈ 0.5 mm at the closed chamber's stiffness k, and stops again; a stuck-open valve drives
-    the piston to its end stop.
+    beyond that on ``samples_needed`` consecutive samples, with the piston also
+    ``not_following_travel_m`` beyond where it stood when that valve's air had settled (the
+    lowest position since, for a rise; the highest, for a fall), means air is flowing that
+    the ECU did not command (a valve stuck open, a burst line): the actuator is not
+    following. The travel condition tells it from a stick-slip jump: a seal that sticks and
+    slips releases the force difference between static and Coulomb friction, 2·(F_s -
+    F_c)/k ≈ 0.5 mm at the closed chamber's stiffness k, and stops again; a stuck-open valve
+    drives the piston to its end stop. The travel counts from the valve's settling, not from
+    the start of a fast run: against an exhaust stuck open in the area the ECU's supply
+    pulses slowed the fall below the speed limit now and then, and a 3 mm fall in runs of
+    0.6 mm went unseen.
     """
 
     limits: SafetyParams
@@ -179,8 +183,9 @@ class NotFollowingMonitor:
     exhaust_off_since_s: float | None = None
     count: int = 0
     holdoff: int = 0
-    start_position_m: float = 0.0
     direction: int = 0
+    lowest_m: float | None = None   # since the supply's air settled
+    highest_m: float | None = None  # since the exhaust's air settled
 
     def gap(self) -> None:
         """Samples were lost (or none came for a while): the velocity filter needs a few
@@ -205,21 +210,31 @@ class NotFollowingMonitor:
     def check(self, t_s: float, speed_m_s: float, position_m: float) -> bool:
         """True while the piston has not followed the commands: ``samples_needed``
         consecutive samples too fast, and ``not_following_travel_m`` travelled since the
-        first of them (measured position [m], filtered speed [m/s])."""
+        valve's air settled (measured position [m], filtered speed [m/s])."""
+        supply_settled = self._settled(self.supply_off_since_s, t_s)
+        exhaust_settled = self._settled(self.exhaust_off_since_s, t_s)
+        self.lowest_m = (None if not supply_settled else position_m if self.lowest_m is None
+                         else min(self.lowest_m, position_m))
+        self.highest_m = (None if not exhaust_settled else position_m if self.highest_m is None
+                          else max(self.highest_m, position_m))
         if self.holdoff > 0:
             self.holdoff -= 1
             return False
         limit = self.limits.not_following_speed_m_s
-        rising = speed_m_s > limit and self._settled(self.supply_off_since_s, t_s)
-        falling = speed_m_s < -limit and self._settled(self.exhaust_off_since_s, t_s)
+        rising = speed_m_s > limit and supply_settled
+        falling = speed_m_s < -limit and exhaust_settled
         if not (rising or falling):
             self.count = 0
             return False
         direction = 1 if rising else -1
-        if self.count == 0 or direction != self.direction:
+        if direction != self.direction:
             self.count = 0
-            self.start_position_m = position_m
         self.direction = direction
         self.count += 1
-        travel = (position_m - self.start_position_m) * (1.0 if rising else -1.0)
+        if rising:
+            assert self.lowest_m is not None
+            travel = position_m - self.lowest_m
+        else:
+            assert self.highest_m is not None
+            travel = self.highest_m - position_m
         return self.count >= self.samples_needed and travel >= self.limits.not_following_travel_m

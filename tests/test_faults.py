@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from ecu.contract import BusContract, CrcError
+from ecu.safety import Fault
 from sim_bus.cosim import run_cosimulation
 from sim_bus.driver import BusRecord
 from sim_bus.faults import FaultInjector
@@ -193,6 +194,30 @@ def test_after_a_stall_the_ecu_reads_the_newest_sample_not_every_stale_one(
     assert np.all(np.abs(y[after] - 4.5e-3) < 0.5e-3), (y[after].min(), y[after].max())
     assert result.ecu_node.counters.request_timeouts == 0
     assert result.ecu_node.armed
+
+
+@pytest.mark.parametrize("seed", (1, 2, 3, 4, 5))
+def test_an_exhaust_stuck_open_in_the_area_never_drains_the_piston_unnoticed(seed: int) -> None:
+    """An exhaust valve stuck open at a 4.5 mm hold: the ECU's supply pulses fight the
+    leak, and the fall, slowed below the speed limit now and then, came in runs of ~0.6 mm
+    each; the monitor measured its 1 mm of travel within one run and the piston fell 3 mm
+    unnoticed (a test-engineer probe). Measured from where it stood when the exhaust's air
+    had settled, the fall is flagged NOT_FOLLOWING before the piston has dropped 2.5 mm
+    (measured: 1.8 mm at most over these seeds; or the ECU holds it, as seed 1's supply
+    pulses do, 0.5 mm low)."""
+    base = load_scenario(FAULT_DIR / "stuck-supply.yaml")
+    scenario = dataclasses.replace(
+        base, seed=seed, duration_s=1.0, expect=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
+        faults=(FaultSpec(t_s=0.4, kind="stuck_valve", valve="exhaust", state="open",
+                          duration_s=0.4),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    flagged = [t for t, _, flags in result.driver.record.status if flags & Fault.NOT_FOLLOWING]
+    t, y = result.trace["t_s"], result.trace["y_m"]
+    unnoticed = (t >= 0.4) & (t < (flagged[0] if flagged else 0.8))
+    assert y[unnoticed].min() > 2.0e-3, (f"fell to {y[unnoticed].min() * 1e3:.2f} mm before "
+                                         f"NOT_FOLLOWING ({flagged[:1]})")
 
 
 def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:

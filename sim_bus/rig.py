@@ -293,6 +293,9 @@ class ClutchRig:
         """A fault in the scenario format (``kind``, ``message``, ``duration_s``, ...) from now
         (or from ``t_s``, not before now); a bad one is an error naming the key."""
         self._require_open("inject")
+        if not isinstance(fault, dict):
+            raise RigError(f"inject({fault!r}): a fault is a mapping of its keys, e.g. "
+                           f"{{'kind': 'drop', 'message': 'ClutchPosition', 'duration_s': 0.02}}")
         now = round(self.now(), 9)
         data = {"t_s": now, **fault}
         spec = build(FaultSpec, data, "ClutchRig.inject")

@@ -70,6 +70,8 @@ def test_bad_rig_input_is_an_error_naming_the_key() -> None:
             rig.inject({"kind": "drop", "message": "NoSuchMessage"})
         with pytest.raises(RigError, match=r"no message .Valve."):
             rig.frames("Valve")
+        with pytest.raises(RigError, match=r"inject\('drop'\): a fault is a mapping"):
+            rig.inject("drop")  # type: ignore[arg-type]
 
 
 @pytest.mark.clutch_bus

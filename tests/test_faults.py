@@ -220,6 +220,27 @@ def test_an_exhaust_stuck_open_in_the_area_never_drains_the_piston_unnoticed(see
                                          f"NOT_FOLLOWING ({flagged[:1]})")
 
 
+@pytest.mark.parametrize("seed", (1, 2, 3))
+def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_away(seed: int) -> None:
+    """The position frames keep saying 0 mm while the ECU supplies towards 4.5 mm: the
+    observer's ŷ, driven by the air it knows of, leaves the frozen reading, and once it is
+    ``max_position_error_m`` (4 mm) away the ECU calls the estimate diverged and closes
+    the valves. With the limit at 10 mm the piston ran to 17 mm and nothing was flagged
+    until the freeze ended 400 ms later (a test-engineer probe)."""
+    base = load_scenario(FAULT_DIR / "freeze-position.yaml")
+    scenario = dataclasses.replace(
+        base, seed=seed, duration_s=1.0, expect=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
+        faults=(FaultSpec(t_s=0.1, kind="freeze", message="ClutchPosition",
+                          signal="PistonPosition", duration_s=0.4),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    flagged = [t for t, _, f in result.driver.record.status if f & Fault.ESTIMATE_DIVERGED]
+    assert flagged and flagged[0] < 0.25, flagged[:1]
+    t, y = result.trace["t_s"], result.trace["y_m"]
+    assert y[(t >= 0.1) & (t < 0.5)].max() < 10e-3
+
+
 def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:
     from ecu.runner import superseded
 

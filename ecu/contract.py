@@ -362,7 +362,9 @@ class AliveCounterMonitor:
     ones included) is taken; a step of 0 is a repeat when less than half a counter cycle
     (8 periods) has passed since that frame. A step more than ``OLD_FRAME_MARGIN`` frames
     beyond the time elapsed is an old counter (a frame replayed, a counter stepping back):
-    stale too, and the next frame is judged against the last good one.
+    stale too, and the next frame is judged against the last good one; but a second such
+    frame one period and one count after the first is a sender that restarted its counter,
+    and the monitor follows it from there (one frame lost to the restart, not up to 15).
     """
 
     def __init__(self) -> None:
@@ -370,10 +372,13 @@ class AliveCounterMonitor:
         self.last_t: float | None = None
         self.lost = 0
         self.repeated = 0
+        self.restarts = 0  # the sender's counter restarted (resynchronised)
+        self._old: tuple[int, float] | None = None  # the last frame judged old
 
     def reset(self) -> None:
         self.last = None
         self.last_t = None
+        self._old = None
 
     def update(self, counter: int, t_s: float | None = None, period_s: float | None = None) -> int:
         last, last_t = self.last, self.last_t
@@ -383,9 +388,19 @@ class AliveCounterMonitor:
                 # more frames than the clock allows since the last one: not a jump ahead
                 # but an old counter again (a replayed or repeated frame, a counter stepping
                 # back by one read as 15 lost frames 1 ms later): stale, and the sequence's
-                # head stays where it was
-                self.repeated += 1
-                return -1
+                # head stays where it was; unless these "old" frames count on by one each,
+                # twice: a sender that restarted its counter (a reset TCU), resynchronised
+                restarted = (self._old is not None and t_s - self._old[1] < 2.5 * period_s
+                             and (counter - self._old[0]) % COUNTER_MODULO == 1)
+                self._old = (counter, t_s)
+                if not restarted:
+                    self.repeated += 1
+                    return -1
+                self.restarts += 1
+                self.last, self.last_t = counter, t_s
+                self._old = None
+                return 0
+        self._old = None
         self.last, self.last_t = counter, t_s
         if last is None:
             return 0

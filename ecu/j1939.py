@@ -442,6 +442,7 @@ class J1939Node:
         self.contract = contract
         self.config = config
         self.period_s = inner.period_s
+        self.sample_ids: frozenset[int] = getattr(inner, "sample_ids", frozenset())
         self.name_codec = contract["AddressClaimedECU"]  # every NAME has this layout
         self.request_codec = contract["RequestToECU"]
         self.ack_codec = contract["AcknowledgmentECU"]

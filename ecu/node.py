@@ -57,6 +57,7 @@ from ecu.core import EcuCore
 from ecu.diagnostics import Dm1Reporter
 from ecu.j1939 import PGN_DM1
 from ecu.params import SafetyParams, check_sample_period
+from ecu.runner import SAMPLE_ID_MASK
 from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, Verdict, fault_names
 
 log = logging.getLogger("ecu.node")
@@ -132,6 +133,10 @@ class EcuNode:
             self.pressure_codec.name: self._on_pressure,
         }
         self._monitors = {name: AliveCounterMonitor() for name in self._handlers}
+        #: the periodic samples a newer one replaces unread after a stall
+        #: (``ecu.runner.superseded``); never a PositionRequest, whose Enable edge arms
+        self.sample_ids = frozenset(c.frame_id & SAMPLE_ID_MASK
+                                    for c in (self.position_codec, self.pressure_codec))
         self._valve_counter = AliveCounter()
         self._status_counter = AliveCounter()
         self.stroke_m = params.actuator.stroke_m

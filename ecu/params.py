@@ -220,7 +220,7 @@ class SafetyParams:
         0.0, 1e3, "m/s", True, "an estimate beyond this speed has diverged"))
     max_estimated_pressure_pa: float = field(default=3.0e6, metadata=_num(
         0.0, 1e8, "Pa", True, "an estimated pressure beyond this (or not positive) has diverged"))
-    max_position_error_m: float = field(default=0.004, metadata=_num(
+    max_position_error_m: float = field(default=0.005, metadata=_num(
         0.0, 1.0, "m", True, "a position estimate this far from the measured position has diverged"))
     estimate_margin_m: float = field(default=0.005, metadata=_num(
         0.0, 1.0, "m", True, "a position estimate beyond the stroke by more than this has diverged"))

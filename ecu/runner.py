@@ -58,21 +58,31 @@ class Node(Protocol):
     def on_stop(self, t_s: float) -> list[Frame]: ...
 
 
-def superseded(received: Sequence[tuple[float, int]], now: float, period: float) -> list[bool]:
+SAMPLE_ID_MASK = 0x03FFFFFF  # a 29-bit identifier without its 3 priority bits
+
+
+def superseded(received: Sequence[tuple[float, int]], now: float, period: float,
+               samples: frozenset[int]) -> list[bool]:
     """Which of the frames a node could not read in time are superseded: ``received`` holds
     each frame's (receive time, identifier) in bus order, ``now`` and ``period`` are in the
-    same unit. A frame is superseded when it waited longer than a sample period and a later
-    frame of its identifier waits too, as in a CAN controller's receive mailbox, which keeps
-    an identifier's newest frame: after a stall the node reads the newest sample, not every
-    stale one (answering each put a burst of ~150 valve commands for old samples on the bus
-    after a 150 ms stall, moving the piston 1.3 mm and holding the requests off the bus).
-    Frames that are fresh, or the last of their identifier, are read; a request and a claim
-    of another identifier are never lost."""
+    same unit, ``samples`` the identifiers without their priority bits (``& SAMPLE_ID_MASK``)
+    of the periodic samples the node reads, each of which a newer one replaces (the ECU's
+    ClutchPosition and PressureSensor, the actuator's ValveCommand; a recording node: none).
+
+    A sample is superseded when it waited longer than two periods (a real backlog, not a
+    frame a busy machine handed over a period late) and a later one of its identifier waits
+    too, as in a CAN controller's receive mailbox: after a stall the node reads the newest
+    sample, not every stale one (answering each put ~150 valve commands for old samples on
+    the bus after a 150 ms stall, moving the piston 1.3 mm). Nothing else is ever superseded:
+    not a request, a claim, a transport packet, a PositionRequest (its Enable edge arms the
+    ECU), nor anything a recording node sees."""
+    if not samples:
+        return [False] * len(received)
     last_of: dict[int, int] = {}
     for i, (_, frame_id) in enumerate(received):
         last_of[frame_id] = i
-    return [now - t > period and last_of[frame_id] != i
-            for i, (t, frame_id) in enumerate(received)]
+    return [now - t > 2 * period and last_of[frame_id] != i
+            and frame_id & SAMPLE_ID_MASK in samples for i, (t, frame_id) in enumerate(received)]
 
 
 def connection_gone(exc: BaseException) -> bool:
@@ -122,7 +132,7 @@ class RunnerSummary:
     frames_before_start: int = 0
     #: remote (RTR) frames: they carry no data, no node here answers one; ignored
     remote_frames: int = 0
-    #: frames that waited longer than a period and had a newer one of their identifier
+    #: samples that waited longer than two periods and had a newer one of their identifier
     #: waiting too (after a stall): not handled (``superseded``)
     frames_superseded: int = 0
 
@@ -185,6 +195,8 @@ class WallClockRunner:
         self._epoch_offset = epoch_offset(self.clock.now())
         self._t0 = self.clock.now()
         self._transmit_failed: Callable[[int], None] | None = getattr(node, "transmit_failed", None)
+        #: the periodic samples the node reads, a newer one replacing an unread older one
+        self._samples: frozenset[int] = getattr(node, "sample_ids", frozenset())
         #: called after every tick (the service's sd_notify heartbeat); must be quick
         self.after_tick: Callable[[], None] | None = None
 
@@ -276,9 +288,8 @@ class WallClockRunner:
         self._handle_batch([])
 
     def _handle_batch(self, waiting: list[can.Message]) -> None:
-        """``waiting`` and the frames already queued behind them (bounded), less those
-        superseded by a newer frame of their identifier after waiting longer than a period
-        (after a stall: ``superseded``)."""
+        """``waiting`` and the frames already queued behind them (bounded), less the
+        samples superseded by a newer one after a stall (``superseded``)."""
         for _ in range(self.drain_max):
             msg = self._recv(0.0)
             if msg is None:
@@ -289,7 +300,7 @@ class WallClockRunner:
         now = self.clock.now()
         stamps = [self._receive_time(m, now) for m in waiting]
         skip = superseded([(t, m.arbitration_id) for t, m in zip(stamps, waiting, strict=True)],
-                          now, self.period_s)
+                          now, self.period_s, self._samples)
         for msg, t_rx, stale in zip(waiting, stamps, skip, strict=True):
             if stale:
                 self.frames_superseded += 1

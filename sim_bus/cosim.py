@@ -275,7 +275,8 @@ class CoSimulation:
                     continue
                 waiting = held[name]  # what a stall kept from the node (usually nothing)
                 if waiting:
-                    skip = superseded([(t_rx, i) for t_rx, i, _ in waiting], t, period)
+                    skip = superseded([(t_rx, i) for t_rx, i, _ in waiting], t, period,
+                                      getattr(node, "sample_ids", frozenset()))
                     for (t_rx, frame_id, data), stale in zip(waiting, skip, strict=True):
                         if stale:  # a newer frame of its identifier waits too: never read
                             self.superseded[name] = self.superseded.get(name, 0) + 1

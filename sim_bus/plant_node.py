@@ -27,6 +27,7 @@ from collections.abc import Callable
 from ecu.contract import AliveCounterMonitor, BusContract, Frame, FrameError
 from ecu.j1939 import NULL_ADDRESS, J1939Name, pgn_of
 from ecu.params import check_sample_period
+from ecu.runner import SAMPLE_ID_MASK
 from sim_bus.plant import ClutchPlant
 
 
@@ -45,6 +46,8 @@ class PlantNode:
         self.pressure_codec = contract["PressureSensor"]
         self.valve_codec = contract["ValveCommand"]
         self.valve_pgn = pgn_of(self.valve_codec.frame_id)
+        #: the periodic sample a newer one replaces unread after a stall (ecu.runner.superseded)
+        self.sample_ids = frozenset({self.valve_codec.frame_id & SAMPLE_ID_MASK})
         self.valve_source: int | None = contract.node_address("ClutchECU")
         self.controller_name: int | None = None  # the NAME the valves follow, once claimed
         self.foreign_valve_frames = 0  # ValveCommand from another source: not applied

@@ -24,13 +24,13 @@ trace; each gets ``passed`` and what was seen.
 ECU faults (``ecu_faults``): the fault flags the ClutchECUStatus frames carried, each with
 the time it was first seen. In a scenario that injects no fault, a flag of a kind the ECU
 latches (``ecu.safety.LATCHING_FAULTS``: a diverged estimate, not following, an internal
-error, a lost address, a request timeout, an implausible position) seen once the ECU was
-armed in this run is ``unexpected``: the run fails, whatever the steps did (a fault that
-disarmed the ECU after the last step was judged would pass otherwise). Flags before the
-arming (a latch left by an earlier run in an ECU process, the wait for the first request),
-a watchdog trip or a bad frame alone (on a loaded machine a late sample trips the 3 ms
-watchdog) are reported, not failed. Where faults are injected, the expectations judge what
-the ECU reports.
+error, a lost address, a request timeout, an implausible position) is ``unexpected``: the
+run fails, whatever the steps did (a fault that disarmed the ECU after the last step was
+judged would pass otherwise). Until the ECU is armed in this run, a flag its first status
+frame already carried (a latch an earlier run left in an ECU process) and REQUEST_TIMEOUT
+(the wait for the first request) are reported, not failed; so are a watchdog trip or a bad
+frame alone (on a loaded machine a late sample trips the 3 ms watchdog). Where faults are
+injected, the expectations judge what the ECU reports.
 
 The run passes when every judged step and every expectation passes, no fault is
 unexpected, and something was judged (``judged``: the judged steps that move the target,
@@ -216,21 +216,23 @@ def _finite_or_none(value: float, digits: int) -> float | None:
 def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
     """The fault flags the ECU's status frames carried: ``seen`` {name: first time [s]},
     and ``unexpected``: in a scenario that injects no fault, the latching ones
-    (``LATCHING_FAULTS``) seen after the ECU was armed in this run (a status with Mode Hold,
-    W1 or W2). Before that, a flag may come from before the run (a latch an earlier run
-    left in an ECU process, cleared by this run's arming edge) or from the wait for the
-    first request (REQUEST_TIMEOUT is flagged, not latched, while none has come)."""
+    (``LATCHING_FAULTS``), except, until the ECU is armed in this run (a status with Mode
+    Hold, W1 or W2), those its first status frame already carried (a latch an earlier run
+    left in an ECU process, cleared by this run's arming edge) and REQUEST_TIMEOUT (flagged,
+    not latched, while the first request is awaited)."""
     seen: dict[str, float] = {}
-    after_arming: set[str] = set()
+    unexpected: list[str] = []
+    latching = set(fault_names(LATCHING_FAULTS))
+    carried = set(fault_names(record.status[0][2])) | {"REQUEST_TIMEOUT"} if record.status \
+        else set()
     armed = False
     for t_s, mode, flags in record.status:
         armed = armed or mode in ARMED_MODES
         for name in fault_names(flags):
             seen.setdefault(name, round(t_s, 4))
-            if armed:
-                after_arming.add(name)
-    latching = set(fault_names(LATCHING_FAULTS))
-    unexpected = [] if scenario.faults else [n for n in seen if n in after_arming & latching]
+            if (name in latching and name not in unexpected and not scenario.faults
+                    and (armed or name not in carried)):
+                unexpected.append(name)
     return {"seen": seen, "unexpected": unexpected}
 
 
@@ -299,12 +301,13 @@ def format_table(report: dict[str, Any]) -> str:
     lines.append(f"timing: {tm['simulated_s']} s simulated in {tm['wall_s']} s wall "
                  f"({tm['speed_x_real_time']}x real time)")
     unexpected = report["ecu_faults"]["unexpected"]
-    lines.append("PASSED" if report["passed"] else
-                 "FAILED: nothing was judged (no judged step, no expectation)"
-                 if not report["judged"] else
-                 f"FAILED: {report['failed_steps']} steps and {report['failed_expectations']} "
-                 f"expectations not met" + (f"; the ECU latched {', '.join(unexpected)}"
-                                            if unexpected else ""))
+    why = ([] if report["judged"] else ["nothing was judged (no judged step, no expectation)"])
+    if report["failed_steps"] or report["failed_expectations"]:
+        why.append(f"{report['failed_steps']} steps and {report['failed_expectations']} "
+                   f"expectations not met")
+    if unexpected:
+        why.append(f"the ECU latched {', '.join(unexpected)}")
+    lines.append("PASSED" if report["passed"] else "FAILED: " + "; ".join(why))
     return "\n".join(lines)
 
 

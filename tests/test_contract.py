@@ -167,6 +167,21 @@ def test_an_old_counter_is_stale_not_fifteen_lost_frames() -> None:
     assert monitor.lost == 2 and monitor.repeated == 2
     # a long gap is still read on the clock: 20 frames lost over a counter cycle
     assert monitor.update((8 + 21) % 16, 28.2 * period, period) == 20
+    # a sender that restarts its counter one period after its last frame (5): 0 is old
+    # (a step of 11 in one period), 1 a period later counts on from it: followed from there
+    # (it was judged old for up to 15 frames: a reset TCU's requests timed out, disarming)
+    restart = AliveCounterMonitor()
+    for k, c in enumerate(range(2, 6)):
+        restart.update(c, k * period, period)
+    assert [restart.update(c, (4 + c) * period, period) for c in range(4)] == [-1, 0, 0, 0]
+    assert restart.restarts == 1
+    # a replayed old counter (always the same) never resynchronises
+    replay = AliveCounterMonitor()
+    for k in range(5):
+        replay.update(k, k * period, period)
+    assert [replay.update(c, (5 + i) * period, period) for i, c in
+            enumerate((3, 5, 3, 6, 3, 7))] == [-1, 0, -1, 0, -1, 0]
+    assert replay.restarts == 0
 
 
 def test_wrong_length_and_out_of_range_values_are_named(contract: BusContract) -> None:

@@ -125,6 +125,11 @@ def test_a_fault_the_ecu_latches_fails_a_run_that_injects_none() -> None:
     carried = build_report(scenario, result.trace, 1.0, left_over)
     assert carried["passed"] and carried["ecu_faults"]["unexpected"] == []
     assert carried["ecu_faults"]["seen"] == {"REQUEST_TIMEOUT": 0.0}
+    # but a latching fault raised during the run before the arming is this run's
+    raised = BusRecord(valves=clean.valves, status=[clean.status[0], (0.005, 5, int(
+        Fault.ESTIMATE_DIVERGED)), *clean.status[1:]], requests_sent=clean.requests_sent)
+    assert build_report(scenario, result.trace, 1.0, raised)["ecu_faults"]["unexpected"] == [
+        "ESTIMATE_DIVERGED"]
     faulted = replace(scenario, faults=(FaultSpec(t_s=1.0, kind="stall", node="ecu",
                                                   duration_s=0.01),))
     assert build_report(faulted, result.trace, 1.0, with_flags(Fault.NOT_FOLLOWING)

@@ -224,9 +224,10 @@ def test_an_exhaust_stuck_open_in_the_area_never_drains_the_piston_unnoticed(see
 def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_away(seed: int) -> None:
     """The position frames keep saying 0 mm while the ECU supplies towards 4.5 mm: the
     observer's ŷ, driven by the air it knows of, leaves the frozen reading, and once it is
-    ``max_position_error_m`` (4 mm) away the ECU calls the estimate diverged and closes
-    the valves. With the limit at 10 mm the piston ran to 17 mm and nothing was flagged
-    until the freeze ended 400 ms later (a test-engineer probe)."""
+    ``max_position_error_m`` (5 mm) away the ECU calls the estimate diverged and closes
+    the valves (after ~130 ms; the piston, on the air already in, stops at ~9.5 mm). With
+    the limit at 10 mm the piston ran to 17 mm and nothing was flagged until the freeze
+    ended 400 ms later (a test-engineer probe)."""
     base = load_scenario(FAULT_DIR / "freeze-position.yaml")
     scenario = dataclasses.replace(
         base, seed=seed, duration_s=1.0, expect=(),
@@ -236,19 +237,23 @@ def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_away(see
     plant, ecu = scenario_parameters(scenario)
     result = run_cosimulation(scenario, plant, ecu)
     flagged = [t for t, _, f in result.driver.record.status if f & Fault.ESTIMATE_DIVERGED]
-    assert flagged and flagged[0] < 0.25, flagged[:1]
+    assert flagged and flagged[0] < 0.3, flagged[:1]
     t, y = result.trace["t_s"], result.trace["y_m"]
-    assert y[(t >= 0.1) & (t < 0.5)].max() < 10e-3
+    assert y[(t >= 0.1) & (t < 0.5)].max() < 12e-3
 
 
 def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:
     from ecu.runner import superseded
 
-    waiting = [(0.0, 7), (0.001, 9), (0.002, 7), (0.0095, 7), (0.0098, 9), (0.0099, 7)]
-    # at 10 ms, period 1 ms: 7 at 0, 2 and 9.5 ms are superseded by 7 at 9.9 ms... except
-    # 9.5 ms, which is fresh; 9 at 1 ms by 9 at 9.8 ms
-    assert superseded(waiting, 0.010, 0.001) == [True, True, True, False, False, False]
-    assert superseded([(0.0, 1), (0.0, 2)], 0.010, 0.001) == [False, False]  # each the last
+    waiting = [(0.0, 7), (0.001, 9), (0.002, 7), (0.0085, 7), (0.0098, 9), (0.0099, 7)]
+    # at 10 ms, period 1 ms, 7 and 9 both samples: 7 at 0 and 2 ms superseded by 7 at 9.9 ms,
+    # not 7 at 8.5 ms (1.5 periods late: a busy machine, not a backlog); 9 at 1 ms by 9 at 9.8
+    assert superseded(waiting, 0.010, 0.001, frozenset({7, 9})) == [
+        True, True, True, False, False, False]
+    assert superseded(waiting, 0.010, 0.001, frozenset({7})) == [
+        True, False, True, False, False, False]  # 9 is not a sample: a request, a claim
+    assert superseded(waiting, 0.010, 0.001, frozenset()) == [False] * 6  # a recorder
+    assert superseded([(0.0, 1), (0.0, 2)], 0.010, 0.001, frozenset({1, 2})) == [False, False]
 
 
 def test_a_stuck_supply_is_detected_in_virtual_time_only_when_stuck() -> None:

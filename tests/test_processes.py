@@ -440,9 +440,9 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
     valve, position = contract["ValveCommand"], contract["ClutchPosition"]
     valves = [m for m in heard if m.arbitration_id == valve.frame_id]
     positions = [m for m in heard if m.arbitration_id == position.frame_id]
-    # (a sample superseded by the next while the live ECU's process was held up longer than
-    # a period is not answered: the newest is; on a loaded machine ~10 % are)
-    assert len(valves) >= 0.5 * len(positions) and len(positions) > 500
+    # (a sample superseded by a newer one after the live ECU's process was held up for more
+    # than two periods is not answered: the newest is)
+    assert len(valves) >= 0.8 * len(positions) and len(positions) > 500
     # one sender: every ValveCommand advances the alive counter by exactly 1 (a second
     # sender would repeat counters, in phase, or break the +1 steps, out of phase)
     counters = [valve.decode(bytes(m.data))["AliveCounter"] for m in valves]

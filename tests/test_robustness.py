@@ -185,9 +185,10 @@ def test_from_too_low_a_load_estimate_the_piston_still_reaches_its_targets(
     target, and the adaptation needs motion: the piston rested 4 mm short of a 4 mm target
     for 1.6 s (θ̂1 = 0; for ever from θ̂1 ≤ -2), found by a control-engineer probe. At rest
     short of the target with the model content, position feedback nudges it on: every step
-    settles, and after the first (which moved θ̂) every one meets the requirement. (A start
-    of the wrong sign, θ̂1 = -1, now takes ŷ 4 mm ahead of the piston in the first step:
-    ESTIMATE_DIVERGED, latched, as it should be for an estimate that far off.)"""
+    settles, and after the first (which moved θ̂) every one meets the requirement. (From
+    starts of the wrong sign, θ̂1 = -0.5 or -1, ŷ runs 4.4-4.8 mm ahead of the piston in the
+    first step, near the 5 mm divergence limit: not a start to rely on; from these two,
+    3.5-3.9 mm.)"""
     from sim_bus.scenario import ObserverInitial, ReferencePoint
 
     base = load_scenario(SCENARIOS / "fig3-nominal.yaml")

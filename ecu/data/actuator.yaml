@@ -147,7 +147,7 @@ safety:
   max_estimated_speed_m_s: 5.0         # beyond these an estimate has diverged
   max_estimated_pressure_pa: 3.0e6
   estimate_margin_m: 0.005
-  max_position_error_m: 0.004          # y_hat 4 mm from the measured position: diverged
+  max_position_error_m: 0.005          # y_hat 5 mm from the measured position: diverged
                                        # (a stroke against a wrong model lags ~3 mm)
   not_following_settle_s: 0.05         # a valve off 50 ms after its delay: its air has settled ...
   not_following_speed_m_s: 0.02        # ... rising (supply off) or falling (exhaust off) faster

@@ -107,7 +107,8 @@ PARAMETER_OPTIONS = (("--watchdog-ms", "watchdog_ms", "safety.watchdog_s", 1e-3)
 def load_with_options(args: argparse.Namespace, argv: Sequence[str] = ()) -> ParameterSet:
     """The parameter file with the ``--set`` overrides, then the options of
     ``PARAMETER_OPTIONS``; a value out of its key's range is an error naming where the option
-    came from (``argv``: the command line; else its variable or the config file)."""
+    came from (``argv``: the command line; else its variable or the config file), and so is
+    a sample period that is not the DBC's."""
     overrides = dict(parse_override(s) for s in args.set)
     options: dict[str, tuple[str, object]] = {}
     for option, dest, key, factor in PARAMETER_OPTIONS:
@@ -116,7 +117,12 @@ def load_with_options(args: argparse.Namespace, argv: Sequence[str] = ()) -> Par
             overrides[key] = value * factor if factor is not None else value
             options[key] = (option, value)
     try:
-        return load_parameters(args.params, overrides, override_source="--set")
+        params = load_parameters(args.params, overrides, override_source="--set")
+        # the nodes tick on the DBC's cycle: refused here, before the bus is opened
+        check_sample_period(params, load_contract()["ClutchPosition"].cycle_s,
+                            "the DBC's ClutchPosition cycle time",
+                            "--set" if "sensor.sample_period_s" in overrides else None)
+        return params
     except ParameterError as exc:
         if exc.key in options:
             option, given = options[exc.key]
@@ -140,10 +146,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         params = load_with_options(args, argv)
         contract = load_contract()
-        check_sample_period(params, contract["ClutchPosition"].cycle_s,
-                            "the DBC's ClutchPosition cycle time",
-                            "--set" if "sensor.sample_period_s" in dict(
-                                parse_override(s) for s in args.set) else None)
         identity = j1939_config(args, contract, "ecu")
         config = resolved_config(args)
         uses = {"production"} | ({"optional"} if args.feedback == "pressure_sensor" else set())

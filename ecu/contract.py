@@ -168,11 +168,6 @@ class SignalLayout:
     maximum: float
     unit: str
     mask: int  # (1 << length) - 1
-
-    @property
-    def unit_text(self) -> str:
-        """The unit as it follows a value in a message: " mm", or nothing when unitless."""
-        return f" {self.unit}" if self.unit else ""
     #: the raw range the signal's bits hold
     raw_min: int = field(init=False)
     raw_max: int = field(init=False)
@@ -184,6 +179,11 @@ class SignalLayout:
         object.__setattr__(self, "raw_max",
                            (1 << (self.length - 1)) - 1 if self.signed else self.mask)
         object.__setattr__(self, "tolerance", 0.5 * abs(self.scale))
+
+    @property
+    def unit_text(self) -> str:
+        """The unit as it follows a value in a message: " mm", or nothing when unitless."""
+        return f" {self.unit}" if self.unit else ""
 
 
 @dataclass(frozen=True)
@@ -382,33 +382,34 @@ class AliveCounterMonitor:
 
     def update(self, counter: int, t_s: float | None = None, period_s: float | None = None) -> int:
         last, last_t = self.last, self.last_t
-        if last is not None and t_s is not None and last_t is not None and period_s:
-            step = (counter - last) % COUNTER_MODULO
-            if step > (t_s - last_t) / period_s + OLD_FRAME_MARGIN:
-                # more frames than the clock allows since the last one: not a jump ahead
-                # but an old counter again (a replayed or repeated frame, a counter stepping
-                # back by one read as 15 lost frames 1 ms later): stale, and the sequence's
-                # head stays where it was; unless these "old" frames count on by one each,
-                # twice: a sender that restarted its counter (a reset TCU), resynchronised
-                restarted = (self._old is not None and t_s - self._old[1] < 2.5 * period_s
-                             and (counter - self._old[0]) % COUNTER_MODULO == 1)
-                self._old = (counter, t_s)
-                if not restarted:
-                    self.repeated += 1
-                    return -1
-                self.restarts += 1
-                self.last, self.last_t = counter, t_s
-                self._old = None
-                return 0
-        self._old = None
-        self.last, self.last_t = counter, t_s
         if last is None:
+            self._old = None
+            self.last, self.last_t = counter, t_s
             return 0
         step = (counter - last) % COUNTER_MODULO
-        if t_s is not None and last_t is not None and period_s:
-            # elapsed since the last frame received, repeats included: a sender stuck on one
-            # counter stays a repeat however long it repeats
-            elapsed = (t_s - last_t) / period_s
+        # the time elapsed since the last frame received, in sender periods (repeats
+        # included: a sender stuck on one counter stays a repeat however long it repeats)
+        elapsed = ((t_s - last_t) / period_s if t_s is not None and last_t is not None
+                   and period_s else None)
+        if elapsed is not None and t_s is not None and period_s and step > elapsed + OLD_FRAME_MARGIN:
+            # more frames than the clock allows since the last one: not a jump ahead but an
+            # old counter again (a replayed or repeated frame, a counter stepping back by one
+            # read as 15 lost frames 1 ms later): stale, and the sequence's head stays where
+            # it was; unless these "old" frames count on by one each, twice: a sender that
+            # restarted its counter (a reset TCU), resynchronised
+            restarted = (self._old is not None and t_s - self._old[1] < 2.5 * period_s
+                         and (counter - self._old[0]) % COUNTER_MODULO == 1)
+            self._old = (counter, t_s)
+            if not restarted:
+                self.repeated += 1
+                return -1
+            self.restarts += 1
+            self.last, self.last_t = counter, t_s
+            self._old = None
+            return 0
+        self._old = None
+        self.last, self.last_t = counter, t_s
+        if elapsed is not None:
             if step == 0 and elapsed < COUNTER_MODULO / 2:
                 self.repeated += 1
                 return -1

@@ -323,8 +323,7 @@ class WallClockRunner:
         answers = self.node.on_frame(msg.arbitration_id, bytes(msg.data), t_rx, now)
         if answers:
             self._send_all(answers)
-            if t_rx >= self._t0:  # not frames received before the first deadline
-                self.latency.add(self.clock.now() - t_rx)
+            self.latency.add(self.clock.now() - t_rx)
 
     def _receive_time(self, msg: can.Message, now: float) -> float:
         """The interface's timestamp on this clock, or now when it has none we can trust."""

@@ -168,7 +168,6 @@ class CoSimulation:
         self.next_tick = dict.fromkeys(self.nodes, 0)
         self.held: dict[str, list[tuple[int, int, bytes]]] = {name: [] for name in self.nodes}
         self.late_deadlines: dict[str, list[int]] = {}  # a stalled node's deadlines at wake-up
-        self.superseded: dict[str, int] = {}  # frames a stalled node never read (newer ones came)
         self.delayed: list[tuple[int, int, str, int, bytes]] = []
         self.stuck_changes = [round(t * NS) for t in self.injector.change_times()]
         self.now_ns = 0       # every event before this time has been processed
@@ -278,10 +277,8 @@ class CoSimulation:
                     skip = superseded([(t_rx, i) for t_rx, i, _ in waiting], t, period,
                                       getattr(node, "sample_ids", frozenset()))
                     for (t_rx, frame_id, data), stale in zip(waiting, skip, strict=True):
-                        if stale:  # a newer frame of its identifier waits too: never read
-                            self.superseded[name] = self.superseded.get(name, 0) + 1
-                            continue
-                        send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
+                        if not stale:  # else a newer sample of its identifier waits too
+                            send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
                     waiting.clear()
                 deadlines = self.late_deadlines.pop(name, None) or [t]
                 for deadline in deadlines:  # each tick with its deadline's time

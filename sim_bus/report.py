@@ -153,13 +153,12 @@ def judge_expectations(scenario: Scenario, record: BusRecord,
                 ok = [MODE_LABELS.get(m, "").lower() == str(e.mode).lower() for _, m, _ in obs_s]
             seen = [{"t_s": round(t, 6), "mode": MODE_LABELS.get(m, str(m)),
                      "faults": fault_names(f)} for t, m, f in obs_s]
+        every = e.every or e.no_fault is not None  # an absence holds on every observation
         if not ok and e.every and e.valves == "closed":
             # "no ValveCommand opens a valve here": true where none was sent at all
             passed, seen = True, ["no ValveCommand in the window"]
-        else:  # an absence holds on every observation, in the event form too
-            every = e.every or e.no_fault is not None
+        else:
             passed = bool(ok) and (all(ok) if every else any(ok))
-        every = e.every or e.no_fault is not None
         if every and not passed and len(seen) == len(ok):  # show what broke it
             seen = [x for x, good in zip(seen, ok, strict=True) if not good]
         first_match = None if every or not passed else seen[ok.index(True)]

@@ -201,16 +201,10 @@ def detune_scale(cc: np.ndarray, cs: np.ndarray) -> float:
 
 
 @njit
-def back_force(c: np.ndarray, p_b: float) -> float:
-    """Force of chamber B and the rod side: A_B·p_B + A_0·P_0 [N] (= A_A·P_0 at p_B = P_0)."""
-    return c[kn.AREA_B] * p_b + c[kn.AREA_ROD] * c[kn.P_0]
-
-
-@njit
 def x3_reference(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
                  theta: np.ndarray, target: float, p_b: float) -> float:
     """x3* = V_A(x1*)·(φ(x1*)ᵀθ̂ + A_B·p̂_B + A_0·P_0)/A_A [J]."""
-    force = kn.load_force(kinds, gains, rates, theta, target) + back_force(c, p_b)
+    force = kn.load_force(kinds, gains, rates, theta, target) + kn.back_force(c, p_b)
     return kn.volume_a(c, target) * force / c[kn.AREA_A]
 
 
@@ -223,7 +217,7 @@ def natural_stiffness(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates
     dy = 1e-5
     slope = (kn.load_force(kinds, gains, rates, theta, target + dy)
              - kn.load_force(kinds, gains, rates, theta, target - dy)) / (2 * dy)
-    p_hold = (kn.load_force(kinds, gains, rates, theta, target) + back_force(c, p_b)) / c[kn.AREA_A]
+    p_hold = (kn.load_force(kinds, gains, rates, theta, target) + kn.back_force(c, p_b)) / c[kn.AREA_A]
     return slope + c[kn.AREA_A] * c[kn.AREA_A] * p_hold / kn.volume_a(c, target)
 
 
@@ -245,7 +239,7 @@ def xi3(c: np.ndarray, kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
     """ξ3 of eq. (14c), physical sign, chamber B at p̂_B, backstepping gain k [J]."""
     xi1 = x1 - target
     xi2 = x2 + k * xi1
-    force = (kn.load_force(kinds, gains, rates, theta, x1) - d * k * xi1 + back_force(c, p_b)
+    force = (kn.load_force(kinds, gains, rates, theta, x1) - d * k * xi1 + kn.back_force(c, p_b)
              - c[kn.MASS] * k * xi2)
     return x3 - kn.volume_a(c, x1) / c[kn.AREA_A] * force
 
@@ -301,7 +295,7 @@ def _hold(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, target: float, x1: floa
     # leaves behind it would have to be exhausted before a release
     off_zero = cc[RELAXED_HOLD_EXIT] < target
     if cc[HOLD_TRACKS] != 0.0 and not precise and off_zero:
-        due = kn.volume_a(c, x1) / c[kn.AREA_A] * (back_force(c, p_b) - cs[HOLD_BACK_FORCE])
+        due = kn.volume_a(c, x1) / c[kn.AREA_A] * (kn.back_force(c, p_b) - cs[HOLD_BACK_FORCE])
         pending = due - cs[HOLD_AIR]
         if pending < -cc[DEADBAND] * pulse_out * 2:
             exhaust = True
@@ -346,7 +340,7 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
     at_rest = abs(ydot) < cc[REST_SPEED]
     if error < hold_enter and at_rest:
         cs[MODE] = _HOLD
-        cs[HOLD_BACK_FORCE] = back_force(c, p_b)
+        cs[HOLD_BACK_FORCE] = kn.back_force(c, p_b)
         cs[HOLD_AIR] = 0.0
         # settled: whatever cycle detuned k has ended; the next disturbance starts afresh
         cs[REVERSALS] = 0.0

@@ -262,6 +262,12 @@ def volume_b(c: np.ndarray, y: float) -> float:
 
 
 @njit
+def back_force(c: np.ndarray, p_b: float) -> float:
+    """Force of chamber B and the rod side: A_B·p_B + A_0·P_0 [N] (= A_A·P_0 at p_B = P_0)."""
+    return c[AREA_B] * p_b + c[AREA_ROD] * c[P_0]
+
+
+@njit
 def pressure_a(x: np.ndarray, c: np.ndarray, y: float) -> float:
     """p̂_A = m̂_A·R·T0/V_A(y) [Pa], x the observer's state."""
     return x[3] * c[RT] / volume_a(c, y)

@@ -147,7 +147,8 @@ class EcuNode:
         a = params.actuator
         self.plausibility = PositionPlausibility(self.safety, self.stroke_m, self.period_s)
         self.not_following = NotFollowingMonitor(
-            self.safety, max(a.supply_delay_s, a.exhaust_delay_s) + params.observer.transport_delay_s)
+            self.safety, max(a.supply_delay_s, a.exhaust_delay_s) + params.observer.transport_delay_s,
+            self.core.observer.physics)
         self.actuator_timeout_s = a.command_timeout_s
         self.counters = NodeCounters()
         # time
@@ -363,7 +364,10 @@ class EcuNode:
                       "estimate diverged (%s): valves closed, observer reset, disarmed", why)
             self._latch(Fault.ESTIMATE_DIVERGED)
             return [self._closed(now, Mode.FAULT)]
-        self.not_following_now = self.not_following.check(t_s, self.core.observer.ydot_m_s, y_m)
+        observer = self.core.observer
+        self.not_following_now = self.not_following.check(
+            t_s, observer.ydot_m_s, y_m, observer.state.m_a_kg, observer.p_b_pa,
+            observer.state.theta)
         if self.not_following_now:
             if not self.latched & Fault.NOT_FOLLOWING:
                 self.counters.not_following += 1

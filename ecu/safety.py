@@ -21,8 +21,9 @@ IMPLAUSIBLE_POSITION    4      position outside the stroke or faster than possib
 SENSOR_STATUS           5      position sensor reports a status other than OK          no
 ESTIMATE_DIVERGED       6      an estimate non-finite or beyond physical bounds        yes
 INTERNAL                7      an exception inside the ECU                             yes
-NOT_FOLLOWING           8      the piston rises with the supply off, or falls with     yes
-                               the exhaust off (after their delays and settling)
+NOT_FOLLOWING           8      the piston rises with the supply off (beyond the reach  yes
+                               of chamber A's air), or falls with the exhaust off
+                               (after their delays and settling)
 REQUEST_INVALID         9      a PositionRequest signal outside its range              no
 PRESSURE_SENSOR         10     pressure reading bad, implausible or expired            no
 TRANSMIT                11     a frame could not be sent (counted by the runner)       no
@@ -41,7 +42,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import Enum, IntFlag
 
+import numpy as np
+
 from ecu.params import SafetyParams
+from ecu.physics import ActuatorPhysics
 
 
 class Fault(IntFlag):
@@ -173,10 +177,26 @@ class NotFollowingMonitor:
     the start of a fast run: against an exhaust stuck open in the area the ECU's supply
     pulses slowed the fall below the speed limit now and then, and a 3 mm fall in runs of
     0.6 mm went unseen.
+
+    A rise with the supply closed is not a fault while the air already in chamber A can
+    push the piston there: after a long stroke chamber B, compressed by it, relaxes through
+    its vent for a few hundred ms, and past ~9 mm the clutch spring's force falls with y
+    (the nominal curve), so the closed chamber carries the piston on at 25-35 mm/s, to the
+    stroke's end if the ECU does not stop it (until 2026-12-15, 44 of 280 runs of long
+    strokes by 40 healthy trucks of the default fleet latched NOT_FOLLOWING). So a rise is
+    flagged only once the piston stands ``not_following_travel_m`` beyond the reach of that
+    air: where, even that far back, the
+    air of chamber A (the least m̂_A since the supply's air settled: exhaust pulses lower it,
+    and what the observer's l_m learns from a stuck valve cannot raise it), with chamber B
+    vented to ambient (or lower, if p̂_B is), could not hold it against the load the
+    observer estimated when the supply's air settled, with no friction
+    (``ActuatorPhysics.rest_force_n`` ≤ 0). Against a stiff spring (the 3-6 mm area) that
+    is ~0.5 mm above a hold; a supply stuck open pushes on from there.
     """
 
     limits: SafetyParams
     act_delay_s: float
+    physics: ActuatorPhysics
     samples_needed: int = 3
     holdoff_samples: int = 10
     supply_off_since_s: float | None = None
@@ -186,6 +206,8 @@ class NotFollowingMonitor:
     direction: int = 0
     lowest_m: float | None = None   # since the supply's air settled
     highest_m: float | None = None  # since the exhaust's air settled
+    air_a_kg: float = 0.0           # the least m̂_A since the supply's air settled
+    theta_settled: np.ndarray | None = None  # θ̂ when the supply's air settled
 
     def gap(self) -> None:
         """Samples were lost (or none came for a while): the velocity filter needs a few
@@ -207,12 +229,21 @@ class NotFollowingMonitor:
     def _settled(self, off_since_s: float | None, t_s: float) -> bool:
         return off_since_s is not None and t_s - off_since_s >= self.limits.not_following_settle_s
 
-    def check(self, t_s: float, speed_m_s: float, position_m: float) -> bool:
+    def check(self, t_s: float, speed_m_s: float, position_m: float, air_a_kg: float,
+              p_b_pa: float, theta: np.ndarray) -> bool:
         """True while the piston has not followed the commands: ``samples_needed``
-        consecutive samples too fast, and ``not_following_travel_m`` travelled since the
-        valve's air settled (measured position [m], filtered speed [m/s])."""
+        consecutive samples too fast, ``not_following_travel_m`` travelled since the valve's
+        air settled, and, rising, that far beyond the reach of chamber A's air (measured
+        position [m], filtered speed [m/s]; the observer's m̂_A [kg], p̂_B [Pa] and θ̂)."""
         supply_settled = self._settled(self.supply_off_since_s, t_s)
         exhaust_settled = self._settled(self.exhaust_off_since_s, t_s)
+        if not supply_settled:
+            self.theta_settled = None
+        elif self.theta_settled is None:
+            self.theta_settled = theta.copy()
+            self.air_a_kg = air_a_kg
+        else:
+            self.air_a_kg = min(self.air_a_kg, air_a_kg)
         self.lowest_m = (None if not supply_settled else position_m if self.lowest_m is None
                          else min(self.lowest_m, position_m))
         self.highest_m = (None if not exhaust_settled else position_m if self.highest_m is None
@@ -231,10 +262,15 @@ class NotFollowingMonitor:
             self.count = 0
         self.direction = direction
         self.count += 1
+        margin = self.limits.not_following_travel_m
         if rising:
-            assert self.lowest_m is not None
+            assert self.lowest_m is not None and self.theta_settled is not None
             travel = position_m - self.lowest_m
-        else:
-            assert self.highest_m is not None
-            travel = self.highest_m - position_m
-        return self.count >= self.samples_needed and travel >= self.limits.not_following_travel_m
+            if self.count >= self.samples_needed and travel >= margin:
+                p_b = min(p_b_pa, self.physics.p.ambient_pressure_pa)
+                return self.physics.rest_force_n(position_m - margin, self.air_a_kg, p_b,
+                                                 self.theta_settled) <= 0.0
+            return False
+        assert self.highest_m is not None
+        travel = self.highest_m - position_m
+        return self.count >= self.samples_needed and travel >= margin

@@ -220,6 +220,54 @@ def test_an_exhaust_stuck_open_in_the_area_never_drains_the_piston_unnoticed(see
                                          f"NOT_FOLLOWING ({flagged[:1]})")
 
 
+def fleet_truck(seed: int, index: int) -> Scenario:
+    """Truck ``index`` of campaign ``seed`` of the default fleet (its scenario)."""
+    from sim_bus.campaign import RunSpec, draw_run
+    from sim_bus.spread import load_spread
+
+    return draw_run(RunSpec(seed, index, load_spread(), None, False))[0]
+
+
+@pytest.mark.parametrize("index", range(8))
+def test_a_healthy_truck_carried_on_by_its_own_air_on_long_strokes_is_not_flagged(
+        index: int) -> None:
+    """Past ~15 mm the clutch spring's force falls with the stroke, and chamber B,
+    compressed by a long stroke, relaxes through its vent: with the supply closed, the air
+    already in chamber A carries the piston on at 25-35 mm/s. That is no valve stuck open,
+    and must not latch NOT_FOLLOWING (it once did on 44 of 280 such runs of 40 healthy
+    trucks: the clutch held open, disarmed, until the next Enable edge)."""
+    scenario = dataclasses.replace(
+        fleet_truck(2, index), duration_s=2.0, expect=(), faults=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 24.5),
+                   ReferencePoint(0.6, 3.0), ReferencePoint(1.0, 22.5),
+                   ReferencePoint(1.5, 25.0)))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    assert result.ecu_node.counters.not_following == 0
+    assert not result.ecu_node.latched, Fault(result.ecu_node.latched)
+
+
+@pytest.mark.parametrize("target_mm", (4.5, 12.0, 21.0))
+@pytest.mark.parametrize("index", range(3))
+def test_a_supply_stuck_open_at_a_hold_is_flagged_before_the_piston_runs_far(
+        index: int, target_mm: float) -> None:
+    """A supply valve that sticks open while the ECU holds a position pushes the piston on
+    past where the air the ECU let in could hold it: NOT_FOLLOWING within 60 ms, before the
+    piston has gone 4.5 mm (measured over 10 trucks and holds of 3-21 mm: 51 ms, 3.2 mm at
+    most; a hold at 12 mm, where the spring is flat, goes farthest)."""
+    scenario = dataclasses.replace(
+        fleet_truck(3, index), duration_s=1.0, expect=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, target_mm)),
+        faults=(FaultSpec(t_s=0.5, kind="stuck_valve", valve="supply", state="open",
+                          duration_s=0.4),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    flagged = [t for t, _, f in result.driver.record.status if f & Fault.NOT_FOLLOWING]
+    assert flagged and 0.5 <= flagged[0] <= 0.56, flagged[:1]
+    t, y = result.trace["t_s"], result.trace["y_m"]
+    assert y[(t >= 0.5) & (t <= flagged[0])].max() < (target_mm + 4.5) * 1e-3
+
+
 @pytest.mark.parametrize("seed", (1, 2, 3))
 def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_away(seed: int) -> None:
     """The position frames keep saying 0 mm while the ECU supplies towards 4.5 mm: the

@@ -81,12 +81,14 @@ EXPECTED_MESSAGES: dict[str, tuple[str, ...]] = {
     "TP_CM_ECU": ("ControlByte", "TotalMessageSize", "TotalNumberOfPackets", "MaxPacketsPerCTS",
                   "PGNOfPacketedMessage"),
     "TP_DT_ECU": ("SequenceNumber", "PacketData"),
+    "TP_CM_Connection": ("ControlByte", "ConnectionByte2", "ConnectionByte3", "ConnectionByte4",
+                         "ConnectionByte5", "PGNOfPacketedMessage"),
 }
 
 #: Event-driven messages (J1939 network management): no GenMsgCycleTime.
 EVENT_MESSAGES = frozenset({"AddressClaimedECU", "AddressClaimedActuator", "CannotClaimAddress",
                             "RequestToECU", "RequestGlobal", "AcknowledgmentECU", "TP_CM_ECU",
-                            "TP_DT_ECU"})
+                            "TP_DT_ECU", "TP_CM_Connection"})
 
 #: Messages that move the clutch and therefore must be E2E protected.
 PROTECTED_MESSAGES = frozenset(

@@ -1,6 +1,6 @@
 """SAE J1939 network management for any clock-free node: address claim (J1939-81), Request and
-Acknowledgment (J1939-21), and the broadcast transport protocol (BAM) for parameter groups
-longer than 8 bytes.
+Acknowledgment (J1939-21), and the transport protocol (J1939-21: BAM to global, RTS/CTS to one
+address) for parameter groups longer than 8 bytes.
 
 ``J1939Node`` stands between a node (``EcuNode``, ``PlantNode``) and the bus; the node keeps
 its frames, times and safety, the wrapper the network's rules:
@@ -26,17 +26,20 @@ its frames, times and safety, the wrapper the network's rules:
 * **Source address.** Every frame the node sends goes out from its claimed address.
 * **Transport.** A frame longer than 8 bytes goes out as a BAM: TP.CM (PGN 60416, control
   32, size, packets, PGN) and then the TP.DT packets (PGN 60160) 50 ms apart (J1939-21
-  allows 50-200 ms), priority 7, the last packet padded with 0xFF. One BAM at a time; a
-  newer frame of the same PGN waiting for the transport replaces the older one.
+  allows 50-200 ms), priority 7, the last packet padded with 0xFF. The answer to a Request
+  directed at the node goes to the requester in a connection-mode session instead: RTS
+  (control 16) to it, the packets it clears with its CTS one per tick, until its End of
+  Message Acknowledgment (``TransportTransmitter``: the timeouts and aborts). One session
+  at a time; a newer frame of the same PGN and destination waiting for the transport
+  replaces the older one.
 
-``BamReassembler`` is the receiving side, for clients and tests.
+``BamReassembler`` and ``ConnectionReceiver`` are the receiving sides, for clients and tests.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import Enum
@@ -54,12 +57,21 @@ PGN_TP_DT = 0xEB00            # 60160
 PGN_TP_CM = 0xEC00            # 60416
 PGN_ADDRESS_CLAIMED = 0xEE00  # 60928
 PGN_DM1 = 0xFECA              # 65226
+TP_CM_RTS = 16
+TP_CM_CTS = 17
+TP_CM_EOMA = 19
 TP_CM_BAM = 32
+TP_CM_ABORT = 255
+ABORT_TIMEOUT = 3              # J1939-21 Connection Abort reasons
+ABORT_CTS_DURING_TRANSFER = 4
+ABORT_BAD_SEQUENCE = 7
 ACK_NACK = 1
 PRIORITY_NM = 6
 PRIORITY_TP = 7
 BAM_PACKET_INTERVAL_S = 0.05  # J1939-21: 50..200 ms between the packets of a BAM
 BAM_RECEIVE_TIMEOUT_S = 0.75  # J1939-21 T1: a receiver drops a BAM after this gap
+CTS_TIMEOUT_S = 1.25          # J1939-21 T3: the originator waits this long for a CTS or EOMA
+HOLD_TIMEOUT_S = 1.05         # J1939-21 T4: ... and this long after a CTS that holds
 CLAIM_WAIT_S = 0.25           # J1939-81: how long a claim of 128..247 must stand
 CLAIM_LEAD_S = 0.001          # the claim goes to the bus ahead of the node's other frames
 
@@ -280,74 +292,158 @@ class AddressClaim:
         return []
 
 
-class BamTransmitter:
-    """Sends parameter groups longer than 8 bytes as J1939-21 BAM sessions, one at a time.
+@dataclass
+class _TransportSession:
+    """One parameter group on its way out: a BAM (``destination`` global) or a
+    connection-mode session with ``destination``."""
 
-    A frame of 8 bytes or less of a PGN whose BAM is under way waits for it (so that a
-    receiver never gets an older DM1 after a newer one); the waiting frame of a PGN is
-    replaced by a newer one. Packets go one per tick, at least ``interval_s`` apart (after a
-    stall too); a session is aborted when the node's address changes under it.
+    pgn: int
+    source: int
+    destination: int
+    size: int
+    packets: list[bytes]        # the TP.DT payloads, sequence number k + 1 at k
+    next_index: int = 0         # the next packet to send
+    window_end: int = 0         # connection mode: the packets before this one are cleared
+    next_packet_s: float = 0.0  # BAM: not before this time
+    deadline_s: float = math.inf  # connection mode: abort if the receiver is silent till then
+
+    @property
+    def broadcast(self) -> bool:
+        return self.destination == GLOBAL_ADDRESS
+
+
+class TransportTransmitter:
+    """Sends parameter groups longer than 8 bytes with the J1939-21 transport protocol, one
+    session at a time: to global as a BAM (TP.CM 32, then the packets ``interval_s``
+    apart), to one address as a connection-mode session (TP.CM RTS 16; the receiver's CTS
+    17 says how many packets from which one, each sent one per tick; its End of Message
+    Acknowledgment 19 ends the session; a Connection Abort 255 from it ends it too).
+
+    J1939-21's timeouts of the originator: no CTS or acknowledgment within
+    ``CTS_TIMEOUT_S`` (T3) of the RTS or of the last packet cleared, or no CTS within
+    ``HOLD_TIMEOUT_S`` (T4) of a CTS of 0 packets (hold the connection open), aborts the
+    session with reason 3 (timeout). A CTS while cleared packets are still going out aborts
+    it with reason 4; a CTS naming no packet of the message (0, or beyond the last) with
+    reason 7. A CTS, acknowledgment or abort of no open session is ignored (counted).
+
+    A frame of 8 bytes or less of a PGN whose session is under way waits for it (so that a
+    receiver never gets an older DM1 after a newer one); the waiting frame of a PGN and
+    destination is replaced by a newer one. A session is dropped when the node's address
+    changes under it (its packets belong to an announcement from another address).
     """
 
     def __init__(self, contract: BusContract, interval_s: float = BAM_PACKET_INTERVAL_S) -> None:
         self.cm_codec = contract["TP_CM_ECU"]
         self.dt_codec = contract["TP_DT_ECU"]
+        self.connection_codec = contract["TP_CM_Connection"]
         self.interval_s = interval_s
-        self._packets: deque[Frame] = deque()
-        self._session: tuple[int, int] | None = None  # (pgn, source) of the open session
-        self._next_packet_s = 0.0
-        self._waiting: dict[int, tuple[int, bytes]] = {}  # pgn -> (frame id, payload)
-        self.sessions = 0
-        self.aborted = 0
+        self._session: _TransportSession | None = None
+        # (pgn, destination) -> (frame id, payload)
+        self._waiting: dict[tuple[int, int], tuple[int, bytes]] = {}
+        self.counters = {"bam_sessions": 0, "bam_aborted": 0, "rts_sessions": 0,
+                       "rts_completed": 0, "rts_aborted": 0, "tp_stray": 0}
 
     @property
     def busy(self) -> bool:
         return self._session is not None
 
-    def send(self, frame_id: int, payload: bytes, t_s: float, source: int) -> list[Frame]:
+    def send(self, frame_id: int, payload: bytes, t_s: float, source: int,
+             destination: int = GLOBAL_ADDRESS) -> list[Frame]:
         """The frame (``frame_id`` with the node's source address) as it goes out now: at
-        once, as the announcement of a BAM, or later."""
+        once, as the start of a session (to ``destination`` when longer than 8 bytes), or
+        later."""
         pgn = pgn_of(frame_id)
-        if self._session is not None and (len(payload) > 8 or self._session[0] == pgn):
-            self._waiting.pop(pgn, None)
-            self._waiting[pgn] = (frame_id, payload)
+        if self._session is not None and (len(payload) > 8 or self._session.pgn == pgn):
+            self._waiting.pop((pgn, destination), None)
+            self._waiting[(pgn, destination)] = (frame_id, payload)
             return []
         if len(payload) <= 8:
             return [(with_source(frame_id, source), payload)]
-        return self._start(pgn, payload, t_s, source)
+        return self._start(pgn, payload, t_s, source, destination)
 
-    def _start(self, pgn: int, payload: bytes, t_s: float, source: int) -> list[Frame]:
+    def _start(self, pgn: int, payload: bytes, t_s: float, source: int,
+               destination: int) -> list[Frame]:
         n = math.ceil(len(payload) / 7)
         if not 9 <= len(payload) <= 1785:
-            raise FrameError(f"BAM of PGN {pgn}: {len(payload)} bytes (9..1785 allowed)")
-        cm = self.cm_codec.encode({"ControlByte": TP_CM_BAM, "TotalMessageSize": len(payload),
-                                   "TotalNumberOfPackets": n, "MaxPacketsPerCTS": 255,
-                                   "PGNOfPacketedMessage": pgn})
+            raise FrameError(f"transport of PGN {pgn}: {len(payload)} bytes (9..1785 allowed)")
         padded = payload + b"\xff" * (7 * n - len(payload))
-        for k in range(n):
-            data = self.dt_codec.encode({"SequenceNumber": k + 1, "PacketData": int.from_bytes(
-                padded[7 * k:7 * k + 7], "little")})
-            self._packets.append((make_frame_id(PRIORITY_TP, PGN_TP_DT, source), data))
-        self._session = (pgn, source)
-        self._next_packet_s = t_s + self.interval_s
-        self.sessions += 1
-        return [(make_frame_id(PRIORITY_TP, PGN_TP_CM, source), cm)]
+        packets = [self.dt_codec.encode({"SequenceNumber": k + 1, "PacketData": int.from_bytes(
+            padded[7 * k:7 * k + 7], "little")}) for k in range(n)]
+        session = _TransportSession(pgn, source, destination, len(payload), packets)
+        if session.broadcast:
+            session.window_end = n
+            session.next_packet_s = t_s + self.interval_s
+            self.counters["bam_sessions"] += 1
+        else:
+            session.deadline_s = t_s + CTS_TIMEOUT_S
+            self.counters["rts_sessions"] += 1
+        self._session = session
+        cm = self.cm_codec.encode({"ControlByte": TP_CM_BAM if session.broadcast else TP_CM_RTS,
+                                   "TotalMessageSize": len(payload), "TotalNumberOfPackets": n,
+                                   "MaxPacketsPerCTS": 255, "PGNOfPacketedMessage": pgn})
+        return [(make_frame_id(PRIORITY_TP, PGN_TP_CM, source, destination), cm)]
+
+    def _abort(self, session: _TransportSession, reason: int) -> Frame:
+        self._session = None
+        self.counters["rts_aborted"] += 1
+        data = self.connection_codec.encode({
+            "ControlByte": TP_CM_ABORT, "ConnectionByte2": reason, "ConnectionByte3": 255,
+            "ConnectionByte4": 255, "ConnectionByte5": 255, "PGNOfPacketedMessage": session.pgn})
+        return make_frame_id(PRIORITY_TP, PGN_TP_CM, session.source, session.destination), data
+
+    def on_connection(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
+        """A TP.CM frame to this node (``frame_id``'s destination is its address): the CTS,
+        End of Message Acknowledgment or Connection Abort of the receiver of its session."""
+        s = self._session
+        try:
+            v = self.connection_codec.decode(data)
+        except FrameError:  # a length or a PGN that no session has
+            self.counters["tp_stray"] += 1
+            return []
+        control = int(v["ControlByte"])
+        if (s is None or s.broadcast or frame_id & 0xFF != s.destination
+                or int(v["PGNOfPacketedMessage"]) != s.pgn
+                or control not in (TP_CM_CTS, TP_CM_EOMA, TP_CM_ABORT)):
+            self.counters["tp_stray"] += 1
+            return []
+        if control in (TP_CM_ABORT, TP_CM_EOMA):
+            self._session = None
+            self.counters["rts_aborted" if control == TP_CM_ABORT else "rts_completed"] += 1
+            return []
+        if s.next_index < s.window_end:
+            return [self._abort(s, ABORT_CTS_DURING_TRANSFER)]
+        count, first = int(v["ConnectionByte2"]), int(v["ConnectionByte3"])
+        if count == 0:  # hold the connection open
+            s.deadline_s = t_s + HOLD_TIMEOUT_S
+            return []
+        if not 1 <= first <= len(s.packets):
+            return [self._abort(s, ABORT_BAD_SEQUENCE)]
+        s.next_index, s.window_end = first - 1, min(len(s.packets), first - 1 + count)
+        s.deadline_s = math.inf
+        return []
 
     def on_tick(self, t_s: float, source: int) -> list[Frame]:
-        if self._session is not None and self._session[1] != source:
-            self._packets.clear()  # its packets belong to an announcement from another address
-            self._session = None
-            self.aborted += 1
+        s = self._session
         out: list[Frame] = []
-        if self._packets and t_s >= self._next_packet_s - 1e-9:
-            out.append(self._packets.popleft())
-            self._next_packet_s = t_s + self.interval_s
-            if not self._packets:
-                self._session = None
+        if s is not None and s.source != source:  # the node's address changed under it
+            self.counters["bam_aborted" if s.broadcast else "rts_aborted"] += 1
+            self._session = s = None
+        if s is not None and s.next_index < s.window_end and t_s >= s.next_packet_s - 1e-9:
+            out.append((make_frame_id(PRIORITY_TP, PGN_TP_DT, source, s.destination),
+                        s.packets[s.next_index]))
+            s.next_index += 1
+            if s.broadcast:
+                s.next_packet_s = t_s + self.interval_s
+                if s.next_index == len(s.packets):
+                    self._session = None
+            elif s.next_index == s.window_end:
+                s.deadline_s = t_s + CTS_TIMEOUT_S  # the receiver's CTS or acknowledgment
+        elif s is not None and t_s > s.deadline_s:
+            out.append(self._abort(s, ABORT_TIMEOUT))
         while self._session is None and self._waiting:
-            pgn = next(iter(self._waiting))
-            frame_id, payload = self._waiting.pop(pgn)
-            out += self.send(frame_id, payload, t_s, source)
+            key = next(iter(self._waiting))
+            frame_id, payload = self._waiting.pop(key)
+            out += self.send(frame_id, payload, t_s, source, key[1])
         return out
 
 
@@ -405,6 +501,87 @@ class BamReassembler:
 
 
 @dataclass
+class _ConnectionSession:
+    pgn: int
+    size: int
+    packets: int
+    data: bytearray
+    next_seq: int
+    max_per_cts: int  # the RTS's limit of packets per CTS
+    window_end: int   # the last sequence number of the packets cleared by the last CTS
+    last_t: float
+
+
+class ConnectionReceiver:
+    """The receiving side of connection-mode transport (RTS/CTS), for clients and tests: a
+    node at ``address`` that answers each RTS to it with a CTS for ``packets_per_cts``
+    packets at a time (J1939-21: at most the RTS's maximum), and the last packet with an
+    End of Message Acknowledgment.
+
+    ``on_frame`` returns ``(whole, replies)``: ``whole`` is ``(pgn, source, payload)`` when
+    a session completes, else None; ``replies`` the frames to send. A packet out of
+    sequence, or a gap longer than 750 ms (T1), aborts the session (reason 7 or 3; counted).
+    """
+
+    def __init__(self, contract: BusContract, address: int, packets_per_cts: int = 255) -> None:
+        self.cm_codec = contract["TP_CM_ECU"]
+        self.dt_codec = contract["TP_DT_ECU"]
+        self.connection_codec = contract["TP_CM_Connection"]
+        self.address = address
+        self.packets_per_cts = packets_per_cts
+        self._sessions: dict[int, _ConnectionSession] = {}
+        self.aborted = 0
+
+    def _cm(self, source: int, control: int, b2: int, b3: int, b4: int, pgn: int) -> Frame:
+        data = self.connection_codec.encode({
+            "ControlByte": control, "ConnectionByte2": b2, "ConnectionByte3": b3,
+            "ConnectionByte4": b4, "ConnectionByte5": 255, "PGNOfPacketedMessage": pgn})
+        return make_frame_id(PRIORITY_TP, PGN_TP_CM, self.address, source), data
+
+    def _cts(self, source: int, s: _ConnectionSession) -> Frame:
+        count = min(self.packets_per_cts, s.max_per_cts, s.packets - s.next_seq + 1)
+        s.window_end = s.next_seq + count - 1
+        return self._cm(source, TP_CM_CTS, count, s.next_seq, 255, s.pgn)
+
+    def on_frame(self, frame_id: int, data: bytes, t_s: float
+                 ) -> tuple[tuple[int, int, bytes] | None, list[Frame]]:
+        pgn, source = pgn_of(frame_id), frame_id & 0xFF
+        if destination_of(frame_id) != self.address or len(data) != 8:
+            return None, []
+        if pgn == PGN_TP_CM:
+            control = int(self.connection_codec.decode(data)["ControlByte"])
+            if control == TP_CM_RTS:
+                v = self.cm_codec.decode(data)
+                rts = _ConnectionSession(
+                    int(v["PGNOfPacketedMessage"]), int(v["TotalMessageSize"]),
+                    int(v["TotalNumberOfPackets"]), bytearray(), 1, int(v["MaxPacketsPerCTS"]),
+                    0, t_s)
+                self._sessions[source] = rts
+                return None, [self._cts(source, rts)]
+            if control == TP_CM_ABORT and source in self._sessions:
+                del self._sessions[source]
+                self.aborted += 1
+            return None, []
+        s = self._sessions.get(source)
+        if pgn != PGN_TP_DT or s is None:
+            return None, []
+        v = self.dt_codec.decode(data)
+        if int(v["SequenceNumber"]) != s.next_seq or t_s - s.last_t > BAM_RECEIVE_TIMEOUT_S:
+            del self._sessions[source]
+            self.aborted += 1
+            reason = ABORT_BAD_SEQUENCE if int(v["SequenceNumber"]) != s.next_seq else ABORT_TIMEOUT
+            return None, [self._cm(source, TP_CM_ABORT, reason, 255, 255, s.pgn)]
+        s.data += int(v["PacketData"]).to_bytes(7, "little")
+        s.next_seq += 1
+        s.last_t = t_s
+        if s.next_seq <= s.packets:
+            return None, [self._cts(source, s)] if s.next_seq > s.window_end else []
+        del self._sessions[source]
+        done = self._cm(source, TP_CM_EOMA, s.size & 0xFF, s.size >> 8, s.packets, s.pgn)
+        return (s.pgn, source, bytes(s.data[:s.size])), [done]
+
+
+@dataclass
 class J1939Counters:
     requests_answered: int = 0
     nacks_sent: int = 0
@@ -447,7 +624,7 @@ class J1939Node:
         self.request_codec = contract["RequestToECU"]
         self.ack_codec = contract["AcknowledgmentECU"]
         self.claim = AddressClaim(config, self._encode_name)
-        self.bam = BamTransmitter(contract)
+        self.transport = TransportTransmitter(contract)
         self.counters = J1939Counters()
         self._allowed: bool | None = None
         self._losses_told = 0
@@ -496,24 +673,27 @@ class J1939Node:
                            {a: f"0x{n:016X}" for a, n in sorted(c.others.items())})
 
     # ----------------------------------------------------------------- frames out
-    def _outgoing(self, frames: list[Frame], t_s: float) -> list[Frame]:
+    def _outgoing(self, frames: list[Frame], t_s: float,
+                  reply_to: int = GLOBAL_ADDRESS) -> list[Frame]:
+        """The node's frames as they go out from its address; one longer than 8 bytes by
+        the transport protocol, to ``reply_to`` (global: BAM; an address: RTS/CTS)."""
         if not frames:
             return frames
         if not self.claim.may_transmit(t_s):
             self.counters.suppressed_frames += len(frames)
             return []
         source = self.claim.address
-        if not self.bam.busy and all(len(data) <= 8 for _, data in frames):
+        if not self.transport.busy and all(len(data) <= 8 for _, data in frames):
             return [(with_source(frame_id, source), data) for frame_id, data in frames]
         out: list[Frame] = []
         for frame_id, data in frames:
-            out += self.bam.send(frame_id, data, t_s, source)
+            out += self.transport.send(frame_id, data, t_s, source, reply_to)
         return out
 
     def counts(self) -> dict[str, int]:
         """The layer's counters, with the claims and BAM sessions of their owners."""
         return {**self.counters.as_dict(), "claims_sent": self.claim.claims_sent,
-                "bam_sessions": self.bam.sessions, "bam_aborted": self.bam.aborted}
+                **self.transport.counters}
 
     # ----------------------------------------------------------------- Node protocol
     def on_frame(self, frame_id: int, data: bytes, t_s: float,
@@ -546,6 +726,10 @@ class J1939Node:
             return out
         if pgn == PGN_REQUEST:
             return out + self._request(frame_id, data, destination, now)
+        if pgn == PGN_TP_CM and destination == self.claim.address:
+            if not self.claim.may_transmit(now):
+                return out
+            return out + self.transport.on_connection(frame_id, data, now)
         if pgn in (PGN_ACKNOWLEDGMENT, PGN_TP_CM, PGN_TP_DT):
             return out
         return out + self._outgoing(self.inner.on_frame(frame_id, data, t_s, now_s), now)
@@ -565,9 +749,11 @@ class J1939Node:
         if not self.claim.may_transmit(t_s):
             return []
         frames = self._on_request(requested, t_s) if self._on_request is not None else None
-        if frames is not None:
+        if frames is not None:  # a long answer to a directed request: to the requester
             self.counters.requests_answered += 1
-            return self._outgoing(frames, t_s)
+            requester = frame_id & 0xFF  # one at the null address is answered to global
+            directed = destination != GLOBAL_ADDRESS and requester != NULL_ADDRESS
+            return self._outgoing(frames, t_s, requester if directed else GLOBAL_ADDRESS)
         if destination != self.claim.address:  # a global request is never NACKed
             return []
         self.counters.nacks_sent += 1
@@ -590,7 +776,7 @@ class J1939Node:
         out = self._begin(t_s)
         out += self._outgoing(self.inner.on_tick(t_s), t_s)
         if self.claim.may_transmit(t_s):
-            out += self.bam.on_tick(t_s, self.claim.address)
+            out += self.transport.on_tick(t_s, self.claim.address)
         return out
 
     def on_stop(self, t_s: float) -> list[Frame]:

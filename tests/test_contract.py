@@ -69,7 +69,7 @@ def test_j1939_identifiers_carry_priority_pgn_and_source_address() -> None:
     standard = {"AddressClaimedECU": 0xEE00, "AddressClaimedActuator": 0xEE00,
                 "CannotClaimAddress": 0xEE00, "RequestToECU": 0xEA00, "RequestGlobal": 0xEA00,
                 "AcknowledgmentECU": 0xE800, "DM1": 0xFECA, "TP_CM_ECU": 0xEC00,
-                "TP_DT_ECU": 0xEB00}
+                "TP_DT_ECU": 0xEB00, "TP_CM_Connection": 0xEC00}
     for m in db.messages:
         fid = cantools.j1939.frame_id_unpack(m.frame_id)
         if m.name == "CannotClaimAddress":

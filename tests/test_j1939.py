@@ -1,5 +1,5 @@
 """J1939 network management in virtual time: address claim, a contested address, Request,
-NACK and the broadcast transport, each frame read back with stock cantools."""
+NACK and the transport protocol (BAM, RTS/CTS), each frame read back with stock cantools."""
 
 from __future__ import annotations
 
@@ -15,10 +15,12 @@ from ecu.contract import Frame, load_contract
 from ecu.j1939 import (
     PGN_ADDRESS_CLAIMED,
     PGN_DM1,
+    PGN_TP_CM,
     BamReassembler,
-    BamTransmitter,
+    ConnectionReceiver,
     J1939Config,
     J1939Name,
+    TransportTransmitter,
     default_config,
     destination_of,
     make_frame_id,
@@ -26,7 +28,7 @@ from ecu.j1939 import (
 )
 from ecu.safety import Fault
 from sim_bus.cosim import SimResult, run_cosimulation
-from sim_bus.scenario import load_scenario, scenario_parameters
+from sim_bus.scenario import FaultSpec, load_scenario, scenario_parameters
 
 ROOT = Path(__file__).resolve().parent.parent
 DB = cantools.database.load_file(str(DBC_PATH))
@@ -225,7 +227,7 @@ def test_after_losing_its_address_the_ecu_answers_a_request_for_claims_with_cann
 @pytest.mark.parametrize("size", [9, 10, 14, 15, 40])
 def test_bam_announces_then_sends_packets_50_ms_apart_and_reassembles_exactly(size: int) -> None:
     contract = load_contract()
-    tx, rx = BamTransmitter(contract), BamReassembler(contract)
+    tx, rx = TransportTransmitter(contract), BamReassembler(contract)
     payload = bytes(range(size))
     dm1_id = load_contract()["DM1"].frame_id
     frames = [(0.0, f) for f in tx.send(dm1_id, payload, 0.0, ECU_SA)]
@@ -272,7 +274,7 @@ def test_a_twin_with_our_own_name_or_a_directed_claim_also_takes_the_address() -
 
 def test_bam_packets_keep_50_ms_apart_after_a_stall_and_a_move_aborts_the_session() -> None:
     contract = load_contract()
-    tx = BamTransmitter(contract)
+    tx = TransportTransmitter(contract)
     dm1_id = contract["DM1"].frame_id
     tx.send(dm1_id, bytes(30), 0.0, ECU_SA)  # 5 packets
     sent = []
@@ -282,4 +284,159 @@ def test_bam_packets_keep_50_ms_apart_after_a_stall_and_a_move_aborts_the_sessio
     assert len(sent) == 5
     assert all(b - a >= 0.05 - 1e-9 for a, b in itertools.pairwise(sent))
     tx.send(dm1_id, bytes(30), 2.0, ECU_SA)
-    assert tx.on_tick(2.06, 0x81) == [] and tx.aborted == 1 and not tx.busy
+    assert tx.on_tick(2.06, 0x81) == [] and tx.counters["bam_aborted"] == 1 and not tx.busy
+
+
+def unanswered(tx: TransportTransmitter, payload: bytes, until_s: float = 3.0
+               ) -> list[tuple[float, str, Frame]]:
+    """An RTS/CTS session of ``payload`` from the ECU to a tool that never answers, ticking
+    every 1 ms: every frame the ECU sent."""
+    dm1_id = load_contract()["DM1"].frame_id
+    log = [(0.0, "ecu", f) for f in tx.send(dm1_id, payload, 0.0, ECU_SA, TOOL_SA)]
+    t = 0.0
+    while t < until_s and tx.busy:
+        t = round(t + 0.001, 6)
+        log += [(t, "ecu", f) for f in tx.on_tick(t, ECU_SA)]
+    return log
+
+
+def control_bytes(log: list[tuple[float, str, Frame]], who: str) -> list[int]:
+    return [d[0] for _, w, (i, d) in log if w == who and pgn_of(i) == PGN_TP_CM]
+
+
+@pytest.mark.parametrize("per_cts", [1, 2, 255])
+@pytest.mark.parametrize("size", [9, 14, 15, 40])
+def test_rts_cts_carries_a_long_answer_to_one_address_exactly(size: int, per_cts: int) -> None:
+    """J1939-21 connection mode: RTS (16) to the requester, which clears packets with CTS
+    (17); the packets go to it, in sequence, only as many as cleared; its End of Message
+    Acknowledgment (19) ends the session. Every frame is destination-specific, priority 7."""
+    contract = load_contract()
+    tx, rx = TransportTransmitter(contract), ConnectionReceiver(contract, TOOL_SA, per_cts)
+    payload = bytes(range(100, 100 + size))
+    got = []
+    dm1_id = contract["DM1"].frame_id
+    log = [(0.0, "ecu", f) for f in tx.send(dm1_id, payload, 0.0, ECU_SA, TOOL_SA)]
+    rts = DB.decode_message("TP_CM_ECU", log[0][2][1])  # its identifier: to the tool
+    assert rts["ControlByte"] == 16 and rts["TotalMessageSize"] == size
+    assert rts["TotalNumberOfPackets"] == -(-size // 7) and rts["PGNOfPacketedMessage"] == PGN_DM1
+    pending = [log[0][2]]
+    t = 0.0
+    while tx.busy and t < 1.0:
+        for frame_id, data in pending:
+            whole, replies = rx.on_frame(frame_id, data, t)
+            got += [whole] if whole else []
+            for reply in replies:
+                log.append((t, "tool", reply))
+                assert tx.on_connection(*reply, t) == []
+        t = round(t + 0.001, 6)
+        pending = tx.on_tick(t, ECU_SA)
+        log += [(t, "ecu", f) for f in pending]
+    assert got == [(PGN_DM1, ECU_SA, payload)]
+    assert tx.counters["rts_completed"] == 1 and tx.counters["rts_aborted"] == 0
+    for _, who, (frame_id, _) in log:
+        src, dst = (ECU_SA, TOOL_SA) if who == "ecu" else (TOOL_SA, ECU_SA)
+        assert frame_id >> 26 == 7 and frame_id & 0xFF == src and destination_of(frame_id) == dst
+    packets = -(-size // 7)
+    assert control_bytes(log, "tool") == [17] * -(-packets // per_cts) + [19]
+    cts = [DB.decode_message("TP_CM_Connection", d) for _, w, (i, d) in log
+           if w == "tool" and d[0] == 17]
+    assert [c["ConnectionByte3"] for c in cts] == list(range(1, packets + 1, per_cts))
+    eoma = DB.decode_message("TP_CM_Connection", log[-1][2][1])
+    assert eoma["ConnectionByte2"] + 256 * eoma["ConnectionByte3"] == size
+    assert eoma["ConnectionByte4"] == packets
+    # each packet went out after the CTS that cleared it, never more than cleared
+    assert [d[0] for _, w, (i, d) in log if w == "ecu" and pgn_of(i) == 0xEB00] == list(
+        range(1, packets + 1))
+
+
+def test_rts_cts_times_out_aborts_and_ignores_what_belongs_to_no_session() -> None:
+    """The originator's J1939-21 timeouts and aborts: no CTS for T3 = 1.25 s after the RTS
+    (a tool that went away) ends the session with Connection Abort reason 3, not before; a
+    CTS of 0 packets holds it open for T4 = 1.05 s; a second CTS while cleared packets are
+    still going out aborts with reason 4; a CTS naming no packet of the message with 7; an
+    abort from the receiver ends it; a CTS of no session is ignored and counted."""
+    contract = load_contract()
+    dm1_id = contract["DM1"].frame_id
+
+    def cts(count: int, first: int, pgn: int = PGN_DM1) -> Frame:
+        return (make_frame_id(7, PGN_TP_CM, TOOL_SA, ECU_SA), contract["TP_CM_Connection"].encode(
+            {"ControlByte": 17, "ConnectionByte2": count, "ConnectionByte3": first,
+             "ConnectionByte4": 255, "ConnectionByte5": 255, "PGNOfPacketedMessage": pgn}))
+
+    def abort_reason(frames: list[Frame]) -> list[int]:
+        return [d[1] for i, d in frames if pgn_of(i) == PGN_TP_CM and d[0] == 255]
+
+    silent = unanswered(TransportTransmitter(contract), bytes(20))
+    aborts = [(t, d[1]) for t, w, (i, d) in silent if w == "ecu" and d[0] == 255]
+    assert aborts == [(pytest.approx(1.251), 3)]
+    assert all(destination_of(i) == TOOL_SA for _, _, (i, _) in silent)
+
+    tx = TransportTransmitter(contract)
+    tx.send(dm1_id, bytes(20), 0.0, ECU_SA, TOOL_SA)
+    assert tx.on_connection(*cts(0, 1), 1.0) == []  # hold: T4 from now
+    assert abort_reason([f for k in range(1001, 2050) for f in tx.on_tick(k / 1000, ECU_SA)]) == []
+    assert abort_reason(tx.on_tick(2.051, ECU_SA)) == [3] and not tx.busy
+
+    tx.send(dm1_id, bytes(20), 3.0, ECU_SA, TOOL_SA)
+    assert tx.on_connection(*cts(3, 1), 3.0) == []
+    assert len(tx.on_tick(3.001, ECU_SA)) == 1
+    assert abort_reason(tx.on_connection(*cts(3, 1), 3.001)) == [4] and not tx.busy
+
+    tx.send(dm1_id, bytes(20), 4.0, ECU_SA, TOOL_SA)
+    assert tx.on_connection(*cts(2, 4, pgn=0xFEE5), 4.0) == [] and tx.busy  # another PGN's
+    assert tx.counters["tp_stray"] == 1
+    assert abort_reason(tx.on_connection(*cts(2, 4), 4.0)) == [7] and not tx.busy
+
+    tx.send(dm1_id, bytes(20), 5.0, ECU_SA, TOOL_SA)
+    tool_abort = (make_frame_id(7, PGN_TP_CM, TOOL_SA, ECU_SA), contract[
+        "TP_CM_Connection"].encode({"ControlByte": 255, "ConnectionByte2": 2, "ConnectionByte3":
+                                    255, "ConnectionByte4": 255, "ConnectionByte5": 255,
+                                    "PGNOfPacketedMessage": PGN_DM1}))
+    assert tx.on_connection(*tool_abort, 5.0) == [] and not tx.busy
+    assert tx.on_tick(5.001, ECU_SA) == []  # nothing more of that session
+    assert tx.counters["rts_aborted"] == 4 and tx.counters["rts_sessions"] == 4
+
+
+class DiagnosticTool(ScriptedNode):
+    """A tool at 0xF9 that sends its scripted requests and takes RTS/CTS sessions to it."""
+
+    def __init__(self, script: list[tuple[float, Frame]]) -> None:
+        super().__init__(script)
+        self.receiver = ConnectionReceiver(load_contract(), TOOL_SA)
+        self.received: list[tuple[float, int, int, bytes]] = []
+        self.replies: list[Frame] = []
+
+    def on_frame(self, frame_id: int, data: bytes, t_s: float,
+                 now_s: float | None = None) -> list[Frame]:
+        super().on_frame(frame_id, data, t_s, now_s)
+        whole, replies = self.receiver.on_frame(frame_id, data, t_s)
+        if whole is not None:
+            self.received.append((t_s, *whole))
+        return replies
+
+
+def test_a_long_dm1_asked_of_the_ecu_directly_comes_by_rts_cts_and_a_global_ask_by_bam() -> None:
+    """Two active DTCs make the DM1 longer than 8 bytes. Asked for it by a Request directed
+    at the ECU, the ECU answers the requester by RTS/CTS (J1939-21); asked by a global
+    Request, with a BAM. The DM1 the tool reassembles carries both DTCs."""
+    faults = (FaultSpec(t_s=0.3, kind="stuck_valve", duration_s=0.5, valve="supply",
+                        state="open"),
+              FaultSpec(t_s=0.3, kind="corrupt", duration_s=0.05, message="PositionRequest"))
+    s = replace(load_scenario(ROOT / "scenarios" / "faults" / "stuck-supply.yaml"),
+                duration_s=0.9, faults=faults)
+    plant, ecu = scenario_parameters(s)
+    tool = DiagnosticTool([(0.5, request_frame(PGN_DM1, ECU_SA)),
+                           (0.7, request_frame(PGN_DM1, 255))])
+    result = run_cosimulation(s, plant, ecu, extra_nodes={"tool": tool}, record_frames=True)
+    ecu_cm = [(t, i, d) for t, who, i, d in result.frames if who == "ecu" and pgn_of(i) == PGN_TP_CM]
+    rts = [(t, i) for t, i, d in ecu_cm if d[0] == 16]
+    # at once, or after the BAM then under way (its packets 50 ms apart)
+    assert len(rts) == 1 and 0.5 <= rts[0][0] < 0.61 and destination_of(rts[0][1]) == TOOL_SA
+    assert [t for t, w, i, d in result.frames if w == "tool" and pgn_of(i) == PGN_TP_CM
+            and d[0] == 19]  # the tool acknowledged the whole message
+    assert len(tool.received) == 1 and tool.received[0][1:3] == (PGN_DM1, ECU_SA)
+    payload = tool.received[0][3]
+    assert len(payload) > 8 and DB.decode_message("DM1", payload[:8])["RedStopLampStatus"] == 1
+    assert result.ecu_j1939.counts()["rts_completed"] == 1
+    bams = [t for t, i, d in ecu_cm if d[0] == 32 and t >= 0.7]
+    assert bams and bams[0] < 0.71  # the global request's answer: a BAM, at once

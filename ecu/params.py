@@ -233,6 +233,10 @@ class SafetyParams:
     not_following_travel_m: float = field(default=0.001, metadata=_num(
         0.0, 0.1, "m", False, "... and travelled this far that way (more than a stick-slip "
         "jump)"))
+    not_following_coast_speed_m_s: float = field(default=0.05, metadata=_num(
+        0.0, 10.0, "m/s", False, "a rise that the air already in chamber A could explain is "
+        "excused only below this speed (a coast on that air: 25-35 mm/s; a supply stuck open "
+        "drives the piston faster)"))
 
 
 @dataclass(frozen=True)

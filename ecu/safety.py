@@ -191,7 +191,11 @@ class NotFollowingMonitor:
     vented to ambient (or lower, if p̂_B is), could not hold it against the load the
     observer estimated when the supply's air settled, with no friction
     (``ActuatorPhysics.rest_force_n`` ≤ 0). Against a stiff spring (the 3-6 mm area) that
-    is ~0.5 mm above a hold; a supply stuck open pushes on from there.
+    is ~0.5 mm above a hold; a supply stuck open pushes on from there. The excuse holds only
+    below ``not_following_coast_speed_m_s`` (50 mm/s): after a long, fast stroke that air
+    could carry the piston to the stroke's end, and a supply stuck open during the stroke
+    (which drives it on at 70-150 mm/s) went unflagged to the end stop without this bound
+    (an independent review: 0 of 88 such runs at 21 mm flagged, all before the excuse).
     """
 
     limits: SafetyParams
@@ -267,6 +271,8 @@ class NotFollowingMonitor:
             assert self.lowest_m is not None and self.theta_settled is not None
             travel = position_m - self.lowest_m
             if self.count >= self.samples_needed and travel >= margin:
+                if speed_m_s >= self.limits.not_following_coast_speed_m_s:
+                    return True  # faster than that air carries it
                 p_b = min(p_b_pa, self.physics.p.ambient_pressure_pa)
                 return self.physics.rest_force_n(position_m - margin, self.air_a_kg, p_b,
                                                  self.theta_settled) <= 0.0

@@ -231,7 +231,7 @@ def fleet_truck(seed: int, index: int) -> Scenario:
 @pytest.mark.parametrize("index", range(8))
 def test_a_healthy_truck_carried_on_by_its_own_air_on_long_strokes_is_not_flagged(
         index: int) -> None:
-    """Past ~15 mm the clutch spring's force falls with the stroke, and chamber B,
+    """Past ~9 mm the clutch spring's force falls with the stroke, and chamber B,
     compressed by a long stroke, relaxes through its vent: with the supply closed, the air
     already in chamber A carries the piston on at 25-35 mm/s. That is no valve stuck open,
     and must not latch NOT_FOLLOWING (it once did on 44 of 280 such runs of 40 healthy
@@ -252,9 +252,10 @@ def test_a_healthy_truck_carried_on_by_its_own_air_on_long_strokes_is_not_flagge
 def test_a_supply_stuck_open_at_a_hold_is_flagged_before_the_piston_runs_far(
         index: int, target_mm: float) -> None:
     """A supply valve that sticks open while the ECU holds a position pushes the piston on
-    past where the air the ECU let in could hold it: NOT_FOLLOWING within 60 ms, before the
-    piston has gone 4.5 mm (measured over 10 trucks and holds of 3-21 mm: 51 ms, 3.2 mm at
-    most; a hold at 12 mm, where the spring is flat, goes farthest)."""
+    past where the air the ECU let in could hold it: on these trucks NOT_FOLLOWING within
+    60 ms, before the piston has gone 4.5 mm (51 ms, 3.2 mm at most over 10 trucks of seed 1
+    and holds of 3-21 mm; an independent review saw up to 91 ms and 10 mm past 9-15 mm holds
+    on other trucks, as before the excuse for chamber A's own air)."""
     scenario = dataclasses.replace(
         fleet_truck(3, index), duration_s=1.0, expect=(),
         reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, target_mm)),
@@ -266,6 +267,25 @@ def test_a_supply_stuck_open_at_a_hold_is_flagged_before_the_piston_runs_far(
     assert flagged and 0.5 <= flagged[0] <= 0.56, flagged[:1]
     t, y = result.trace["t_s"], result.trace["y_m"]
     assert y[(t >= 0.5) & (t <= flagged[0])].max() < (target_mm + 4.5) * 1e-3
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_a_supply_stuck_open_during_a_long_stroke_is_flagged_not_excused_as_its_own_air(
+        index: int) -> None:
+    """A supply that sticks open in the middle of a stroke to 18 mm drives the piston on
+    at 70-150 mm/s. Right after such a stroke the air in chamber A could carry the piston to
+    the stroke's end, so the excuse for a coast on that air must not cover it: it holds only
+    below ``not_following_coast_speed_m_s``. NOT_FOLLOWING within 250 ms of the fault (at
+    most 196 ms over 12 trucks); without the bound none of 12 was flagged."""
+    scenario = dataclasses.replace(
+        fleet_truck(8, index), duration_s=0.8, expect=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 18.0)),
+        faults=(FaultSpec(t_s=0.15, kind="stuck_valve", valve="supply", state="open",
+                          duration_s=0.5),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    flagged = [t for t, _, f in result.driver.record.status if f & Fault.NOT_FOLLOWING]
+    assert flagged and 0.15 <= flagged[0] <= 0.4, flagged[:1]
 
 
 @pytest.mark.parametrize("seed", (1, 2, 3))

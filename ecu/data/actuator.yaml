@@ -154,3 +154,5 @@ safety:
                                        # than 20 mm/s ...
   not_following_travel_m: 0.001        # ... and over 1 mm: NOT_FOLLOWING (a stick-slip jump
                                        # is ~0.5 mm and stops)
+  not_following_coast_speed_m_s: 0.05  # a rise chamber A's own air could carry is excused
+                                       # only below 50 mm/s (a coast on it: 25-35 mm/s)

@@ -236,7 +236,7 @@ class SafetyParams:
     not_following_coast_speed_m_s: float = field(default=0.05, metadata=_num(
         0.0, 10.0, "m/s", False, "a rise that the air already in chamber A could explain is "
         "excused only below this speed (a coast on that air: 25-35 mm/s; a supply stuck open "
-        "drives the piston faster)"))
+        "drives the piston faster: 100-160 mm/s in the shipped stuck-supply scenario)"))
 
 
 @dataclass(frozen=True)

@@ -194,7 +194,7 @@ class NotFollowingMonitor:
     is ~0.5 mm above a hold; a supply stuck open pushes on from there. The excuse holds only
     below ``not_following_coast_speed_m_s`` (50 mm/s): after a long, fast stroke that air
     could carry the piston to the stroke's end, and a supply stuck open during the stroke
-    (which drives it on at 70-150 mm/s) went unflagged to the end stop without this bound
+    (100-160 mm/s in the shipped stuck-supply scenario) went unflagged to the end stop without this bound
     (an independent review: 0 of 88 such runs at 21 mm flagged, all before the excuse).
     """
 

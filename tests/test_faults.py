@@ -273,10 +273,11 @@ def test_a_supply_stuck_open_at_a_hold_is_flagged_before_the_piston_runs_far(
 def test_a_supply_stuck_open_during_a_long_stroke_is_flagged_not_excused_as_its_own_air(
         index: int) -> None:
     """A supply that sticks open in the middle of a stroke to 18 mm drives the piston on
-    at 70-150 mm/s. Right after such a stroke the air in chamber A could carry the piston to
-    the stroke's end, so the excuse for a coast on that air must not cover it: it holds only
-    below ``not_following_coast_speed_m_s``. NOT_FOLLOWING within 250 ms of the fault (at
-    most 196 ms over 12 trucks); without the bound none of 12 was flagged."""
+    fast (100-160 mm/s in the shipped stuck-supply scenario). Right after such a stroke the
+    air in chamber A could carry the piston to the stroke's end, so the excuse for a coast
+    on that air must not cover it: it holds only below ``not_following_coast_speed_m_s``.
+    NOT_FOLLOWING within 250 ms of the fault (at most 196 ms over 12 trucks); without the
+    bound none of 12 was flagged."""
     scenario = dataclasses.replace(
         fleet_truck(8, index), duration_s=0.8, expect=(),
         reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 18.0)),

@@ -44,7 +44,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from enum import Enum
 
-from ecu.contract import NAME_SIGNALS, BusContract, Frame, FrameError
+from ecu.contract import NAME_SIGNALS, BusContract, Frame, FrameError, MessageCodec
 from ecu.runner import Node
 
 log = logging.getLogger("ecu.j1939")
@@ -292,6 +292,16 @@ class AddressClaim:
         return []
 
 
+def connection_frame(codec: MessageCodec, source: int, destination: int, control: int, pgn: int,
+                     byte2: int = 255, byte3: int = 255, byte4: int = 255) -> Frame:
+    """A TP.CM frame of a connection-mode session in the ``TP_CM_Connection`` layout (CTS,
+    End of Message Acknowledgment, Connection Abort), priority 7, bytes not given 0xFF."""
+    data = codec.encode({"ControlByte": control, "ConnectionByte2": byte2,
+                         "ConnectionByte3": byte3, "ConnectionByte4": byte4,
+                         "ConnectionByte5": 255, "PGNOfPacketedMessage": pgn})
+    return make_frame_id(PRIORITY_TP, PGN_TP_CM, source, destination), data
+
+
 @dataclass
 class _TransportSession:
     """One parameter group on its way out: a BAM (``destination`` global) or a
@@ -300,7 +310,6 @@ class _TransportSession:
     pgn: int
     source: int
     destination: int
-    size: int
     packets: list[bytes]        # the TP.DT payloads, sequence number k + 1 at k
     next_index: int = 0         # the next packet to send
     window_end: int = 0         # connection mode: the packets before this one are cleared
@@ -369,7 +378,7 @@ class TransportTransmitter:
         padded = payload + b"\xff" * (7 * n - len(payload))
         packets = [self.dt_codec.encode({"SequenceNumber": k + 1, "PacketData": int.from_bytes(
             padded[7 * k:7 * k + 7], "little")}) for k in range(n)]
-        session = _TransportSession(pgn, source, destination, len(payload), packets)
+        session = _TransportSession(pgn, source, destination, packets)
         if session.broadcast:
             session.window_end = n
             session.next_packet_s = t_s + self.interval_s
@@ -386,10 +395,8 @@ class TransportTransmitter:
     def _abort(self, session: _TransportSession, reason: int) -> Frame:
         self._session = None
         self.counters["rts_aborted"] += 1
-        data = self.connection_codec.encode({
-            "ControlByte": TP_CM_ABORT, "ConnectionByte2": reason, "ConnectionByte3": 255,
-            "ConnectionByte4": 255, "ConnectionByte5": 255, "PGNOfPacketedMessage": session.pgn})
-        return make_frame_id(PRIORITY_TP, PGN_TP_CM, session.source, session.destination), data
+        return connection_frame(self.connection_codec, session.source, session.destination,
+                                TP_CM_ABORT, session.pgn, reason)
 
     def on_connection(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
         """A TP.CM frame to this node (``frame_id``'s destination is its address): the CTS,
@@ -532,16 +539,11 @@ class ConnectionReceiver:
         self._sessions: dict[int, _ConnectionSession] = {}
         self.aborted = 0
 
-    def _cm(self, source: int, control: int, b2: int, b3: int, b4: int, pgn: int) -> Frame:
-        data = self.connection_codec.encode({
-            "ControlByte": control, "ConnectionByte2": b2, "ConnectionByte3": b3,
-            "ConnectionByte4": b4, "ConnectionByte5": 255, "PGNOfPacketedMessage": pgn})
-        return make_frame_id(PRIORITY_TP, PGN_TP_CM, self.address, source), data
-
     def _cts(self, source: int, s: _ConnectionSession) -> Frame:
         count = min(self.packets_per_cts, s.max_per_cts, s.packets - s.next_seq + 1)
         s.window_end = s.next_seq + count - 1
-        return self._cm(source, TP_CM_CTS, count, s.next_seq, 255, s.pgn)
+        return connection_frame(self.connection_codec, self.address, source, TP_CM_CTS, s.pgn,
+                                count, s.next_seq)
 
     def on_frame(self, frame_id: int, data: bytes, t_s: float
                  ) -> tuple[tuple[int, int, bytes] | None, list[Frame]]:
@@ -566,18 +568,21 @@ class ConnectionReceiver:
         if pgn != PGN_TP_DT or s is None:
             return None, []
         v = self.dt_codec.decode(data)
-        if int(v["SequenceNumber"]) != s.next_seq or t_s - s.last_t > BAM_RECEIVE_TIMEOUT_S:
+        in_sequence = int(v["SequenceNumber"]) == s.next_seq
+        if not in_sequence or t_s - s.last_t > BAM_RECEIVE_TIMEOUT_S:
             del self._sessions[source]
             self.aborted += 1
-            reason = ABORT_BAD_SEQUENCE if int(v["SequenceNumber"]) != s.next_seq else ABORT_TIMEOUT
-            return None, [self._cm(source, TP_CM_ABORT, reason, 255, 255, s.pgn)]
+            reason = ABORT_TIMEOUT if in_sequence else ABORT_BAD_SEQUENCE
+            return None, [connection_frame(self.connection_codec, self.address, source,
+                                           TP_CM_ABORT, s.pgn, reason)]
         s.data += int(v["PacketData"]).to_bytes(7, "little")
         s.next_seq += 1
         s.last_t = t_s
         if s.next_seq <= s.packets:
             return None, [self._cts(source, s)] if s.next_seq > s.window_end else []
         del self._sessions[source]
-        done = self._cm(source, TP_CM_EOMA, s.size & 0xFF, s.size >> 8, s.packets, s.pgn)
+        done = connection_frame(self.connection_codec, self.address, source, TP_CM_EOMA, s.pgn,
+                                s.size & 0xFF, s.size >> 8, s.packets)
         return (s.pgn, source, bytes(s.data[:s.size])), [done]
 
 

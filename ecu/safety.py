@@ -185,17 +185,17 @@ class NotFollowingMonitor:
     stroke's end if the ECU does not stop it (until 2026-12-15, 44 of 280 runs of long
     strokes by 40 healthy trucks of the default fleet latched NOT_FOLLOWING). So a rise is
     flagged only once the piston stands ``not_following_travel_m`` beyond the reach of that
-    air: where, even that far back, the
-    air of chamber A (the least m̂_A since the supply's air settled: exhaust pulses lower it,
-    and what the observer's l_m learns from a stuck valve cannot raise it), with chamber B
-    vented to ambient (or lower, if p̂_B is), could not hold it against the load the
-    observer estimated when the supply's air settled, with no friction
-    (``ActuatorPhysics.rest_force_n`` ≤ 0). Against a stiff spring (the 3-6 mm area) that
-    is ~0.5 mm above a hold; a supply stuck open pushes on from there. The excuse holds only
-    below ``not_following_coast_speed_m_s`` (50 mm/s): after a long, fast stroke that air
-    could carry the piston to the stroke's end, and a supply stuck open during the stroke
-    (100-160 mm/s in the shipped stuck-supply scenario) went unflagged to the end stop without this bound
-    (an independent review: 0 of 88 such runs at 21 mm flagged, all before the excuse).
+    air: where, even that far back, the air of chamber A (the least m̂_A since the supply's
+    air settled: exhaust pulses lower it, and what the observer's l_m learns from a stuck
+    valve cannot raise it), with chamber B vented to ambient (or lower, if p̂_B is), could
+    not hold it against the load the observer estimated when the supply's air settled, with
+    no friction (``ActuatorPhysics.rest_force_n`` ≤ 0). Against a stiff spring (the 3-6 mm
+    area) that is ~0.5 mm above a hold; a supply stuck open pushes on from there. The
+    excuse holds only below ``not_following_coast_speed_m_s`` (50 mm/s): after a long, fast
+    stroke that air could carry the piston to the stroke's end, and a supply stuck open
+    during the stroke (100-160 mm/s in the shipped stuck-supply scenario) went unflagged to
+    the end stop without this bound (an independent review: 0 of 88 such runs at 21 mm
+    flagged, all of them before the excuse).
     """
 
     limits: SafetyParams
@@ -242,14 +242,12 @@ class NotFollowingMonitor:
         supply_settled = self._settled(self.supply_off_since_s, t_s)
         exhaust_settled = self._settled(self.exhaust_off_since_s, t_s)
         if not supply_settled:
-            self.theta_settled = None
-        elif self.theta_settled is None:
-            self.theta_settled = theta.copy()
-            self.air_a_kg = air_a_kg
+            self.lowest_m = self.theta_settled = None
+        elif self.lowest_m is None:  # the supply's air has just settled
+            self.lowest_m, self.air_a_kg, self.theta_settled = position_m, air_a_kg, theta.copy()
         else:
+            self.lowest_m = min(self.lowest_m, position_m)
             self.air_a_kg = min(self.air_a_kg, air_a_kg)
-        self.lowest_m = (None if not supply_settled else position_m if self.lowest_m is None
-                         else min(self.lowest_m, position_m))
         self.highest_m = (None if not exhaust_settled else position_m if self.highest_m is None
                           else max(self.highest_m, position_m))
         if self.holdoff > 0:
@@ -268,15 +266,16 @@ class NotFollowingMonitor:
         self.count += 1
         margin = self.limits.not_following_travel_m
         if rising:
-            assert self.lowest_m is not None and self.theta_settled is not None
+            assert self.lowest_m is not None
             travel = position_m - self.lowest_m
-            if self.count >= self.samples_needed and travel >= margin:
-                if speed_m_s >= self.limits.not_following_coast_speed_m_s:
-                    return True  # faster than that air carries it
-                p_b = min(p_b_pa, self.physics.p.ambient_pressure_pa)
-                return self.physics.rest_force_n(position_m - margin, self.air_a_kg, p_b,
-                                                 self.theta_settled) <= 0.0
+        else:
+            assert self.highest_m is not None
+            travel = self.highest_m - position_m
+        if self.count < self.samples_needed or travel < margin:
             return False
-        assert self.highest_m is not None
-        travel = self.highest_m - position_m
-        return self.count >= self.samples_needed and travel >= margin
+        if falling or speed_m_s >= self.limits.not_following_coast_speed_m_s:
+            return True  # rising faster than chamber A's own air carries the piston
+        assert self.theta_settled is not None
+        p_b = min(p_b_pa, self.physics.p.ambient_pressure_pa)
+        return self.physics.rest_force_n(position_m - margin, self.air_a_kg, p_b,
+                                         self.theta_settled) <= 0.0

@@ -12,7 +12,7 @@ import pytest
 
 from ecu.contract import BusContract, CrcError
 from ecu.safety import Fault
-from sim_bus.cosim import run_cosimulation
+from sim_bus.cosim import SimResult, run_cosimulation
 from sim_bus.driver import BusRecord
 from sim_bus.faults import FaultInjector
 from sim_bus.report import build_report, judge_expectations, judge_steps
@@ -196,6 +196,21 @@ def test_after_a_stall_the_ecu_reads_the_newest_sample_not_every_stale_one(
     assert result.ecu_node.armed
 
 
+def with_stuck_valve(base: Scenario, valve: str, target_mm: float, t_s: float,
+                     duration_s: float, run_s: float) -> tuple[SimResult, list[float]]:
+    """``base`` asked for 0 -> ``target_mm`` at 0.1 s for ``run_s``, ``valve`` stuck open from
+    ``t_s`` for ``duration_s``, no expectations: the run, and the times of the status frames
+    that flag NOT_FOLLOWING."""
+    scenario = dataclasses.replace(
+        base, duration_s=run_s, expect=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, target_mm)),
+        faults=(FaultSpec(t_s=t_s, kind="stuck_valve", valve=valve, state="open",
+                          duration_s=duration_s),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    return result, [t for t, _, f in result.driver.record.status if f & Fault.NOT_FOLLOWING]
+
+
 @pytest.mark.parametrize("seed", (1, 2, 3, 4, 5))
 def test_an_exhaust_stuck_open_in_the_area_never_drains_the_piston_unnoticed(seed: int) -> None:
     """An exhaust valve stuck open at a 4.5 mm hold: the ECU's supply pulses fight the
@@ -205,15 +220,8 @@ def test_an_exhaust_stuck_open_in_the_area_never_drains_the_piston_unnoticed(see
     had settled, the fall is flagged NOT_FOLLOWING before the piston has dropped 2.5 mm
     (measured: 1.8 mm at most over these seeds; or the ECU holds it, as seed 1's supply
     pulses do, 0.5 mm low)."""
-    base = load_scenario(FAULT_DIR / "stuck-supply.yaml")
-    scenario = dataclasses.replace(
-        base, seed=seed, duration_s=1.0, expect=(),
-        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
-        faults=(FaultSpec(t_s=0.4, kind="stuck_valve", valve="exhaust", state="open",
-                          duration_s=0.4),))
-    plant, ecu = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant, ecu)
-    flagged = [t for t, _, flags in result.driver.record.status if flags & Fault.NOT_FOLLOWING]
+    base = dataclasses.replace(load_scenario(FAULT_DIR / "stuck-supply.yaml"), seed=seed)
+    result, flagged = with_stuck_valve(base, "exhaust", 4.5, t_s=0.4, duration_s=0.4, run_s=1.0)
     t, y = result.trace["t_s"], result.trace["y_m"]
     unnoticed = (t >= 0.4) & (t < (flagged[0] if flagged else 0.8))
     assert y[unnoticed].min() > 2.0e-3, (f"fell to {y[unnoticed].min() * 1e3:.2f} mm before "
@@ -256,14 +264,8 @@ def test_a_supply_stuck_open_at_a_hold_is_flagged_before_the_piston_runs_far(
     60 ms, before the piston has gone 4.5 mm (51 ms, 3.2 mm at most over 10 trucks of seed 1
     and holds of 3-21 mm; an independent review saw up to 91 ms and 10 mm past 9-15 mm holds
     on other trucks, as before the excuse for chamber A's own air)."""
-    scenario = dataclasses.replace(
-        fleet_truck(3, index), duration_s=1.0, expect=(),
-        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, target_mm)),
-        faults=(FaultSpec(t_s=0.5, kind="stuck_valve", valve="supply", state="open",
-                          duration_s=0.4),))
-    plant, ecu = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant, ecu)
-    flagged = [t for t, _, f in result.driver.record.status if f & Fault.NOT_FOLLOWING]
+    result, flagged = with_stuck_valve(fleet_truck(3, index), "supply", target_mm, t_s=0.5,
+                                       duration_s=0.4, run_s=1.0)
     assert flagged and 0.5 <= flagged[0] <= 0.56, flagged[:1]
     t, y = result.trace["t_s"], result.trace["y_m"]
     assert y[(t >= 0.5) & (t <= flagged[0])].max() < (target_mm + 4.5) * 1e-3
@@ -278,14 +280,8 @@ def test_a_supply_stuck_open_during_a_long_stroke_is_flagged_not_excused_as_its_
     on that air must not cover it: it holds only below ``not_following_coast_speed_m_s``.
     NOT_FOLLOWING within 250 ms of the fault (at most 196 ms over 12 trucks); without the
     bound none of 12 was flagged."""
-    scenario = dataclasses.replace(
-        fleet_truck(8, index), duration_s=0.8, expect=(),
-        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 18.0)),
-        faults=(FaultSpec(t_s=0.15, kind="stuck_valve", valve="supply", state="open",
-                          duration_s=0.5),))
-    plant, ecu = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant, ecu)
-    flagged = [t for t, _, f in result.driver.record.status if f & Fault.NOT_FOLLOWING]
+    _, flagged = with_stuck_valve(fleet_truck(8, index), "supply", 18.0, t_s=0.15,
+                                  duration_s=0.5, run_s=0.8)
     assert flagged and 0.15 <= flagged[0] <= 0.4, flagged[:1]
 
 

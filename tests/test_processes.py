@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -68,12 +68,13 @@ ECU_PERTURBED_START = ["--set", "observer.theta0=[5.0,9.0]", "--set",
 
 
 @contextmanager
-def hub_plant_and_ecu(on_hub: Callable[[int], None] | None = None
+def hub_plant_and_ecu(on_hub: Callable[[int], None] | None = None,
+                      ecu_args: Sequence[str] = ()
                       ) -> Iterator[tuple[int, list[str], list[subprocess.Popen[str]]]]:
-    """A hub on a free port, then a plant and an ECU (perturbed observer start) on it:
-    (port, the bus options, the node processes, to which a test may add its own). ``on_hub``
-    runs with the port before the nodes start (a client that must hear their claims).
-    Every process is stopped at the end, the hub last."""
+    """A hub on a free port, then a plant and an ECU (perturbed observer start, and
+    ``ecu_args``) on it: (port, the bus options, the node processes, to which a test may add
+    its own). ``on_hub`` runs with the port before the nodes start (a client that must hear
+    their claims). Every process is stopped at the end, the hub last."""
     port = free_port()
     bus = ["-i", "socketcand", "-c", "clutch", "--bus-arg", f"port={port}"]
     hub = start("-m", "sim_bus", "hub", "--port", str(port))
@@ -83,7 +84,7 @@ def hub_plant_and_ecu(on_hub: Callable[[int], None] | None = None
         if on_hub is not None:
             on_hub(port)
         procs.append(start("-m", "sim_bus", "plant", *bus, "--no-realtime"))
-        procs.append(start("-m", "ecu", *bus, "--no-realtime", *ECU_PERTURBED_START))
+        procs.append(start("-m", "ecu", *bus, "--no-realtime", *ECU_PERTURBED_START, *ecu_args))
         yield port, bus, procs
     finally:
         for proc in procs:
@@ -408,7 +409,8 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
                          tcp_tune=True)
         clients.append((client, can.Notifier(client, [heard.append])))
 
-    with hub_plant_and_ecu(listen) as (_, bus, procs):
+    live_json = tmp_path / "live.json"
+    with hub_plant_and_ecu(listen, ("--summary-json", str(live_json))) as (_, bus, procs):
         listen_json, listen_err = tmp_path / "listen.json", tmp_path / "listen.err"
         with listen_err.open("w") as err_file:
             listener = subprocess.Popen(
@@ -426,6 +428,7 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
         assert run.returncode in (0, 1), run.stdout[-2000:] + run.stderr[-2000:]
         code, out, _ = stop(procs.pop())  # the listen-only ECU
         assert code == 0, listen_err.read_text()[-2000:]
+        assert stop(procs[1])[0] == 0  # the live ECU: its summary
         for client, notifier in clients:
             notifier.stop()
             client.shutdown()
@@ -440,9 +443,15 @@ def test_a_listen_only_ecu_beside_a_live_one_transmits_nothing_and_reports_agree
     valve, position = contract["ValveCommand"], contract["ClutchPosition"]
     valves = [m for m in heard if m.arbitration_id == valve.frame_id]
     positions = [m for m in heard if m.arbitration_id == position.frame_id]
-    # (a sample superseded by a newer one after the live ECU's process was held up for more
-    # than two periods is not answered: the newest is)
-    assert len(valves) >= 0.8 * len(positions) and len(positions) > 500
+    # while the live ECU served, it answered every position sample but those a newer one
+    # superseded after its process was held up for more than two periods (the newest is
+    # answered): how many those are depends on the machine's load, the sum does not
+    assert valves, "the live ECU sent no ValveCommand"
+    served = [m for m in positions if valves[0].timestamp <= m.timestamp <= valves[-1].timestamp]
+    superseded = json.loads(live_json.read_text())["runner"]["frames_superseded"]
+    print(f"live ECU: {len(valves)} ValveCommands, {superseded} samples superseded, "
+          f"{len(served)} position frames while it served")
+    assert len(valves) + superseded >= 0.97 * len(served) and len(served) > 500
     # one sender: every ValveCommand advances the alive counter by exactly 1 (a second
     # sender would repeat counters, in phase, or break the +1 steps, out of phase)
     counters = [valve.decode(bytes(m.data))["AliveCounter"] for m in valves]

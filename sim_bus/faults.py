@@ -67,7 +67,8 @@ class _Active:
         return self.start_s - 1e-12 <= t_s < self.end_s - 1e-12
 
     def draw(self) -> bool:
-        return self.spec.probability >= 1.0 or bool(self.rng.random() < self.spec.probability)
+        p = self.spec.probability
+        return p is None or p >= 1.0 or bool(self.rng.random() < p)
 
 
 class FaultInjector:

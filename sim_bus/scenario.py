@@ -128,7 +128,9 @@ class FaultSpec:
     signal: str | None = None
     value: float | None = field(default=None, metadata={"lo": -1e9, "hi": 1e9})
     delay_s: float | None = field(default=None, metadata={"lo": 0.0, "hi": 10.0, "unit": "s"})
-    probability: float = field(default=1.0, metadata={"lo": 0.0, "hi": 1.0})
+    #: None (not given) acts as 1: every frame. A default of None, not 1.0, so that
+    #: ``probability: 1.0`` on a kind that has no probability is refused, not unseen.
+    probability: float | None = field(default=None, metadata={"lo": 0.0, "hi": 1.0})
     node: str | None = field(default=None, metadata={"choices": FAULT_NODES})
     valve: str | None = field(default=None, metadata={"choices": ("supply", "exhaust")})
     state: str | None = field(default=None, metadata={"choices": ("open", "closed")})

@@ -76,6 +76,9 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
      r"faults\[0\].valve: kind drop has no valve \(its keys: duration_s, message, probability, t_s\)"),
     (GOOD + "faults: [{t_s: 0.2, kind: stall, node: ecu, duration_s: 0.01, probability: 0.5}]\n",
      r"faults\[0\].probability: kind stall has no probability"),
+    # given at the value that every frame would have (1.0): still a key that does nothing
+    (GOOD + "faults: [{t_s: 0.2, kind: stuck_valve, valve: supply, state: open, probability: 1.0}]\n",
+     r"faults\[0\].probability: kind stuck_valve has no probability"),
     (GOOD.replace("t_s: 0.1", "t_s: 0.105"),
      r"reference\[1\].t_s: 0.105 s is not on the driver's 10 ms request grid \(PositionRequest's "
      r"cycle time\): the request would go out at 0.110 s while the step is judged from 0.105 s"),

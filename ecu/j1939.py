@@ -62,7 +62,8 @@ TP_CM_CTS = 17
 TP_CM_EOMA = 19
 TP_CM_BAM = 32
 TP_CM_ABORT = 255
-ABORT_TIMEOUT = 3              # J1939-21 Connection Abort reasons
+ABORT_RESOURCES = 2            # J1939-21 Connection Abort reasons
+ABORT_TIMEOUT = 3
 ABORT_CTS_DURING_TRANSFER = 4
 ABORT_BAD_SEQUENCE = 7
 ACK_NACK = 1
@@ -350,7 +351,7 @@ class TransportTransmitter:
         # (pgn, destination) -> (frame id, payload)
         self._waiting: dict[tuple[int, int], tuple[int, bytes]] = {}
         self.counters = {"bam_sessions": 0, "bam_aborted": 0, "rts_sessions": 0,
-                       "rts_completed": 0, "rts_aborted": 0, "tp_stray": 0}
+                       "rts_completed": 0, "rts_aborted": 0, "rts_refused": 0, "tp_stray": 0}
 
     @property
     def busy(self) -> bool:
@@ -400,7 +401,11 @@ class TransportTransmitter:
 
     def on_connection(self, frame_id: int, data: bytes, t_s: float) -> list[Frame]:
         """A TP.CM frame to this node (``frame_id``'s destination is its address): the CTS,
-        End of Message Acknowledgment or Connection Abort of the receiver of its session."""
+        End of Message Acknowledgment or Connection Abort of the receiver of its session, or
+        an RTS of a node that would send it a long message. The node takes no parameter group
+        longer than 8 bytes, so an RTS is refused at once with a Connection Abort, reason 2
+        (the reason the Linux kernel's J1939 stack gives for a message it cannot take),
+        rather than left to the sender's T3 of 1.25 s; a session of the node's own goes on."""
         s = self._session
         try:
             v = self.connection_codec.decode(data)
@@ -408,6 +413,11 @@ class TransportTransmitter:
             self.counters["tp_stray"] += 1
             return []
         control = int(v["ControlByte"])
+        if control == TP_CM_RTS:
+            self.counters["rts_refused"] += 1
+            return [connection_frame(self.connection_codec, destination_of(frame_id),
+                                     frame_id & 0xFF, TP_CM_ABORT,
+                                     int(v["PGNOfPacketedMessage"]), ABORT_RESOURCES)]
         if (s is None or s.broadcast or frame_id & 0xFF != s.destination
                 or int(v["PGNOfPacketedMessage"]) != s.pgn
                 or control not in (TP_CM_CTS, TP_CM_EOMA, TP_CM_ABORT)):

@@ -440,3 +440,43 @@ def test_a_long_dm1_asked_of_the_ecu_directly_comes_by_rts_cts_and_a_global_ask_
     assert result.ecu_j1939.counts()["rts_completed"] == 1
     bams = [t for t, i, d in ecu_cm if d[0] == 32 and t >= 0.7]
     assert bams and bams[0] < 0.71  # the global request's answer: a BAM, at once
+
+
+def rts_frame(size: int, pgn: int, destination: int = ECU_SA) -> Frame:
+    """A tool's RTS (J1939-21: control 16, size, packets, 255 per CTS, PGN) to ``destination``."""
+    data = bytes([16, size & 0xFF, size >> 8, -(-size // 7), 255]) + pgn.to_bytes(3, "little")
+    return make_frame_id(7, PGN_TP_CM, TOOL_SA, destination), data
+
+
+def test_an_rts_to_the_ecu_is_refused_at_once_and_its_own_session_goes_on() -> None:
+    """The ECU takes no parameter group longer than 8 bytes: a node's RTS to it gets a
+    Connection Abort (reason 2) for that PGN, to that node, at once (not the sender's T3 of
+    silence), and a session the ECU has open with the same node is not disturbed."""
+    contract = load_contract()
+    tx = TransportTransmitter(contract)
+    dm1_id = contract["DM1"].frame_id
+    tx.send(dm1_id, bytes(20), 0.0, ECU_SA, TOOL_SA)
+    refusal = tx.on_connection(*rts_frame(30, 0xFEE5), 0.01)
+    assert len(refusal) == 1
+    frame_id, data = refusal[0]
+    assert frame_id & 0xFF == ECU_SA and destination_of(frame_id) == TOOL_SA
+    abort = DB.decode_message("TP_CM_Connection", data)
+    assert abort["ControlByte"] == 255 and abort["ConnectionByte2"] == 2
+    assert abort["PGNOfPacketedMessage"] == 0xFEE5
+    assert tx.busy and tx.counters["rts_refused"] == 1 and tx.counters["rts_aborted"] == 0
+    cts = (make_frame_id(7, PGN_TP_CM, TOOL_SA, ECU_SA), contract["TP_CM_Connection"].encode(
+        {"ControlByte": 17, "ConnectionByte2": 3, "ConnectionByte3": 1, "ConnectionByte4": 255,
+         "ConnectionByte5": 255, "PGNOfPacketedMessage": PGN_DM1}))
+    assert tx.on_connection(*cts, 0.02) == []
+    assert [d[0] for k in (21, 22, 23) for _, d in tx.on_tick(k / 1000, ECU_SA)] == [1, 2, 3]
+
+    # on the bus: from the ECU's claimed address, as soon as the wire is free (the RTS
+    # queues behind the sample's position and valve frames)
+    result, _ = run([(0.3, rts_frame(40, 0xFEE5)), (0.4, rts_frame(40, 0xFEE5, ACTUATOR_SA))],
+                    duration_s=0.5)
+    aborts = [(t, i, DB.decode_message("TP_CM_Connection", d))
+              for t, i, d in sent_by(result, "ecu", PGN_TP_CM) if d[0] == 255]
+    assert [(i & 0xFF, destination_of(i), a["ConnectionByte2"]) for t, i, a in aborts] == [
+        (ECU_SA, TOOL_SA, 2)]  # the RTS to the actuator is not the ECU's to refuse
+    assert 0.3 < aborts[0][0] < 0.305
+    assert result.ecu_j1939.counts()["rts_refused"] == 1

@@ -426,3 +426,71 @@ def test_an_expired_pressure_reading_does_not_reach_the_controller(
     bench.position(4.0, 0.0035)   # 3.5 ms old: expired, the observer's estimate instead
     assert seen[0] == pytest.approx(300e3) and seen[1] == pytest.approx(300e3)
     assert seen[2] is None
+
+
+# --------------------------------------------------------------- NOT_FOLLOWING, rising
+# The monitor alone (``ecu.safety.NotFollowingMonitor``), fed sample by sample: the supply
+# closed at t = 0, the piston rising from 4 mm. The air in chamber A when the supply's air
+# settled holds the piston at rest at 5 mm (m_A = p_hold(5 mm)·V_A(5 mm)/(R·T0) with the
+# parameter file's θ0, chamber B at ambient): the piston may coast there, and, since it
+# cannot stop dead, 1 mm on (``not_following_travel_m``); beyond, only air the ECU did not
+# command can push it, whatever the observer learns after the settling.
+
+HOLD_Y_M = 0.005
+
+
+def rise_flagged_at_mm(params: ParameterSet, speed_m_s: float,
+                       learned: str = "nothing") -> float | None:
+    """Where [mm] the monitor first flags the rise from 4 mm at ``speed_m_s`` (None: not
+    up to 7 mm). ``learned``: what the observer's estimates do after the settling, as
+    they do against a supply stuck open: m̂_A grows (its l_m term takes the inflow for a
+    mass error) up to 1.5×, θ̂ falls (the extra force read as a lighter load) to 0.3×, or
+    p̂_B stands at 2.5 bar (chamber B compressed by the stroke, not yet vented)."""
+    from ecu.safety import NotFollowingMonitor
+
+    physics = EcuCore(params).observer.physics
+    theta0 = np.array(params.observer.theta0)
+    ambient = physics.p.ambient_pressure_pa
+    m_hold = physics.holding_pressure_a(HOLD_Y_M, tuple(theta0)) * physics.volume_a(
+        HOLD_Y_M) / physics.rt
+    monitor = NotFollowingMonitor(params.safety, 0.003, physics)
+    monitor.commanded(0.0, supply=False, exhaust=False)
+    t0 = 0.003 + params.safety.not_following_settle_s
+    for k in range(int(0.003 / (speed_m_s * T)) + 1):
+        y = 0.004 + k * speed_m_s * T
+        share = min(1.0, k / 30)  # what the observer learns, over the first 30 ms
+        m_a = m_hold * (1 + 0.5 * share) if learned == "m_A" else m_hold
+        theta = theta0 * (1 - 0.7 * share) if learned == "theta" else theta0
+        p_b = 2.5e5 if learned == "p_B" else ambient
+        if monitor.check(t0 + k * T, speed_m_s, y, m_a, p_b, theta):
+            return y * 1e3
+    return None
+
+
+@pytest.mark.parametrize("learned", ["nothing", "m_A", "theta", "p_B"])
+def test_a_coast_on_chamber_as_own_air_is_excused_up_to_1_mm_past_where_it_holds(
+        params: ParameterSet, learned: str) -> None:
+    """At 30 mm/s (below the 50 mm/s coast bound) the rise is flagged once the piston stands
+    1 mm past 5 mm, where the air of the settling holds it: not before (the air carried it
+    there; at 5.0 mm the travel since the settling is 1 mm already), and not later for what
+    the observer learned since. The excuse takes the least m̂_A, the θ̂ of the settling, and
+    p̂_B at most ambient; with the m̂_A, θ̂ of now, or the compressed p̂_B, the rest force
+    there is far from zero (checked first, so the case would show the difference)."""
+    physics = EcuCore(params).observer.physics
+    theta0 = np.array(params.observer.theta0)
+    m_hold = physics.holding_pressure_a(HOLD_Y_M, tuple(theta0)) * physics.volume_a(
+        HOLD_Y_M) / physics.rt
+    at_6mm = {"m_A": physics.rest_force_n(0.005, 1.5 * m_hold, 1.013e5, theta0),
+              "theta": physics.rest_force_n(0.005, m_hold, 1.013e5, 0.3 * theta0),
+              "p_B": -physics.rest_force_n(0.0045, m_hold, 2.5e5, theta0)}
+    assert learned == "nothing" or at_6mm[learned] > 1000.0
+    flagged = rise_flagged_at_mm(params, 0.03, learned)
+    assert flagged is not None and 6.0 <= flagged <= 6.06
+
+
+def test_a_rise_faster_than_the_coast_bound_is_flagged_after_1_mm_of_travel(
+        params: ParameterSet) -> None:
+    """At 60 mm/s, above ``not_following_coast_speed_m_s``, the air of the settling does
+    not excuse the rise: it is flagged at 1 mm of travel since the settling, 5.0 mm."""
+    flagged = rise_flagged_at_mm(params, 0.06)
+    assert flagged is not None and 5.0 <= flagged <= 5.07

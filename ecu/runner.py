@@ -78,11 +78,11 @@ def superseded(received: Sequence[tuple[float, int]], now: float, period: float,
     ECU), nor anything a recording node sees."""
     if not samples:
         return [False] * len(received)
-    last_of: dict[int, int] = {}
+    last_of: dict[int, int] = {}  # the newest of each identifier without its priority
     for i, (_, frame_id) in enumerate(received):
-        last_of[frame_id] = i
-    return [now - t > 2 * period and last_of[frame_id] != i
-            and frame_id & SAMPLE_ID_MASK in samples for i, (t, frame_id) in enumerate(received)]
+        last_of[frame_id & SAMPLE_ID_MASK] = i
+    return [now - t > 2 * period and (key := frame_id & SAMPLE_ID_MASK) in samples
+            and last_of[key] != i for i, (t, frame_id) in enumerate(received)]
 
 
 def connection_gone(exc: BaseException) -> bool:

@@ -319,6 +319,10 @@ def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifi
         True, False, True, False, False, False]  # 9 is not a sample: a request, a claim
     assert superseded(waiting, 0.010, 0.001, frozenset()) == [False] * 6  # a recorder
     assert superseded([(0.0, 1), (0.0, 2)], 0.010, 0.001, frozenset({1, 2})) == [False, False]
+    # the priority is not part of the sample: a newer one sent at another priority replaces it
+    position = 0x0CFF1021 & 0x03FFFFFF
+    assert superseded([(0.0, (3 << 26) | position), (0.0099, (6 << 26) | position)], 0.010,
+                      0.001, frozenset({position})) == [True, False]
 
 
 def test_a_stuck_supply_is_detected_in_virtual_time_only_when_stuck() -> None:

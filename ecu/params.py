@@ -584,23 +584,33 @@ class _Yaml12FloatLoader(yaml.SafeLoader):
     resolver would read them as strings)."""
 
 
-_Yaml12FloatLoader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(
-        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
-        |[-+]?\.(?:inf|Inf|INF)
-        |\.(?:nan|NaN|NAN))$""",
-        re.X,
-    ),
-    list("-+0123456789."),
+class _FastYaml12FloatLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # type: ignore[misc]
+    """The same with libyaml's parser where PyYAML has it (its wheels do): the same
+    documents, ~5x faster (a fleet spread's check loads the parameter file 62 times: 0.7 s
+    with the pure-Python parser, 0.15 s with this one)."""
+
+
+_YAML12_FLOAT = re.compile(
+    r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""",
+    re.X,
 )
+for _loader in (_Yaml12FloatLoader, _FastYaml12FloatLoader):
+    _loader.add_implicit_resolver("tag:yaml.org,2002:float", _YAML12_FLOAT,
+                                  list("-+0123456789."))
 
 
 def yaml_load(text: str) -> Any:
-    """Parse YAML text (safe, YAML 1.2 floats)."""
-    return yaml.load(text, Loader=_Yaml12FloatLoader)
+    """Parse YAML text (safe, YAML 1.2 floats). Text that libyaml refuses is parsed again
+    by the pure-Python parser, whose error names the place better (the line shown, the
+    character where the problem is)."""
+    try:
+        return yaml.load(text, Loader=_FastYaml12FloatLoader)
+    except yaml.YAMLError:
+        return yaml.load(text, Loader=_Yaml12FloatLoader)
 
 
 def read_yaml(path: Path | str) -> Any:

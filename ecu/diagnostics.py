@@ -19,12 +19,14 @@ ESTIMATE_DIVERGED       520195   31   condition exists
 INTERNAL                520196   12   bad intelligent device or component
 PRESSURE_SENSOR         520197   2    data erratic, intermittent or incorrect
 TRANSMIT                520198   31   condition exists
+AIR_LEAK                520199   31   condition exists
 ======================  =======  ===  ==================================================
 
 SPN 520192 is the piston position input (ClutchPosition), 520193 the position request
 (PositionRequest), 520194 the actuator's motion against the valve commands, 520195 the
 observer's estimate, 520196 the ECU itself, 520197 the chamber A pressure sensor, 520198 the
-ECU's transmission. ADDRESS_LOST has no DTC: a node without an address sends no DM1.
+ECU's transmission, 520199 the air of chamber A (its exhaust valve, line and seal).
+ADDRESS_LOST has no DTC: a node without an address sends no DM1.
 
 Active: a DTC is active while its flag is set in the ECU's fault flags, and for
 ``hold_s`` (1 s) after the flag was last seen, so that a fault of one frame (a bad CRC) is
@@ -58,6 +60,7 @@ SPN_ESTIMATE = 520195
 SPN_ECU = 520196
 SPN_PRESSURE_SENSOR = 520197
 SPN_TRANSMIT = 520198
+SPN_CHAMBER_A_AIR = 520199
 
 
 @dataclass(frozen=True, order=True)
@@ -80,6 +83,7 @@ DTC_OF_FAULT: dict[Fault, Dtc] = {
     Fault.INTERNAL: Dtc(SPN_ECU, 12),
     Fault.PRESSURE_SENSOR: Dtc(SPN_PRESSURE_SENSOR, 2),
     Fault.TRANSMIT: Dtc(SPN_TRANSMIT, 31),
+    Fault.AIR_LEAK: Dtc(SPN_CHAMBER_A_AIR, 31),
 }
 # the same as plain integers: the DM1 reporter looks at the flags every tick, and IntFlag
 # arithmetic costs a microsecond an operation

@@ -58,7 +58,14 @@ from ecu.diagnostics import Dm1Reporter
 from ecu.j1939 import PGN_DM1
 from ecu.params import SafetyParams, check_sample_period
 from ecu.runner import SAMPLE_ID_MASK
-from ecu.safety import Fault, NotFollowingMonitor, PositionPlausibility, Verdict, fault_names
+from ecu.safety import (
+    AirLeakMonitor,
+    Fault,
+    NotFollowingMonitor,
+    PositionPlausibility,
+    Verdict,
+    fault_names,
+)
 
 log = logging.getLogger("ecu.node")
 LOG_BURST = 5        # log lines of one kind ...
@@ -86,6 +93,7 @@ class NodeCounters:
     internal_errors: int = 0
     divergences: int = 0
     not_following: int = 0
+    air_leaks: int = 0            # holds at which AIR_LEAK was raised
     armings: int = 0
     latched_faults: int = 0
     transmit_failures: int = 0
@@ -107,7 +115,7 @@ class NodeCounters:
                 f"{self.armings} armings; {self.watchdog_trips} watchdog trips, "
                 f"{self.request_timeouts} request timeouts, {self.latched_faults} latched faults "
                 f"({self.divergences} diverged, {self.internal_errors} internal, "
-                f"{self.not_following} not following)")
+                f"{self.not_following} not following); {self.air_leaks} air leaks")
 
 
 class EcuNode:
@@ -149,6 +157,8 @@ class EcuNode:
         self.not_following = NotFollowingMonitor(
             self.safety, max(a.supply_delay_s, a.exhaust_delay_s) + params.observer.transport_delay_s,
             self.core.observer.physics)
+        self.air_leak = AirLeakMonitor(self.safety, self.period_s)
+        self.air_leak_now = False
         self.actuator_timeout_s = a.command_timeout_s
         self.counters = NodeCounters()
         # time
@@ -353,7 +363,8 @@ class EcuNode:
             self.core.reset()
             self.reset_pending = False
         p_a = self._pressure_now(t_s)
-        self.core.set_request(self.target_m, self.armed and self.request_enable and self.address_ok)
+        control = self.armed and self.request_enable and self.address_ok
+        self.core.set_request(self.target_m, control)
         self._before_valves(now)
         out = self.core.step(y_m, tick, p_a, self._pending_slots, self.command_tick(now))
         self._pending_slots = 0
@@ -376,6 +387,19 @@ class EcuNode:
                           "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
             return [self._closed(now, Mode.FAULT)]
+        leaking = self.air_leak.update(t_s, self.target_m, control, y_m, out.supply, out.exhaust)
+        if leaking:
+            if not self.air_leak_now:
+                self.counters.air_leaks += 1
+                lim = self.safety
+                self._log(t_s, "air_leak", logging.WARNING,
+                          "the supply was open in %d of the %d samples of the last %.0f ms to "
+                          "hold %.2f mm, the exhaust closed: air is leaving chamber A (exhaust "
+                          "valve stuck open or a leak); control goes on",
+                          self.air_leak.supply_samples, len(self.air_leak.window),
+                          lim.air_leak_window_s * 1e3, self.target_m * 1e3)
+            self.events |= Fault.AIR_LEAK
+        self.air_leak_now = leaking
         return [self._valve_frame(out.supply, out.exhaust, now)]
 
     # ----------------------------------------------------------------- ticks

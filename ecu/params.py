@@ -237,6 +237,16 @@ class SafetyParams:
         0.0, 10.0, "m/s", False, "a rise that the air already in chamber A could explain is "
         "excused only below this speed (a coast on that air: 25-35 mm/s; a supply stuck open "
         "drives the piston faster: 100-160 mm/s in the shipped stuck-supply scenario)"))
+    air_leak_window_s: float = field(default=0.2, metadata=_num(
+        0.0, 10.0, "s", True, "AIR_LEAK: the supply's share of the samples of this window of a "
+        "steady hold is judged"))
+    air_leak_supply_fraction: float = field(default=0.25, metadata=_num(
+        0.0, 1.0, "", True, "... this share or more, with the exhaust never commanded: air is "
+        "leaving chamber A (healthy holds: 2 % at most; an exhaust stuck open: 35-63 %)"))
+    air_leak_band_m: float = field(default=0.001, metadata=_num(
+        0.0, 0.1, "m", True, "... while the piston is within this of the target"))
+    air_leak_settle_s: float = field(default=0.1, metadata=_num(
+        0.0, 10.0, "s", False, "... and the target has stood this long (the approach is over)"))
 
 
 @dataclass(frozen=True)

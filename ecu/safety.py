@@ -29,17 +29,22 @@ PRESSURE_SENSOR         10     pressure reading bad, implausible or expired     
 TRANSMIT                11     a frame could not be sent (counted by the runner)       no
 ADDRESS_LOST            12     the J1939 address was lost to a lower NAME: nothing     yes [3]
                                is transmitted any more (``ecu.j1939``)
+AIR_LEAK                13     at a steady hold the ECU keeps adding air with the      no [4]
+                               exhaust closed: air leaves chamber A (a stuck-open
+                               exhaust valve, a leaking line or seal)
 ======================  =====  ======================================================  =======
 
 [1] with ``request_timeout_action: close`` (the default); with ``keep`` the last target is
 kept and the flag only reports.
 [2] latched when the ECU re-synchronises to a new steady track (``position_resync_s``).
 [3] for good: the node never transmits again; restart it with a free address.
+[4] a warning (DTC, amber lamp): the ECU still holds the position, so control goes on.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 from enum import Enum, IntFlag
 
 import numpy as np
@@ -62,6 +67,7 @@ class Fault(IntFlag):
     PRESSURE_SENSOR = 1 << 10
     TRANSMIT = 1 << 11
     ADDRESS_LOST = 1 << 12
+    AIR_LEAK = 1 << 13
 
 
 #: The faults the ECU latches (``EcuNode._latch``: disarmed until the next arming edge).
@@ -279,3 +285,54 @@ class NotFollowingMonitor:
         p_b = min(p_b_pa, self.physics.p.ambient_pressure_pa)
         return self.physics.rest_force_n(position_m - margin, self.air_a_kg, p_b,
                                          self.theta_settled) <= 0.0
+
+
+@dataclass
+class AirLeakMonitor:
+    """At a steady hold chamber A's air needs no topping up: air leaves it only through the
+    exhaust valve. A piston held near an unchanged target while the ECU opens the supply in
+    ``air_leak_supply_fraction`` of the samples of ``air_leak_window_s``, and never the
+    exhaust, is losing air that no command let out: the exhaust valve stuck open, a leaking
+    line or seal (``Fault.AIR_LEAK``).
+
+    A sample counts once the target has stood ``air_leak_settle_s`` (the approach is over)
+    with the piston within ``air_leak_band_m`` of it; an exhaust command, a new target,
+    control not allowed or the piston outside the band start the window afresh. Healthy
+    trucks of the default fleet need at most 2 % of a 200 ms window (100 campaign runs,
+    seed 1, and holds at 3-25 mm after long strokes: chamber B relaxing through its vent);
+    an exhaust stuck open while the ECU still holds the piston in the area, 35-63 %
+    (2026-12-15, 96 runs of 16 trucks of seeds 1 and 5 at 3-21 mm holds).
+    """
+
+    limits: SafetyParams
+    period_s: float
+    target_m: float | None = None
+    target_since_s: float = 0.0
+    window: deque[bool] = field(default_factory=deque)
+    supply_samples: int = 0
+
+    def _restart(self) -> None:
+        self.window.clear()
+        self.supply_samples = 0
+
+    def update(self, t_s: float, target_m: float, control: bool, position_m: float,
+               supply: bool, exhaust: bool) -> bool:
+        """One accepted sample at ``t_s`` [s]: the target [m], whether control is allowed, the
+        measured position [m] and this sample's valve commands. True while the supply's
+        share of the last window of the hold is ``air_leak_supply_fraction`` or more."""
+        lim = self.limits
+        if not control or target_m != self.target_m:
+            self.target_m = target_m if control else None
+            self.target_since_s = t_s
+            self._restart()
+            return False
+        if (exhaust or abs(position_m - target_m) >= lim.air_leak_band_m
+                or t_s - self.target_since_s < lim.air_leak_settle_s - 1e-9):
+            self._restart()
+            return False
+        size = max(1, round(lim.air_leak_window_s / self.period_s))
+        self.window.append(supply)
+        self.supply_samples += supply
+        if len(self.window) > size:
+            self.supply_samples -= self.window.popleft()
+        return len(self.window) == size and self.supply_samples >= lim.air_leak_supply_fraction * size

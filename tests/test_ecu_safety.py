@@ -494,3 +494,49 @@ def test_a_rise_faster_than_the_coast_bound_is_flagged_after_1_mm_of_travel(
     not excuse the rise: it is flagged at 1 mm of travel since the settling, 5.0 mm."""
     flagged = rise_flagged_at_mm(params, 0.06)
     assert flagged is not None and 5.0 <= flagged <= 5.07
+
+
+# --------------------------------------------------------------- AIR_LEAK
+def test_a_hold_that_needs_the_supply_a_quarter_of_the_time_is_an_air_leak(
+        params: ParameterSet) -> None:
+    """Held at 4.5 mm with the supply opened every 4th sample and the exhaust never: flagged
+    once the target has stood 100 ms and 200 samples of the hold are in (the share is 25 %),
+    not before; every 5th sample (20 %) is never flagged."""
+    from ecu.safety import AirLeakMonitor
+
+    def first_flag(every: int) -> float | None:
+        monitor = AirLeakMonitor(params.safety, T)
+        for k in range(600):
+            if monitor.update(k * T, 0.0045, True, 0.0046, k % every == 0, False):
+                return k * T
+        return None
+
+    assert first_flag(4) == pytest.approx(0.1 + 0.199)
+    assert first_flag(5) is None
+
+
+@pytest.mark.parametrize("interruption", ["exhaust", "new target", "out of the band",
+                                          "control off"])
+def test_an_air_leak_window_starts_afresh_when_the_hold_is_not_steady(
+        params: ParameterSet, interruption: str) -> None:
+    """The supply half of the time, but at 0.35 s one sample that is not a steady hold (the
+    ECU lets air out, a new target, the piston 1 mm off, control not allowed): not flagged
+    until a full window after it (and, for a new target, its 100 ms of approach)."""
+    from ecu.safety import AirLeakMonitor
+
+    monitor = AirLeakMonitor(params.safety, T)
+    flagged = []
+    for k in range(800):
+        t, target, y, control, exhaust = k * T, 0.0045, 0.0045, True, False
+        if k == 350:
+            exhaust = interruption == "exhaust"
+            y = 0.0055 if interruption == "out of the band" else y
+            control = interruption != "control off"
+        if k >= 350 and interruption == "new target":
+            target = y = 0.005
+        if monitor.update(t, target, control, y, k % 2 == 0, exhaust):
+            flagged.append(t)
+    assert flagged[0] == pytest.approx(0.299)  # before the interruption
+    after = [t for t in flagged if t >= 0.35]
+    settle = 0.1 if interruption in ("new target", "control off") else 0.0
+    assert after[0] == pytest.approx(0.351 + settle + 0.199, abs=1.5e-3)

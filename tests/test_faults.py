@@ -253,6 +253,8 @@ def test_a_healthy_truck_carried_on_by_its_own_air_on_long_strokes_is_not_flagge
     result = run_cosimulation(scenario, plant, ecu)
     assert result.ecu_node.counters.not_following == 0
     assert not result.ecu_node.latched, Fault(result.ecu_node.latched)
+    # nor do its holds, chamber B relaxing after the long strokes, look like an air leak
+    assert result.ecu_node.counters.air_leaks == 0
 
 
 @pytest.mark.parametrize("target_mm", (4.5, 12.0, 21.0))
@@ -541,3 +543,39 @@ def test_rearm_recovers_after_a_latched_fault_auto_does_not() -> None:
         result = run_cosimulation(s, plant, ecu)
         opened_after = any(sup or exh for t, sup, exh in result.driver.record.valves if t > 0.6)
         assert opened_after == reopened, arm
+
+
+def test_an_exhaust_stuck_open_while_the_ecu_still_holds_the_piston_is_reported_as_an_air_leak(
+        ) -> None:
+    """Exhaust stuck open at holds of 4.5 and 5.5 mm (16 trucks of two fleet seeds). While
+    the ECU's supply pulses keep the piston within 1 mm of the target, NOT_FOLLOWING cannot
+    see it (the piston does not run away; it came 0.37-0.7 s later, or never, in 12 of these
+    runs). AIR_LEAK reports the air the hold needs within 200 ms, as a warning: the ECU
+    stays in control (Mode not Fault, nothing latched) while it reports it, and its DM1
+    carries SPN 520199 FMI 31. Every run is reported within 200 ms, one way or the other.
+    (A slower fall at 3-4.5 mm, where the ECU's pulses slow the piston below the speed
+    limit, is reported only as ESTIMATE_DIVERGED ~0.3 s later: not these runs.)"""
+    from ecu.controller import Mode
+    from ecu.diagnostics import DTC_OF_FAULT
+
+    held = 0
+    for seed, index, target in [(1, i, t) for i in range(8) for t in (4.5, 5.5)] + [
+            (5, i, 5.5) for i in range(8)]:
+        result, not_following = with_stuck_valve(fleet_truck(seed, index), "exhaust", target,
+                                                 t_s=0.5, duration_s=0.3, run_s=0.8)
+        status = result.driver.record.status
+        leak = [t for t, _, f in status if f & Fault.AIR_LEAK]
+        case = (f"seed {seed} truck {index} at {target} mm: AIR_LEAK {leak[:1]}, "
+                f"NOT_FOLLOWING {not_following[:1]}")
+        assert min(leak[:1] + not_following[:1], default=9.0) < 0.7, case
+        t, y = result.trace["t_s"], result.trace["y_m"]
+        window = (t >= 0.5) & (t < 0.7)
+        if np.abs(y[window] - target * 1e-3).max() < 1e-3:  # the ECU held it
+            held += 1
+            assert leak and leak[0] < 0.7, case
+            warned = [(m, f) for t_s, m, f in status if f & Fault.AIR_LEAK
+                      and not f & Fault.NOT_FOLLOWING]
+            assert warned and all(m != Mode.FAULT and not f & ~int(Fault.AIR_LEAK)
+                                  for m, f in warned), case
+            assert result.ecu_node.dm1.occurrences.get(DTC_OF_FAULT[Fault.AIR_LEAK]), case
+    assert held >= 8, held  # else the test says little of a held piston

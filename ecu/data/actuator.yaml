@@ -156,3 +156,8 @@ safety:
                                        # is ~0.5 mm and stops)
   not_following_coast_speed_m_s: 0.05  # a rise chamber A's own air could carry is excused
                                        # only below 50 mm/s (a coast on it: 25-35 mm/s)
+  air_leak_window_s: 0.2               # AIR_LEAK: at a hold (target standing 100 ms, piston
+  air_leak_settle_s: 0.1               # within 1 mm of it) the supply opened in 25 % of the
+  air_leak_band_m: 0.001               # samples of 200 ms, the exhaust never: air leaves
+  air_leak_supply_fraction: 0.25       # chamber A (healthy holds: 2 % at most; exhaust
+                                       # stuck open while the ECU holds: 35-63 %)

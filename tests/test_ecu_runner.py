@@ -21,6 +21,7 @@ from ecu.contract import AliveCounter, BusContract
 from ecu.core import EcuCore, warm_up
 from ecu.node import EcuNode, Fault
 from ecu.params import ParameterSet
+from ecu.realtime import WallClock
 from ecu.runner import RunnerSummary, WallClockRunner
 
 
@@ -343,3 +344,36 @@ def test_a_remote_frame_is_ignored_not_a_bad_position_frame(
     assert summary.remote_frames == 1
     assert sum(node.counters.bad_frames.values()) == 0
     assert not node.fault_flags() & Fault.POSITION_E2E
+
+
+class SetClock(WallClock):
+    """A clock that reads what the test set."""
+
+    def __init__(self, t_s: float) -> None:
+        super().__init__()
+        self.t_s = t_s
+        self.now = lambda: self.t_s
+
+
+def test_after_a_stall_of_over_a_second_only_the_newest_samples_are_answered(
+        params: ParameterSet, contract: BusContract) -> None:
+    """The process stalled for 1.5 s (a paused VM, a debugger): 1500 position frames wait.
+    Answering each old sample would put a burst of valve commands for stale positions on the
+    bus; the newest samples are answered, the others superseded, also those stamped more
+    than 1 s ago (whose stamps the runner does not use as receive times: 500 of them used
+    to count as received now, and were each answered)."""
+    clock = SetClock(100.0)
+    node = EcuNode(EcuCore(params), contract)
+    runner = WallClockRunner(FailingBus(), node, clock=clock)
+    counter = AliveCounter()
+    codec = contract["ClutchPosition"]
+    waiting = []
+    for k in range(1500):
+        t = 100.5 + k * 0.001
+        data = codec.encode({"SensorStatus": 0, "PistonPosition": 1.0}, counter.next())
+        waiting.append(can.Message(arbitration_id=codec.frame_id, data=data,
+                                   is_extended_id=True, timestamp=t + runner._epoch_offset))
+    clock.t_s = 100.5 + 1499 * 0.001
+    runner._handle_batch(waiting)
+    assert runner.frames_superseded >= 1497
+    assert 1 <= node.counters.positions <= 3

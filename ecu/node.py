@@ -93,7 +93,7 @@ class NodeCounters:
     internal_errors: int = 0
     divergences: int = 0
     not_following: int = 0
-    air_leaks: int = 0            # holds at which AIR_LEAK was raised
+    air_leaks: int = 0            # times AIR_LEAK was raised (once a hold: it has hysteresis)
     armings: int = 0
     latched_faults: int = 0
     transmit_failures: int = 0
@@ -157,7 +157,8 @@ class EcuNode:
         self.not_following = NotFollowingMonitor(
             self.safety, max(a.supply_delay_s, a.exhaust_delay_s) + params.observer.transport_delay_s,
             self.core.observer.physics)
-        self.air_leak = AirLeakMonitor(self.safety, self.period_s)
+        self.air_leak = AirLeakMonitor(self.safety, self.period_s,
+                                       params.actuator.ambient_pressure_pa)
         self.air_leak_now = False
         self.actuator_timeout_s = a.command_timeout_s
         self.counters = NodeCounters()
@@ -387,7 +388,8 @@ class EcuNode:
                           "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
             return [self._closed(now, Mode.FAULT)]
-        leaking = self.air_leak.update(t_s, self.target_m, control, y_m, out.supply, out.exhaust)
+        leaking = self.air_leak.update(t_s, self.target_m, control, y_m, observer.p_b_pa,
+                                       out.supply, out.exhaust)
         if leaking:
             if not self.air_leak_now:
                 self.counters.air_leaks += 1

@@ -242,11 +242,16 @@ class SafetyParams:
         "steady hold is judged"))
     air_leak_supply_fraction: float = field(default=0.25, metadata=_num(
         0.0, 1.0, "", True, "... this share or more, with the exhaust never commanded: air is "
-        "leaving chamber A (healthy holds: 2 % at most; an exhaust stuck open: 35-63 %)"))
+        "leaving chamber A (healthy holds: 8 % at most; an exhaust stuck open: 35-67 %)"))
     air_leak_band_m: float = field(default=0.001, metadata=_num(
         0.0, 0.1, "m", True, "... while the piston is within this of the target"))
     air_leak_settle_s: float = field(default=0.1, metadata=_num(
         0.0, 10.0, "s", False, "... and the target has stood this long (the approach is over)"))
+    air_leak_target_tolerance_m: float = field(default=5e-5, metadata=_num(
+        0.0, 0.01, "m", False, "... moving by no more than this (a controller's rounding)"))
+    air_leak_back_pressure_pa: float = field(default=5e3, metadata=_num(
+        0.0, 1e6, "Pa", True, "... and the observer's p̂_B this close to ambient (while chamber "
+        "B relaxes after a stroke the hold needs air)"))
 
 
 @dataclass(frozen=True)

@@ -289,44 +289,61 @@ class NotFollowingMonitor:
 
 @dataclass
 class AirLeakMonitor:
-    """At a steady hold chamber A's air needs no topping up: air leaves it only through the
-    exhaust valve. A piston held near an unchanged target while the ECU opens the supply in
-    ``air_leak_supply_fraction`` of the samples of ``air_leak_window_s``, and never the
-    exhaust, is losing air that no command let out: the exhaust valve stuck open, a leaking
-    line or seal (``Fault.AIR_LEAK``).
+    """At a steady hold, with chamber B at ambient pressure, chamber A's air needs no
+    topping up: it leaves only through the exhaust valve. A piston held near an unchanged
+    target while the ECU opens the supply in ``air_leak_supply_fraction`` of the samples of
+    ``air_leak_window_s``, and never the exhaust, is losing air that no command let out: an
+    exhaust valve stuck open, or a leak of a like size (``Fault.AIR_LEAK``). A smaller leak
+    is not seen: one of half an exhaust valve's flow needs the supply 16-24 % of the time.
 
-    A sample counts once the target has stood ``air_leak_settle_s`` (the approach is over)
-    with the piston within ``air_leak_band_m`` of it; an exhaust command, a new target,
-    control not allowed or the piston outside the band start the window afresh. Healthy
-    trucks of the default fleet need at most 2 % of a 200 ms window (100 campaign runs,
-    seed 1, and holds at 3-25 mm after long strokes: chamber B relaxing through its vent);
-    an exhaust stuck open while the ECU still holds the piston in the area, 35-63 %
-    (2026-12-15, 96 runs of 16 trucks of seeds 1 and 5 at 3-21 mm holds).
+    A sample counts once the target has stood ``air_leak_settle_s`` (the approach is over;
+    the target may move by ``air_leak_target_tolerance_m``, a transmission controller's
+    rounding), with the piston within ``air_leak_band_m`` of it and the observer's p̂_B
+    within ``air_leak_back_pressure_pa`` of ambient. Chamber B, compressed or expanded by a
+    stroke, relaxes through its vent for a few hundred ms, and while it does the hold needs
+    air (after a fall from 25 mm the supply opened in up to 18 % of a window, 21 % with half
+    the valve frames lost, before this condition). An exhaust command, a new target, control
+    not allowed, the piston outside the band or chamber B away from ambient start the window
+    afresh. Once raised, the flag stands until the window starts afresh or the supply's
+    share falls below half the limit (so one hold raises it once).
+
+    Measured 2026-12-15 (an independent review's run sets, fleet seeds 1-12): healthy
+    trucks need at most 8 % of a window (1536 runs: holds at 25 mm and falls from there to
+    4.5-24 mm, with the observer, with the pressure sensor, calibrated; before the
+    chamber B condition, 18 %), 18 % with half the ValveCommand frames lost (216 runs); an
+    exhaust stuck open while the ECU still holds the piston at 4.5 or 6 mm, 35-67 %, flagged
+    91-181 ms after it stuck (37 of 80 runs of 40 trucks; the others fell and were flagged
+    NOT_FOLLOWING or ESTIMATE_DIVERGED, 3 not at all).
     """
 
     limits: SafetyParams
     period_s: float
-    target_m: float | None = None
+    ambient_pressure_pa: float
+    hold_target_m: float | None = None
     target_since_s: float = 0.0
     window: deque[bool] = field(default_factory=deque)
     supply_samples: int = 0
+    raised: bool = False
 
     def _restart(self) -> None:
         self.window.clear()
         self.supply_samples = 0
+        self.raised = False
 
     def update(self, t_s: float, target_m: float, control: bool, position_m: float,
-               supply: bool, exhaust: bool) -> bool:
+               p_b_pa: float, supply: bool, exhaust: bool) -> bool:
         """One accepted sample at ``t_s`` [s]: the target [m], whether control is allowed, the
-        measured position [m] and this sample's valve commands. True while the supply's
-        share of the last window of the hold is ``air_leak_supply_fraction`` or more."""
+        measured position [m], the observer's p̂_B [Pa] and this sample's valve commands.
+        True while the flag stands (see the class doc)."""
         lim = self.limits
-        if not control or target_m != self.target_m:
-            self.target_m = target_m if control else None
+        if (not control or self.hold_target_m is None
+                or abs(target_m - self.hold_target_m) > lim.air_leak_target_tolerance_m):
+            self.hold_target_m = target_m if control else None
             self.target_since_s = t_s
             self._restart()
             return False
         if (exhaust or abs(position_m - target_m) >= lim.air_leak_band_m
+                or abs(p_b_pa - self.ambient_pressure_pa) >= lim.air_leak_back_pressure_pa
                 or t_s - self.target_since_s < lim.air_leak_settle_s - 1e-9):
             self._restart()
             return False
@@ -335,4 +352,9 @@ class AirLeakMonitor:
         self.supply_samples += supply
         if len(self.window) > size:
             self.supply_samples -= self.window.popleft()
-        return len(self.window) == size and self.supply_samples >= lim.air_leak_supply_fraction * size
+        if len(self.window) < size:
+            return False
+        share = self.supply_samples / size
+        limit = lim.air_leak_supply_fraction
+        self.raised = share >= limit or (self.raised and share >= limit / 2)
+        return self.raised

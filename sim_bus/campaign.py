@@ -317,7 +317,8 @@ def verdict(c: dict[str, Any], max_strict_failed_pct: float = 1.0,
             max_relaxed_failed_pct: float = 2.0) -> tuple[bool, str]:
     """(passed, the line that says so) of a campaign report: at most these percentages of
     the strict and the relaxed steps failed, no run raised an error, and the ECU latched no
-    fault nor tripped its watchdog in any run (no fault is injected in a campaign)."""
+    fault, tripped its watchdog nor reported an air leak in any run (no fault is injected in
+    a campaign)."""
     strict = 100.0 * c["strict_failed"] / max(c["strict_steps"], 1)
     relaxed = 100.0 * c["relaxed_failed"] / max(c["relaxed_steps"], 1)
     errors, faulted = len(c["errors"]), len(c["runs_with_ecu_faults"])

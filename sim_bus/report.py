@@ -24,7 +24,8 @@ trace; each gets ``passed`` and what was seen.
 ECU faults (``ecu_faults``): the fault flags the ClutchECUStatus frames carried, each with
 the time it was first seen. In a scenario that injects no fault, a flag of a kind the ECU
 latches (``ecu.safety.LATCHING_FAULTS``: a diverged estimate, not following, an internal
-error, a lost address, a request timeout, an implausible position) is ``unexpected``: the
+error, a lost address, a request timeout, an implausible position), or AIR_LEAK (not
+latched, but a healthy actuator never earns it), is ``unexpected``: the
 run fails, whatever the steps did (a fault that disarmed the ECU after the last step was
 judged would pass otherwise). Until the ECU is armed in this run, a flag its first status
 frame already carried (a latch an earlier run left in an ECU process) and REQUEST_TIMEOUT
@@ -53,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from ecu.safety import LATCHING_FAULTS, fault_names, parse_fault
+from ecu.safety import LATCHING_FAULTS, Fault, fault_names, parse_fault
 from sim_bus.driver import BusRecord
 from sim_bus.scenario import MODE_NAMES, ReferencePoint, Scenario
 
@@ -215,13 +216,14 @@ def _finite_or_none(value: float, digits: int) -> float | None:
 def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
     """The fault flags the ECU's status frames carried: ``seen`` {name: first time [s]},
     and ``unexpected``: in a scenario that injects no fault, the latching ones
-    (``LATCHING_FAULTS``), except, until the ECU is armed in this run (a status with Mode
+    (``LATCHING_FAULTS``) and AIR_LEAK (a warning, but one a healthy actuator never earns),
+    except, until the ECU is armed in this run (a status with Mode
     Hold, W1 or W2), those its first status frame already carried (a latch an earlier run
     left in an ECU process, cleared by this run's arming edge) and REQUEST_TIMEOUT (flagged,
     not latched, while the first request is awaited)."""
     seen: dict[str, float] = {}
     unexpected: list[str] = []
-    latching = set(fault_names(LATCHING_FAULTS))
+    latching = set(fault_names(LATCHING_FAULTS | Fault.AIR_LEAK))
     carried = set(fault_names(record.status[0][2])) | {"REQUEST_TIMEOUT"} if record.status \
         else set()
     armed = False

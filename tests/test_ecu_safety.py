@@ -497,46 +497,74 @@ def test_a_rise_faster_than_the_coast_bound_is_flagged_after_1_mm_of_travel(
 
 
 # --------------------------------------------------------------- AIR_LEAK
+P0 = 1.013e5  # the parameter file's ambient pressure [Pa]
+
+
 def test_a_hold_that_needs_the_supply_a_quarter_of_the_time_is_an_air_leak(
         params: ParameterSet) -> None:
     """Held at 4.5 mm with the supply opened every 4th sample and the exhaust never: flagged
     once the target has stood 100 ms and 200 samples of the hold are in (the share is 25 %),
-    not before; every 5th sample (20 %) is never flagged."""
+    not before, and from then on while it lasts; every 5th sample (20 %) is never flagged."""
     from ecu.safety import AirLeakMonitor
 
-    def first_flag(every: int) -> float | None:
-        monitor = AirLeakMonitor(params.safety, T)
-        for k in range(600):
-            if monitor.update(k * T, 0.0045, True, 0.0046, k % every == 0, False):
-                return k * T
-        return None
+    def flags(every: int) -> list[float]:
+        monitor = AirLeakMonitor(params.safety, T, P0)
+        return [k * T for k in range(600)
+                if monitor.update(k * T, 0.0045, True, 0.0046, P0, k % every == 0, False)]
 
-    assert first_flag(4) == pytest.approx(0.1 + 0.199)
-    assert first_flag(5) is None
+    raised = flags(4)
+    assert raised[0] == pytest.approx(0.1 + 0.199) and len(raised) == 600 - 299
+    assert flags(5) == []
 
 
 @pytest.mark.parametrize("interruption", ["exhaust", "new target", "out of the band",
-                                          "control off"])
+                                          "control off", "chamber B not vented"])
 def test_an_air_leak_window_starts_afresh_when_the_hold_is_not_steady(
         params: ParameterSet, interruption: str) -> None:
     """The supply half of the time, but at 0.35 s one sample that is not a steady hold (the
-    ECU lets air out, a new target, the piston 1 mm off, control not allowed): not flagged
-    until a full window after it (and, for a new target, its 100 ms of approach)."""
+    ECU lets air out, a new target, the piston 1 mm off, control not allowed, p̂_B 5 kPa
+    from ambient: chamber B still relaxing after a stroke): the flag drops, and comes back
+    only a full window after it (and, for a new target, its 100 ms of approach)."""
     from ecu.safety import AirLeakMonitor
 
-    monitor = AirLeakMonitor(params.safety, T)
+    monitor = AirLeakMonitor(params.safety, T, P0)
     flagged = []
     for k in range(800):
-        t, target, y, control, exhaust = k * T, 0.0045, 0.0045, True, False
+        t, target, y, control, exhaust, p_b = k * T, 0.0045, 0.0045, True, False, P0
         if k == 350:
             exhaust = interruption == "exhaust"
             y = 0.0055 if interruption == "out of the band" else y
             control = interruption != "control off"
+            p_b = P0 + 5e3 if interruption == "chamber B not vented" else P0
         if k >= 350 and interruption == "new target":
             target = y = 0.005
-        if monitor.update(t, target, control, y, k % 2 == 0, exhaust):
+        if monitor.update(t, target, control, y, p_b, k % 2 == 0, exhaust):
             flagged.append(t)
     assert flagged[0] == pytest.approx(0.299)  # before the interruption
     after = [t for t in flagged if t >= 0.35]
     settle = 0.1 if interruption in ("new target", "control off") else 0.0
     assert after[0] == pytest.approx(0.351 + settle + 0.199, abs=1.5e-3)
+
+
+def test_an_air_leak_hold_is_one_hold_through_rounding_and_a_wavering_share(
+        params: ParameterSet) -> None:
+    """A target resent rounded differently (4.500 / 4.501 / 4.499 mm, one DBC step) is the
+    same hold; the flag, once raised at 30 %, stands while the share stays above half the
+    limit (12.5 %) and drops below it: one raise for the hold, not one per wobble."""
+    from ecu.safety import AirLeakMonitor
+
+    monitor = AirLeakMonitor(params.safety, T, P0)
+    raises, was = 0, False
+    states = []
+    for k in range(1200):
+        target = 0.0045 + (k // 10 % 3 - 1) * 1e-6
+        # 30 % for 0.5 s, then 15 % (above half the limit) for 0.4 s, then 10 %
+        every = 10 / 3 if k < 500 else (20 / 3 if k < 900 else 10)
+        supply = int(k / every) != int((k - 1) / every)
+        now = monitor.update(k * T, target, True, 0.0045, P0, supply, False)
+        raises += now and not was
+        was = now
+        states.append(now)
+    assert raises == 1
+    assert states[499] and states[890]  # through the 15 % stretch
+    assert not any(states[1100:])  # the 10 % window: below half the limit

@@ -575,7 +575,8 @@ def test_an_exhaust_stuck_open_while_the_ecu_still_holds_the_piston_is_reported_
             assert leak and leak[0] < 0.7, case
             warned = [(m, f) for t_s, m, f in status if f & Fault.AIR_LEAK
                       and not f & Fault.NOT_FOLLOWING]
-            assert warned and all(m != Mode.FAULT and not f & ~int(Fault.AIR_LEAK)
-                                  for m, f in warned), case
+            # carried by the status frames while it lasts (not one frame), as a warning
+            assert len(warned) >= 3 and all(m != Mode.FAULT and not f & ~int(Fault.AIR_LEAK)
+                                            for m, f in warned), case
             assert result.ecu_node.dm1.occurrences.get(DTC_OF_FAULT[Fault.AIR_LEAK]), case
     assert held >= 8, held  # else the test says little of a held piston

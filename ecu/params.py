@@ -244,7 +244,8 @@ class SafetyParams:
         0.0, 1.0, "", True, "... this share or more, with the exhaust never commanded: air is "
         "leaving chamber A (healthy holds: 8 % at most; an exhaust stuck open: 35-67 %)"))
     air_leak_band_m: float = field(default=0.001, metadata=_num(
-        0.0, 0.1, "m", True, "... while the piston is within this of the target"))
+        0.0, 0.1, "m", True, "... while the piston is not this far above the target, nor "
+        "has risen this far over the window (an approach)"))
     air_leak_settle_s: float = field(default=0.1, metadata=_num(
         0.0, 10.0, "s", False, "... and the target has stood this long (the approach is over)"))
     air_leak_target_tolerance_m: float = field(default=5e-5, metadata=_num(

@@ -298,22 +298,30 @@ class AirLeakMonitor:
 
     A sample counts once the target has stood ``air_leak_settle_s`` (the approach is over;
     the target may move by ``air_leak_target_tolerance_m``, a transmission controller's
-    rounding), with the piston within ``air_leak_band_m`` of it and the observer's p̂_B
-    within ``air_leak_back_pressure_pa`` of ambient. Chamber B, compressed or expanded by a
-    stroke, relaxes through its vent for a few hundred ms, and while it does the hold needs
-    air (after a fall from 25 mm the supply opened in up to 18 % of a window, 21 % with half
-    the valve frames lost, before this condition). An exhaust command, a new target, control
-    not allowed, the piston outside the band or chamber B away from ambient start the window
-    afresh. Once raised, the flag stands until the window starts afresh or the supply's
-    share falls below half the limit (so one hold raises it once).
+    rounding), with the piston not ``air_leak_band_m`` or more above it and the observer's
+    p̂_B within ``air_leak_back_pressure_pa`` of ambient; the flag needs the piston not to
+    have risen by ``air_leak_band_m`` over the window (air that moves the piston towards the
+    target is an approach, not a leak). So a piston the ECU holds below the target with the
+    supply open a quarter of the time and more is flagged too: on a healthy actuator that
+    air, 50 ms of an open supply in 200 ms, lifts it by millimetres. Chamber B, compressed
+    or expanded by a stroke, relaxes through its vent for a few hundred ms, and while it
+    does the hold needs air (after a fall from 25 mm the supply opened in up to 18 % of a
+    window, 21 % with half the valve frames lost, before this condition). An exhaust
+    command, a new target, control not allowed, the piston above the band or chamber B away
+    from ambient start the window afresh. Once raised, the flag stands until the window
+    starts afresh or the supply's share falls below half the limit (so one hold raises it
+    once).
 
     Measured 2026-12-15 (an independent review's run sets, fleet seeds 1-12): healthy
     trucks need at most 8 % of a window (1536 runs: holds at 25 mm and falls from there to
     4.5-24 mm, with the observer, with the pressure sensor, calibrated; before the
-    chamber B condition, 18 %), 18 % with half the ValveCommand frames lost (216 runs); an
-    exhaust stuck open while the ECU still holds the piston at 4.5 or 6 mm, 35-67 %, flagged
-    91-181 ms after it stuck (37 of 80 runs of 40 trucks; the others fell and were flagged
-    NOT_FOLLOWING or ESTIMATE_DIVERGED, 3 not at all).
+    chamber B condition, 18 %), 18 % with half the ValveCommand frames lost (216 runs), and
+    none was flagged in 600 more (random full-stroke sequences, holds at 0.3-25 mm); an
+    exhaust stuck open while the ECU still holds the piston within 1 mm, 35-67 %, flagged
+    91-181 ms after it stuck. Of 320 runs of an exhaust stuck open at 3-21 mm holds (40
+    trucks) 39 were flagged AIR_LEAK (91-331 ms), the others fell and were flagged
+    NOT_FOLLOWING or ESTIMATE_DIVERGED, and 1 by no flag (3 before a piston held below the
+    band counted; with 30 % of the position frames lost too, 7 of 24, 14 before).
     """
 
     limits: SafetyParams
@@ -321,12 +329,14 @@ class AirLeakMonitor:
     ambient_pressure_pa: float
     hold_target_m: float | None = None
     target_since_s: float = 0.0
-    window: deque[bool] = field(default_factory=deque)
+    window: deque[bool] = field(default_factory=deque)     # the supply commands
+    positions: deque[float] = field(default_factory=deque)  # the positions [m], alongside
     supply_samples: int = 0
     raised: bool = False
 
     def _restart(self) -> None:
         self.window.clear()
+        self.positions.clear()
         self.supply_samples = 0
         self.raised = False
 
@@ -342,19 +352,22 @@ class AirLeakMonitor:
             self.target_since_s = t_s
             self._restart()
             return False
-        if (exhaust or abs(position_m - target_m) >= lim.air_leak_band_m
+        if (exhaust or position_m - target_m >= lim.air_leak_band_m
                 or abs(p_b_pa - self.ambient_pressure_pa) >= lim.air_leak_back_pressure_pa
                 or t_s - self.target_since_s < lim.air_leak_settle_s - 1e-9):
             self._restart()
             return False
         size = max(1, round(lim.air_leak_window_s / self.period_s))
         self.window.append(supply)
+        self.positions.append(position_m)
         self.supply_samples += supply
         if len(self.window) > size:
             self.supply_samples -= self.window.popleft()
+            self.positions.popleft()
         if len(self.window) < size:
             return False
         share = self.supply_samples / size
         limit = lim.air_leak_supply_fraction
-        self.raised = share >= limit or (self.raised and share >= limit / 2)
+        rising = position_m - self.positions[0] >= lim.air_leak_band_m  # the air moved it
+        self.raised = not rising and (share >= limit or (self.raised and share >= limit / 2))
         return self.raised

@@ -568,3 +568,19 @@ def test_an_air_leak_hold_is_one_hold_through_rounding_and_a_wavering_share(
     assert raises == 1
     assert states[499] and states[890]  # through the 15 % stretch
     assert not any(states[1100:])  # the 10 % window: below half the limit
+
+
+@pytest.mark.parametrize(("rise_mm", "flagged"), [(0.0, True), (0.5, True), (2.0, False)])
+def test_supply_that_does_not_lift_a_piston_below_the_target_is_an_air_leak(
+        params: ParameterSet, rise_mm: float, flagged: bool) -> None:
+    """The piston 3 mm below a 6 mm target, the supply open 40 % of the time: if it rises
+    less than 1 mm in 200 ms (a stuck-open exhaust takes that air; a healthy actuator
+    would be lifted by millimetres) it is an air leak; rising 2 mm it is an approach."""
+    from ecu.safety import AirLeakMonitor
+
+    monitor = AirLeakMonitor(params.safety, T, P0)
+    raised = False
+    for k in range(320):  # the window is full from 0.299 s
+        y = 0.003 + rise_mm * 1e-3 * k / 200  # rising rise_mm in each 200 ms
+        raised |= monitor.update(k * T, 0.006, True, y, P0, k % 5 < 2, False)
+    assert raised is flagged

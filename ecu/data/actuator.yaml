@@ -157,7 +157,8 @@ safety:
   not_following_coast_speed_m_s: 0.05  # a rise chamber A's own air could carry is excused
                                        # only below 50 mm/s (a coast on it: 25-35 mm/s)
   air_leak_window_s: 0.2               # AIR_LEAK: at a hold (target standing 100 ms within
-  air_leak_settle_s: 0.1               # 0.05 mm, piston within 1 mm of it, p_B^ within 5 kPa
+  air_leak_settle_s: 0.1               # 0.05 mm, piston not 1 mm above it nor lifted 1 mm
+                                       # in the window, p_B^ within 5 kPa
   air_leak_target_tolerance_m: 5.0e-5  # of ambient) the supply opened in 25 % of the samples
   air_leak_band_m: 0.001               # of 200 ms, the exhaust never: air leaves chamber A
   air_leak_back_pressure_pa: 5000.0    # (an exhaust stuck open while the ECU holds: 35-67 %)

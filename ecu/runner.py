@@ -298,12 +298,12 @@ class WallClockRunner:
         if not waiting:
             return
         now = self.clock.now()
-        stamps = [self._receive_time(m, now) for m in waiting]
         # a frame stamped more than 1 s ago is handed over as received now (its stamp is
         # not trusted for the node's clock), but it is old all the same: after a stall of
         # over 1 s a newer sample supersedes it, as after a shorter one (mapped to now, the
         # ~1000 samples of the stall's first part were each answered, in a burst)
         ages = [self._sent_at(m, now) for m in waiting]
+        stamps = [self._trusted(t, now) for t in ages]
         skip = superseded([(t, m.arbitration_id) for t, m in zip(ages, waiting, strict=True)],
                           now, self.period_s, self._samples)
         for msg, t_rx, stale in zip(waiting, stamps, skip, strict=True):
@@ -332,14 +332,18 @@ class WallClockRunner:
 
     def _receive_time(self, msg: can.Message, now: float) -> float:
         """The interface's timestamp on this clock, or now when it has none we can trust."""
-        t = msg.timestamp - self._epoch_offset
-        return t if now - 1.0 <= t <= now else now
+        return self._trusted(self._sent_at(msg, now), now)
 
     def _sent_at(self, msg: can.Message, now: float) -> float:
-        """When the frame was stamped, however long ago, for judging what superseded it; now
-        when it has no stamp (0) or one in the future."""
+        """When the frame was stamped on this clock, however long ago, for judging what
+        superseded it; now when it has no stamp (0) or one in the future."""
         t = msg.timestamp - self._epoch_offset
         return t if msg.timestamp > 0.0 and t <= now else now
+
+    @staticmethod
+    def _trusted(sent_s: float, now: float) -> float:
+        """A stamp (``_sent_at``) as a receive time: now when it is more than 1 s old."""
+        return sent_s if sent_s >= now - 1.0 else now
 
     # ----------------------------------------------------------------- sending
     def _send_all(self, frames: list[Frame]) -> None:

@@ -333,6 +333,10 @@ class AirLeakMonitor:
     positions: deque[float] = field(default_factory=deque)  # the positions [m], alongside
     supply_samples: int = 0
     raised: bool = False
+    size: int = field(init=False)  # the samples of a window
+
+    def __post_init__(self) -> None:
+        self.size = max(1, round(self.limits.air_leak_window_s / self.period_s))
 
     def _restart(self) -> None:
         self.window.clear()
@@ -357,16 +361,15 @@ class AirLeakMonitor:
                 or t_s - self.target_since_s < lim.air_leak_settle_s - 1e-9):
             self._restart()
             return False
-        size = max(1, round(lim.air_leak_window_s / self.period_s))
         self.window.append(supply)
         self.positions.append(position_m)
         self.supply_samples += supply
-        if len(self.window) > size:
+        if len(self.window) > self.size:
             self.supply_samples -= self.window.popleft()
             self.positions.popleft()
-        if len(self.window) < size:
+        if len(self.window) < self.size:
             return False
-        share = self.supply_samples / size
+        share = self.supply_samples / self.size
         limit = lim.air_leak_supply_fraction
         rising = position_m - self.positions[0] >= lim.air_leak_band_m  # the air moved it
         self.raised = not rising and (share >= limit or (self.raised and share >= limit / 2))

@@ -60,6 +60,9 @@ from sim_bus.scenario import MODE_NAMES, ReferencePoint, Scenario
 
 SS_WINDOW_S = 0.020
 ARMED_MODES = tuple(MODE_NAMES.index(m) for m in ("Hold", "W1", "W2"))  # status Mode values
+#: the flags a fault-free run must not raise: the latching ones and AIR_LEAK (a warning,
+#: but one a healthy actuator never earns)
+UNEXPECTED_WITHOUT_FAULTS = LATCHING_FAULTS | Fault.AIR_LEAK
 
 
 @dataclass(frozen=True)
@@ -215,15 +218,14 @@ def _finite_or_none(value: float, digits: int) -> float | None:
 
 def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
     """The fault flags the ECU's status frames carried: ``seen`` {name: first time [s]},
-    and ``unexpected``: in a scenario that injects no fault, the latching ones
-    (``LATCHING_FAULTS``) and AIR_LEAK (a warning, but one a healthy actuator never earns),
-    except, until the ECU is armed in this run (a status with Mode
-    Hold, W1 or W2), those its first status frame already carried (a latch an earlier run
+    and ``unexpected``: in a scenario that injects no fault, those of
+    ``UNEXPECTED_WITHOUT_FAULTS``, except, until the ECU is armed in this run (a status with
+    Mode Hold, W1 or W2), those its first status frame already carried (a latch an earlier run
     left in an ECU process, cleared by this run's arming edge) and REQUEST_TIMEOUT (flagged,
     not latched, while the first request is awaited)."""
     seen: dict[str, float] = {}
     unexpected: list[str] = []
-    latching = set(fault_names(LATCHING_FAULTS | Fault.AIR_LEAK))
+    never = set(fault_names(UNEXPECTED_WITHOUT_FAULTS))
     carried = set(fault_names(record.status[0][2])) | {"REQUEST_TIMEOUT"} if record.status \
         else set()
     armed = False
@@ -231,7 +233,7 @@ def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
         armed = armed or mode in ARMED_MODES
         for name in fault_names(flags):
             seen.setdefault(name, round(t_s, 4))
-            if (name in latching and name not in unexpected and not scenario.faults
+            if (name in never and name not in unexpected and not scenario.faults
                     and (armed or name not in carried)):
                 unexpected.append(name)
     return {"seen": seen, "unexpected": unexpected}
@@ -307,7 +309,7 @@ def format_table(report: dict[str, Any]) -> str:
         why.append(f"{report['failed_steps']} steps and {report['failed_expectations']} "
                    f"expectations not met")
     if unexpected:
-        why.append(f"the ECU latched {', '.join(unexpected)}")
+        why.append(f"the ECU raised {', '.join(unexpected)} in a run without faults")
     lines.append("PASSED" if report["passed"] else "FAILED: " + "; ".join(why))
     return "\n".join(lines)
 

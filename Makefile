@@ -9,9 +9,19 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench fuzz lint clean setup
+.PHONY: demo test bench fuzz lint clean setup native
 
 setup: $(STAMP)
+
+# the per-frame modules compiled by mypyc (ecu/native.py); rebuilt when one of them changed.
+# Without a C compiler the build fails with a message and the Python sources run.
+NATIVE_RECORD := ecu/_native_build.json
+NATIVE_SOURCES := ecu/native.py ecu/nativebuild.py $(shell $(PYTHON) -m ecu.nativebuild sources)
+
+native: $(NATIVE_RECORD)
+
+$(NATIVE_RECORD): $(STAMP) $(NATIVE_SOURCES)
+	$(PY) -m ecu.nativebuild build || echo "make: mypyc build failed: the Python sources run"
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,19 +30,19 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # make demo LOG=out/demo.log also writes the bus to a candump log
-demo: $(STAMP)
+demo: $(STAMP) native
 	$(PY) -m sim_bus demo scenarios/fig3-perturbed.yaml --out out $(if $(LOG),--log $(LOG))
 
 # pytest exits 5 when it collected no test: that is a failure of this project, not a pass.
-test: $(STAMP)
+test: $(STAMP) native
 	@$(PY) -m pytest -q $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no test (exit 5): failing"; exit 1; fi; \
 	exit $$rc
 
-bench: $(STAMP)
+bench: $(STAMP) native
 	$(PY) bench/run_all.py
 
-fuzz: $(STAMP)
+fuzz: $(STAMP) native
 	$(PY) -m sim_bus fuzz --frames 1000000 --seed 7
 
 lint: $(STAMP)
@@ -40,4 +50,5 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy ecu sim_bus dbc bench
 
 clean:
+	-$(PY) -m ecu.nativebuild clean
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -15,6 +15,8 @@ from typing import Any
 from ecu.contract import load_contract
 from ecu.controller import ControllerInput, SwitchedController
 from ecu.core import EcuCore
+from ecu.jit import JIT_ENABLED
+from ecu.native import NATIVE, WHY
 from ecu.observer import AdaptiveObserver
 from ecu.params import ParameterSet
 from sim_bus.cosim import CoSimulation, run_cosimulation
@@ -43,7 +45,9 @@ def main(runs: int = 5) -> dict[str, float]:
     walls = [run_cosimulation(scenario, plant_params, ecu_params).wall_s for _ in range(runs)]
     speed_median = scenario.duration_s / statistics.median(walls)
     speed_best = scenario.duration_s / min(walls)
-    print(f"virtual time, {scenario.name} ({scenario.duration_s} s simulated, {runs} runs, one core):")
+    print(f"virtual time, {scenario.name} ({scenario.duration_s} s simulated, {runs} runs, one core; "
+          f"per-frame code {'compiled' if NATIVE else 'Python'}: {WHY}; numba "
+          f"{'on' if JIT_ENABLED else 'off'}):")
     print(f"  speed: median {speed_median:.1f}x real time, best {speed_best:.1f}x "
           f"(wall median {statistics.median(walls) * 1e3:.1f} ms); target >= 100x")
     per_sample_us = statistics.median(walls) / (scenario.duration_s * 1000) * 1e6
@@ -97,7 +101,7 @@ def main(runs: int = 5) -> dict[str, float]:
         print(f"    {name:<40} {us:7.2f} us")
     split = node_split(scenario, plant_params, ecu_params)
     print("  where a simulated millisecond goes (one more run, each node's calls timed, the ECU "
-          "and the actuator\n  with their J1939 layer; the timing adds ~0.3 us a call):")
+          "and the actuator\n  with their J1939 layer; the timing adds ~0.5 us a call):")
     for name, (us_per_ms, calls_per_ms) in split.items():
         print(f"    {name:<40} {us_per_ms:7.1f} us/ms  ({calls_per_ms:.1f} calls/ms)")
     print("  bound: the nodes' Python per frame and per tick (J1939 layer, safety checks, "
@@ -106,32 +110,45 @@ def main(runs: int = 5) -> dict[str, float]:
             "per_sample_us": per_sample_us, **pieces}
 
 
+class TimedNode:
+    """A node of the co-simulation with its on_frame / on_tick timed (a wrapper: compiled
+    classes take no patched methods); every other attribute is the node's."""
+
+    def __init__(self, node: Any, name: str, spent: dict[str, float], calls: dict[str, int]
+                 ) -> None:
+        self.node, self.name, self.spent, self.calls = node, name, spent, calls
+
+    def __getattr__(self, attr: str) -> Any:
+        return getattr(self.node, attr)
+
+    def _timed(self, label: str, fn: Callable[..., Any], *args: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            self.spent[label] = self.spent.get(label, 0.0) + time.perf_counter() - t0
+            self.calls[label] = self.calls.get(label, 0) + 1
+
+    def on_frame(self, *args: Any) -> Any:
+        return self._timed(f"{self.name} on_frame", self.node.on_frame, *args)
+
+    def on_tick(self, *args: Any) -> Any:
+        return self._timed(f"{self.name} on_tick", self.node.on_tick, *args)
+
+
 def node_split(scenario: Scenario, plant_params: ParameterSet, ecu_params: ParameterSet
                ) -> dict[str, tuple[float, float]]:
-    """One co-simulation with every node's on_frame / on_tick (and the trace row) timed:
+    """One co-simulation with every node's on_frame / on_tick timed, the rest (event loop,
+    bus, fault injector, trace row) as the remainder of the run's wall time:
     {what: (us per simulated ms, calls per simulated ms)}, largest first."""
     sim = CoSimulation(scenario, plant_params, ecu_params)
     spent: dict[str, float] = {}
     calls: dict[str, int] = {}
-
-    def timed(owner: object, method: str, label: str) -> None:
-        inner = getattr(owner, method)
-
-        def call(*args: Any) -> Any:
-            t0 = time.perf_counter()
-            try:
-                return inner(*args)
-            finally:
-                spent[label] = spent.get(label, 0.0) + time.perf_counter() - t0
-                calls[label] = calls.get(label, 0) + 1
-
-        setattr(owner, method, call)
-
-    for name, node in sim.nodes.items():
-        for method in ("on_frame", "on_tick"):
-            timed(node, method, f"{name} {method}")
-    timed(sim, "_record", "trace row")
+    for name, node in list(sim.nodes.items()):
+        sim.nodes[name] = TimedNode(node, name, spent, calls)
     sim.run_until(scenario.duration_s)
+    spent["the rest: event loop, bus, faults, trace"] = sim.wall_s - sum(spent.values())
+    calls["the rest: event loop, bus, faults, trace"] = 0
     ms = scenario.duration_s * 1e3
     return {label: (spent[label] / ms * 1e6, calls[label] / ms)
             for label in sorted(spent, key=lambda k: -spent[k])}

@@ -25,6 +25,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import cantools
 import cantools.database
@@ -261,7 +262,7 @@ class MessageCodec:
 
     def encode(
         self,
-        values: Mapping[str, float],
+        values: Mapping[str, int | float],
         counter: int | None = None,
         saturate: bool = False,
         check_range: bool = True,
@@ -280,7 +281,9 @@ class MessageCodec:
             if is_counter:
                 if counter is None:
                     raise ContractError(f"{self.name}: an alive counter is required")
-                value: float = counter % COUNTER_MODULO
+                # Any, not float: compiled (ecu.native), a float variable turns an int into a
+                # float, and a 56-bit TP.DT payload or the name of a value in a message with it
+                value: Any = counter % COUNTER_MODULO
             else:
                 try:
                     value = values[name]
@@ -313,8 +316,12 @@ class MessageCodec:
         return bytes(data)
 
     def decode(self, data: bytes | bytearray, check_crc: bool = True,
-               check_range: bool = False) -> dict[str, float]:
+               check_range: bool = False) -> dict[str, int | float]:
         """Decode bytes to physical values (CRC and AliveCounter included, as integers).
+
+        A signal of scale 1 and offset 0 is an int (exact: a 56-bit TP.DT payload does not
+        survive a float), a scaled one a float; hence ``int | float``, which compiled code
+        (``ecu.native``) keeps apart where a ``float`` would turn every int into a float.
 
         Raises FrameError when the length is not the DLC, CrcError when a protected frame's
         CRC does not match, RangeError (with ``check_range``) when a signal lies outside its
@@ -330,12 +337,14 @@ class MessageCodec:
                     f"(expected 0x{expected:02X})"
                 )
         raw_frame = int.from_bytes(data, "little")
-        out: dict[str, float] = {}
+        out: dict[str, int | float] = {}
         for name, start, mask, sign_bit, scale, offset, scaled, low, high, sig in self._unpack:
             raw = (raw_frame >> start) & mask
             if sign_bit and raw & sign_bit:
                 raw -= sign_bit << 1
-            value = raw * scale + offset if scaled else raw
+            value: Any = raw  # an int stays an int (compiled, a float variable would not)
+            if scaled:
+                value = raw * scale + offset
             if check_range and not low <= value <= high:
                 raise RangeError(
                     f"{self.name}.{name} = {value:g}{sig.unit_text} is outside its DBC range "
@@ -547,13 +556,13 @@ class BusContract:
     def encode(
         self,
         name: str,
-        values: Mapping[str, float],
+        values: Mapping[str, int | float],
         counter: int | None = None,
         saturate: bool = False,
     ) -> bytes:
         return self[name].encode(values, counter, saturate)
 
-    def decode(self, name: str, data: bytes | bytearray) -> dict[str, float]:
+    def decode(self, name: str, data: bytes | bytearray) -> dict[str, int | float]:
         return self[name].decode(data)
 
     def bus_load(

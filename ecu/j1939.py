@@ -158,15 +158,17 @@ class J1939Name:
         kw["arbitrary_address_capable"] = bool(kw["arbitrary_address_capable"])
         return cls(**kw)  # type: ignore[arg-type]
 
-    def signals(self) -> dict[str, float]:
+    def signals(self) -> dict[str, int | float]:
         """The NAME as the DBC's AddressClaimed signals."""
         return {sig: int(getattr(self, name))
                 for sig, (name, _, _) in zip(NAME_SIGNALS, NAME_LAYOUT, strict=True)}
 
     @classmethod
-    def from_signals(cls, values: dict[str, float]) -> J1939Name:
-        return cls(**{name: int(values[sig])  # type: ignore[arg-type]
-                      for sig, (name, _, _) in zip(NAME_SIGNALS, NAME_LAYOUT, strict=True)})
+    def from_signals(cls, values: dict[str, int | float]) -> J1939Name:
+        kw = {name: int(values[sig])
+              for sig, (name, _, _) in zip(NAME_SIGNALS, NAME_LAYOUT, strict=True)}
+        kw["arbitrary_address_capable"] = bool(kw["arbitrary_address_capable"])
+        return cls(**kw)  # type: ignore[arg-type]
 
     def __str__(self) -> str:
         return f"0x{self.value:016X}"

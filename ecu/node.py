@@ -283,7 +283,7 @@ class EcuNode:
             self.counters.lost_frames[codec.name] += step
         return handler(values, t_s, step + 1, now)
 
-    def _on_request(self, values: dict[str, float], t_s: float, _slots: int,
+    def _on_request(self, values: dict[str, int | float], t_s: float, _slots: int,
                     _now: float) -> list[Frame]:
         target_m = values["TargetPosition"] * 1e-3
         if not 0.0 <= target_m <= self.stroke_m:
@@ -309,7 +309,7 @@ class EcuNode:
             self._log(t_s, "armed", logging.INFO, "armed (Enable 0 -> 1)")
         return []
 
-    def _on_pressure(self, values: dict[str, float], t_s: float, _slots: int,
+    def _on_pressure(self, values: dict[str, int | float], t_s: float, _slots: int,
                      _now: float) -> list[Frame]:
         p_pa = values["PressureA"] * 1e3
         lim = self.safety
@@ -331,7 +331,7 @@ class EcuNode:
             return None
         return p_pa
 
-    def _on_position(self, values: dict[str, float], t_s: float, slots: int,
+    def _on_position(self, values: dict[str, int | float], t_s: float, slots: int,
                      now: float) -> list[Frame]:
         self.counters.positions += 1
         tick = self.sample_tick(t_s)

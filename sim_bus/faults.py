@@ -60,7 +60,7 @@ class _Active:
     start_s: float
     end_s: float
     rng: np.random.Generator
-    frozen: dict[str, float] = field(default_factory=dict)  # last values before the fault
+    frozen: dict[str, int | float] = field(default_factory=dict)  # last values before the fault
     injected: int = 0
 
     def covers(self, t_s: float) -> bool:

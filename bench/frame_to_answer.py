@@ -6,8 +6,9 @@ ValveCommand bytes out: DBC decode with CRC and alive counter, plausibility, obs
 trajectory of a plant emulator in the loop (the plant's time is not counted), so every
 branch the real loop takes is taken. Percentiles over ``frames`` frames.
 
-Each variant runs in its own process (``CLUTCH_NO_JIT=1`` is read at import): "compiled"
-with numba, "plain" without.
+Each variant runs in its own process (the switches are read at import): "compiled" with
+the per-frame modules compiled by mypyc (``ecu.native``) and the kernels by numba
+(``ecu.jit``), "numba only" with ``CLUTCH_NO_NATIVE=1``, "plain" Python with both off.
 
     python bench/frame_to_answer.py [--frames N]
 """
@@ -22,11 +23,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+#: (name, CLUTCH_NO_NATIVE, CLUTCH_NO_JIT)
+VARIANTS = (("compiled", "0", "0"), ("numba only", "1", "0"), ("plain", "1", "1"))
 
 
-def measure(frames: int) -> dict[str, float]:
+def measure(frames: int) -> dict[str, Any]:
     """In this process: frame-to-answer percentiles [µs] and the virtual-time speed."""
     sys.path.insert(0, str(ROOT))
     import gc
@@ -34,6 +38,7 @@ def measure(frames: int) -> dict[str, float]:
     from ecu.contract import AliveCounter, load_contract
     from ecu.core import EcuCore, warm_up
     from ecu.jit import JIT_ENABLED
+    from ecu.native import NATIVE, WHY
     from ecu.node import EcuNode
     from ecu.params import load_parameters
     from sim_bus.cosim import run_cosimulation
@@ -105,7 +110,8 @@ def measure(frames: int) -> dict[str, float]:
     plant_params, ecu_params = scenario_parameters(scenario)
     run_cosimulation(scenario, plant_params, ecu_params)
     walls = [run_cosimulation(scenario, plant_params, ecu_params).wall_s for _ in range(5)]
-    return {"jit": JIT_ENABLED, "frames": len(times_us), "opened_pct": 100.0 * opened / frames,
+    return {"jit": JIT_ENABLED, "native": NATIVE, "native_why": WHY, "frames": len(times_us),
+            "opened_pct": 100.0 * opened / frames,
             "p50_us": pct(50), "p99_us": pct(99), "p999_us": pct(99.9), "max_us": times_us[-1],
             "chain_p50_us": pct(50, chain_us), "chain_p99_us": pct(99, chain_us),
             "chain_p999_us": pct(99.9, chain_us), "chain_max_us": chain_us[-1],
@@ -119,28 +125,32 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument("--frames", type=int, default=20000)
     args = parser.parse_args(argv)
     results = {}
-    for name, no_jit in (("compiled", "0"), ("plain", "1")):
-        env = {**os.environ, "CLUTCH_NO_JIT": no_jit}
+    for name, no_native, no_jit in VARIANTS:
+        env = {**os.environ, "CLUTCH_NO_NATIVE": no_native, "CLUTCH_NO_JIT": no_jit}
         out = subprocess.run([sys.executable, __file__, "--child", str(args.frames)], env=env,
                              capture_output=True, text=True, check=True, cwd=ROOT)
         results[name] = json.loads(out.stdout.strip().splitlines()[-1])
-    c, p = results["compiled"], results["plain"]
+    c = results["compiled"]
+    if not c["native"]:
+        print(f"(the per-frame modules are not compiled here: {c['native_why']})")
     print(f"ECU frame to answer (ClutchPosition in -> ValveCommand out, {c['frames']} frames, "
           f"armed, Fig. 3-like trajectory, {c['opened_pct']:.0f} % of the answers open a "
           "valve), one core:")
-    print(f"  {'':30} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9}")
-    for name, r in (("compiled", c), ("plain", p)):
-        print(f"  {name + ', EcuNode.on_frame':30} {r['p50_us']:7.1f}us {r['p99_us']:7.1f}us "
+    print(f"  {'':34} {'p50':>9} {'p99':>9} {'p99.9':>9} {'max':>9}")
+    for name, r in results.items():
+        print(f"  {name + ', EcuNode.on_frame':34} {r['p50_us']:7.1f}us {r['p99_us']:7.1f}us "
               f"{r['p999_us']:7.1f}us {r['max_us']:7.0f}us")
-        print(f"  {name + ', decode+core+encode':30} {r['chain_p50_us']:7.1f}us "
+        print(f"  {name + ', decode+core+encode':34} {r['chain_p50_us']:7.1f}us "
               f"{r['chain_p99_us']:7.1f}us {r['chain_p999_us']:7.1f}us "
               f"{r['chain_max_us']:7.0f}us")
     print("  (EcuNode.on_frame: everything the ECU does with the frame; decode+core+encode: the "
           "DBC decode, observer,\n   controller and DBC encode alone, on a second core fed the "
           f"same frames, which sent the node's valves on {c['chain_same_pct']:.1f} % of them)")
     print("virtual time, fig3-perturbed (1.9 s simulated), 5 runs each, one core:")
-    for name, r in (("compiled", c), ("plain", p)):
-        print(f"  {name:10} median {r['speed_x']:.1f}x real time (best {r['speed_best_x']:.1f}x)")
+    for name, r in results.items():
+        print(f"  {name:12} median {r['speed_x']:.1f}x real time (best {r['speed_best_x']:.1f}x)")
+    print("  (compiled: per-frame modules by mypyc, kernels by numba; numba only: "
+          "CLUTCH_NO_NATIVE=1; plain: both off)")
     print("  targets (issue): frame to answer p50 <= 20 us, p99 <= 50 us; virtual time >= 100x")
     return results
 

@@ -47,8 +47,9 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: the modules compiled by mypyc (a test checks that none of them defines numba functions)
 NATIVE_MODULES = (
-    "ecu.contract", "ecu.diagnostics", "ecu.j1939", "ecu.node", "ecu.safety",
-    "sim_bus.cosim", "sim_bus.driver", "sim_bus.faults", "sim_bus.plant_node", "sim_bus.trace",
+    "ecu.contract", "ecu.diagnostics", "ecu.j1939", "ecu.node", "ecu.observer", "ecu.physics",
+    "ecu.safety", "sim_bus.cosim", "sim_bus.driver", "sim_bus.faults", "sim_bus.plant",
+    "sim_bus.plant_node", "sim_bus.trace",
 )
 #: mypyc's shared library of the group (``ecu/_native__mypyc.*.so``)
 GROUP_NAME = "ecu._native"

@@ -100,13 +100,54 @@ class ObserverState:
         self.x = np.array([y_m, v_m_s, z, m_a_kg, m_b_kg, d_n_s_per_m], dtype=float)
         self.theta = np.array(theta, dtype=float)
 
-    y_m = property(lambda self: float(self.x[0]), lambda self, v: self.x.__setitem__(0, v))
-    v_m_s = property(lambda self: float(self.x[1]), lambda self, v: self.x.__setitem__(1, v))
-    z = property(lambda self: float(self.x[2]), lambda self, v: self.x.__setitem__(2, v))
-    m_a_kg = property(lambda self: float(self.x[3]), lambda self, v: self.x.__setitem__(3, v))
-    m_b_kg = property(lambda self: float(self.x[4]), lambda self, v: self.x.__setitem__(4, v))
-    d_n_s_per_m = property(lambda self: float(self.x[5]),
-                           lambda self, v: self.x.__setitem__(5, v))
+    @property
+    def y_m(self) -> float:
+        return float(self.x[0])
+
+    @y_m.setter
+    def y_m(self, v: float) -> None:
+        self.x[0] = v
+
+    @property
+    def v_m_s(self) -> float:
+        return float(self.x[1])
+
+    @v_m_s.setter
+    def v_m_s(self, v: float) -> None:
+        self.x[1] = v
+
+    @property
+    def z(self) -> float:
+        return float(self.x[2])
+
+    @z.setter
+    def z(self, v: float) -> None:
+        self.x[2] = v
+
+    @property
+    def m_a_kg(self) -> float:
+        return float(self.x[3])
+
+    @m_a_kg.setter
+    def m_a_kg(self, v: float) -> None:
+        self.x[3] = v
+
+    @property
+    def m_b_kg(self) -> float:
+        return float(self.x[4])
+
+    @m_b_kg.setter
+    def m_b_kg(self, v: float) -> None:
+        self.x[4] = v
+
+    @property
+    def d_n_s_per_m(self) -> float:
+        return float(self.x[5])
+
+    @d_n_s_per_m.setter
+    def d_n_s_per_m(self, v: float) -> None:
+        self.x[5] = v
+
 
 
 class AdaptiveObserver:

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from mypy_extensions import mypyc_attr
 
 from ecu.params import ParameterSet
 from ecu.physics import orifice_coefficients
@@ -106,10 +107,12 @@ def load_table(params: ParameterSet) -> tuple[np.ndarray, np.ndarray]:
     return ys, forces
 
 
+@mypyc_attr(native_class=False)  # mypyc compiles no subclass of RuntimeError (ecu.native)
 class PlantDivergedError(RuntimeError):
     """A plant state left its physical domain; the message names the state and the time."""
 
 
+@mypyc_attr(native_class=False)
 class CoSimulationError(RuntimeError):
     """do_step was called with a time or step the plant cannot honour."""
 
@@ -201,19 +204,70 @@ class ClutchPlant:
         self._sample()
 
     # the state, as named attributes over the kernel's array
-    y = property(lambda self: float(self.x[pk.Y]), lambda self, v: self.x.__setitem__(pk.Y, v))
-    v = property(lambda self: float(self.x[pk.V]), lambda self, v: self.x.__setitem__(pk.V, v))
-    z = property(lambda self: float(self.x[pk.Z]), lambda self, v: self.x.__setitem__(pk.Z, v))
-    p_a = property(lambda self: float(self.x[pk.P_A]),
-                   lambda self, v: self.x.__setitem__(pk.P_A, v))
-    p_b = property(lambda self: float(self.x[pk.P_B]),
-                   lambda self, v: self.x.__setitem__(pk.P_B, v))
-    m_a = property(lambda self: float(self.x[pk.M_A]))
-    m_b = property(lambda self: float(self.x[pk.M_B]))
-    supply_line_pa = property(lambda self: float(self.x[pk.P_LINE]))
-    supplied_kg = property(lambda self: float(self.totals[0]))
-    exhausted_kg = property(lambda self: float(self.totals[1]))
-    vented_kg = property(lambda self: float(self.totals[2]))
+    @property
+    def y(self) -> float:
+        return float(self.x[pk.Y])
+
+    @y.setter
+    def y(self, v: float) -> None:
+        self.x[pk.Y] = v
+
+    @property
+    def v(self) -> float:
+        return float(self.x[pk.V])
+
+    @v.setter
+    def v(self, v: float) -> None:
+        self.x[pk.V] = v
+
+    @property
+    def z(self) -> float:
+        return float(self.x[pk.Z])
+
+    @z.setter
+    def z(self, v: float) -> None:
+        self.x[pk.Z] = v
+
+    @property
+    def p_a(self) -> float:
+        return float(self.x[pk.P_A])
+
+    @p_a.setter
+    def p_a(self, v: float) -> None:
+        self.x[pk.P_A] = v
+
+    @property
+    def p_b(self) -> float:
+        return float(self.x[pk.P_B])
+
+    @p_b.setter
+    def p_b(self, v: float) -> None:
+        self.x[pk.P_B] = v
+
+    @property
+    def m_a(self) -> float:
+        return float(self.x[pk.M_A])
+
+    @property
+    def m_b(self) -> float:
+        return float(self.x[pk.M_B])
+
+    @property
+    def supply_line_pa(self) -> float:
+        return float(self.x[pk.P_LINE])
+
+    @property
+    def supplied_kg(self) -> float:
+        return float(self.totals[0])
+
+    @property
+    def exhausted_kg(self) -> float:
+        return float(self.totals[1])
+
+    @property
+    def vented_kg(self) -> float:
+        return float(self.totals[2])
+
 
     @property
     def t(self) -> float:

@@ -5,13 +5,14 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from ecu.contract import BusContract, frame_time_s
-from sim_bus.cosim import NS, SimulatedBus, run_cosimulation
-from sim_bus.plant import ClutchPlant
+from ecu.valves import ValveDelayLine
+from sim_bus.cosim import NS, CoSimulation, SimulatedBus, run_cosimulation
 from sim_bus.report import build_report
 from sim_bus.scenario import load_scenario, scenario_parameters
 
@@ -160,17 +161,23 @@ def test_valve_frames_reach_the_plant_after_the_bus_latency_the_observer_assumes
     scenario = load_scenario(SCENARIOS / "fig3-nominal.yaml")
     plant_params, ecu = scenario_parameters(scenario)
     applied: list[float] = []
-    original = ClutchPlant.set_inputs
+    sim = CoSimulation(replace(scenario, duration_s=0.2), plant_params, ecu, contract)
+    plant_valves = sim.plant.valves  # the plant's valves, not the observer's copy
+    original = ValveDelayLine.command
 
-    def recording(self: ClutchPlant, supply: bool, exhaust: bool) -> None:
-        applied.append(self.t)
-        original(self, supply, exhaust)
+    # recorded where the plant's valves take each command: ValveDelayLine is Python in
+    # both builds (a method of a mypyc-compiled class could not be replaced, ecu.native)
+    def recording(self: ValveDelayLine, tick: int, *args: Any) -> None:
+        if self is plant_valves:
+            applied.append(tick * sim.plant.dt)
+        original(self, tick, *args)
 
-    ClutchPlant.set_inputs = recording  # type: ignore[method-assign]
+    ValveDelayLine.command = recording  # type: ignore[method-assign]
     try:
-        result = run_cosimulation(replace(scenario, duration_s=0.2), plant_params, ecu, contract)
+        sim.run_until(0.2)
     finally:
-        ClutchPlant.set_inputs = original  # type: ignore[method-assign]
+        ValveDelayLine.command = original  # type: ignore[method-assign]
+    result = sim.result()
     after_sample = Counter(round((t % 1e-3) * 1e4) for t in applied if t > 0.005)
     nominal = round(ecu.observer.transport_delay_s * 1e4)
     # 8 answers in 10 reach the plant exactly when the observer assumes; the two that share

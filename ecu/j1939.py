@@ -467,13 +467,43 @@ class TransportTransmitter:
 
 
 @dataclass
-class _BamSession:
+class _Reassembly:
+    """One parameter group arriving in TP.DT packets, by BAM or RTS/CTS (J1939-21): the
+    packets numbered from 1, 7 bytes each, at most T1 (750 ms) apart."""
+
     pgn: int
-    size: int
+    size: int      # bytes of the whole parameter group
     packets: int
-    data: bytearray
-    next_seq: int
-    last_t: float
+    last_t: float  # when the announcement or the last packet came [s]
+    data: bytearray = field(default_factory=bytearray)
+    next_seq: int = 1
+
+    @classmethod
+    def announced(cls, cm: dict[str, int | float], t_s: float) -> _Reassembly:
+        """From a decoded BAM or RTS."""
+        return cls(int(cm["PGNOfPacketedMessage"]), int(cm["TotalMessageSize"]),
+                   int(cm["TotalNumberOfPackets"]), t_s)
+
+    def take(self, dt: dict[str, int | float], t_s: float) -> int:
+        """Add the decoded TP.DT packet ``dt`` received at ``t_s``: 0 when taken, else the
+        abort reason that ends the session, ``ABORT_BAD_SEQUENCE`` for a packet out of
+        sequence, ``ABORT_TIMEOUT`` for one later than T1 after the last."""
+        if int(dt["SequenceNumber"]) != self.next_seq:
+            return ABORT_BAD_SEQUENCE
+        if t_s - self.last_t > BAM_RECEIVE_TIMEOUT_S:
+            return ABORT_TIMEOUT
+        self.data += int(dt["PacketData"]).to_bytes(7, "little")
+        self.next_seq += 1
+        self.last_t = t_s
+        return 0
+
+    @property
+    def complete(self) -> bool:
+        return self.next_seq > self.packets
+
+    def payload(self) -> bytes:
+        """The parameter group (the last packet's padding cut off)."""
+        return bytes(self.data[:self.size])
 
 
 class BamReassembler:
@@ -486,7 +516,7 @@ class BamReassembler:
     def __init__(self, contract: BusContract) -> None:
         self.cm_codec = contract["TP_CM_ECU"]
         self.dt_codec = contract["TP_DT_ECU"]
-        self._sessions: dict[int, _BamSession] = {}
+        self._sessions: dict[int, _Reassembly] = {}
         self.aborted = 0
 
     def on_frame(self, frame_id: int, data: bytes, t_s: float) -> tuple[int, int, bytes] | None:
@@ -498,37 +528,28 @@ class BamReassembler:
             if int(v["ControlByte"]) == TP_CM_BAM:
                 if source in self._sessions:
                     self.aborted += 1
-                self._sessions[source] = _BamSession(
-                    int(v["PGNOfPacketedMessage"]), int(v["TotalMessageSize"]),
-                    int(v["TotalNumberOfPackets"]), bytearray(), 1, t_s)
+                self._sessions[source] = _Reassembly.announced(v, t_s)
             return None
-        if pgn != PGN_TP_DT or source not in self._sessions:
+        s = self._sessions.get(source)
+        if pgn != PGN_TP_DT or s is None:
             return None
-        s = self._sessions[source]
-        v = self.dt_codec.decode(data)
-        if int(v["SequenceNumber"]) != s.next_seq or t_s - s.last_t > BAM_RECEIVE_TIMEOUT_S:
+        if s.take(self.dt_codec.decode(data), t_s):
             del self._sessions[source]
             self.aborted += 1
             return None
-        s.data += int(v["PacketData"]).to_bytes(7, "little")
-        s.next_seq += 1
-        s.last_t = t_s
-        if s.next_seq <= s.packets:
+        if not s.complete:
             return None
         del self._sessions[source]
-        return s.pgn, source, bytes(s.data[:s.size])
+        return s.pgn, source, s.payload()
 
 
 @dataclass
-class _ConnectionSession:
-    pgn: int
-    size: int
-    packets: int
-    data: bytearray
-    next_seq: int
-    max_per_cts: int  # the RTS's limit of packets per CTS
-    window_end: int   # the last sequence number of the packets cleared by the last CTS
-    last_t: float
+class _Connection:
+    """A connection-mode session being received: the reassembly and the CTS window."""
+
+    parts: _Reassembly
+    max_per_cts: int     # the RTS's limit of packets per CTS
+    window_end: int = 0  # the last sequence number of the packets cleared by the last CTS
 
 
 class ConnectionReceiver:
@@ -548,12 +569,13 @@ class ConnectionReceiver:
         self.connection_codec = contract["TP_CM_Connection"]
         self.address = address
         self.packets_per_cts = packets_per_cts
-        self._sessions: dict[int, _ConnectionSession] = {}
+        self._sessions: dict[int, _Connection] = {}
         self.aborted = 0
 
-    def _cts(self, source: int, s: _ConnectionSession) -> Frame:
-        count = min(self.packets_per_cts, s.max_per_cts, s.packets - s.next_seq + 1)
-        s.window_end = s.next_seq + count - 1
+    def _cts(self, source: int, c: _Connection) -> Frame:
+        s = c.parts
+        count = min(self.packets_per_cts, c.max_per_cts, s.packets - s.next_seq + 1)
+        c.window_end = s.next_seq + count - 1
         return connection_frame(self.connection_codec, self.address, source, TP_CM_CTS, s.pgn,
                                 count, s.next_seq)
 
@@ -566,36 +588,29 @@ class ConnectionReceiver:
             control = int(self.connection_codec.decode(data)["ControlByte"])
             if control == TP_CM_RTS:
                 v = self.cm_codec.decode(data)
-                rts = _ConnectionSession(
-                    int(v["PGNOfPacketedMessage"]), int(v["TotalMessageSize"]),
-                    int(v["TotalNumberOfPackets"]), bytearray(), 1, int(v["MaxPacketsPerCTS"]),
-                    0, t_s)
+                rts = _Connection(_Reassembly.announced(v, t_s), int(v["MaxPacketsPerCTS"]))
                 self._sessions[source] = rts
                 return None, [self._cts(source, rts)]
             if control == TP_CM_ABORT and source in self._sessions:
                 del self._sessions[source]
                 self.aborted += 1
             return None, []
-        s = self._sessions.get(source)
-        if pgn != PGN_TP_DT or s is None:
+        c = self._sessions.get(source)
+        if pgn != PGN_TP_DT or c is None:
             return None, []
-        v = self.dt_codec.decode(data)
-        in_sequence = int(v["SequenceNumber"]) == s.next_seq
-        if not in_sequence or t_s - s.last_t > BAM_RECEIVE_TIMEOUT_S:
+        s = c.parts
+        reason = s.take(self.dt_codec.decode(data), t_s)
+        if reason:
             del self._sessions[source]
             self.aborted += 1
-            reason = ABORT_TIMEOUT if in_sequence else ABORT_BAD_SEQUENCE
             return None, [connection_frame(self.connection_codec, self.address, source,
                                            TP_CM_ABORT, s.pgn, reason)]
-        s.data += int(v["PacketData"]).to_bytes(7, "little")
-        s.next_seq += 1
-        s.last_t = t_s
-        if s.next_seq <= s.packets:
-            return None, [self._cts(source, s)] if s.next_seq > s.window_end else []
+        if not s.complete:
+            return None, [self._cts(source, c)] if s.next_seq > c.window_end else []
         del self._sessions[source]
         done = connection_frame(self.connection_codec, self.address, source, TP_CM_EOMA, s.pgn,
                                 s.size & 0xFF, s.size >> 8, s.packets)
-        return (s.pgn, source, bytes(s.data[:s.size])), [done]
+        return (s.pgn, source, s.payload()), [done]
 
 
 @dataclass

@@ -300,6 +300,45 @@ def unanswered(tx: TransportTransmitter, payload: bytes, until_s: float = 3.0
     return log
 
 
+def test_receivers_drop_a_session_whose_next_packet_comes_after_t1() -> None:
+    """J1939-21 T1 (750 ms) between two packets of a session: a later packet ends it, the
+    BAM receiver silently, the connection receiver with Connection Abort reason 3 (timeout)
+    to the sender; the same packet within T1 completes it."""
+    contract = load_contract()
+    dm1_id = contract["DM1"].frame_id
+    payload = bytes(range(10))  # two packets
+    for gap, whole in ((0.74, True), (0.76, False)):
+        bam = TransportTransmitter(contract).send(dm1_id, payload, 0.0, ECU_SA)
+        rx = BamReassembler(contract)
+        rx.on_frame(*bam[0], 0.0)
+        tx = TransportTransmitter(contract)
+        tx.send(dm1_id, payload, 0.0, ECU_SA)
+        packets = [f for t in range(1, 200) for f in tx.on_tick(t * 1e-3, ECU_SA)]
+        assert len(packets) == 2
+        assert rx.on_frame(*packets[0], 0.05) is None
+        got = rx.on_frame(*packets[1], 0.05 + gap)
+        assert (got == (PGN_DM1, ECU_SA, payload)) is whole
+        assert rx.aborted == (0 if whole else 1)
+
+        tx = TransportTransmitter(contract)
+        rts = tx.send(dm1_id, payload, 0.0, ECU_SA, TOOL_SA)
+        crx = ConnectionReceiver(contract, TOOL_SA)
+        _, (cts,) = crx.on_frame(*rts[0], 0.0)
+        tx.on_connection(*cts, 0.0)
+        packets = [f for t in range(1, 5) for f in tx.on_tick(t * 1e-3, ECU_SA)]
+        assert len(packets) == 2
+        assert crx.on_frame(*packets[0], 0.001) == (None, [])
+        done, replies = crx.on_frame(*packets[1], 0.001 + gap)
+        assert (done == (PGN_DM1, ECU_SA, payload)) is whole
+        (reply,) = replies
+        answer = DB.decode_message("TP_CM_Connection", reply[1])
+        if whole:
+            assert answer["ControlByte"] == 19  # End of Message Acknowledgment
+        else:
+            assert answer["ControlByte"] == 255 and answer["ConnectionByte2"] == 3  # reason
+            assert destination_of(reply[0]) == ECU_SA and crx.aborted == 1
+
+
 def control_bytes(log: list[tuple[float, str, Frame]], who: str) -> list[int]:
     return [d[0] for _, w, (i, d) in log if w == who and pgn_of(i) == PGN_TP_CM]
 

@@ -48,9 +48,11 @@ ROOT = Path(__file__).resolve().parent.parent
 #: the modules compiled by mypyc (a test checks that none of them defines numba functions)
 NATIVE_MODULES = (
     "ecu.contract", "ecu.diagnostics", "ecu.j1939", "ecu.node", "ecu.observer", "ecu.physics",
-    "ecu.safety", "sim_bus.cosim", "sim_bus.driver", "sim_bus.faults", "sim_bus.plant",
+    "ecu.safety", "sim_bus.cosim", "sim_bus.driver", "sim_bus.faults",
+    "sim_bus.plant",
     "sim_bus.plant_node", "sim_bus.trace",
 )
+PACKAGES = ("ecu", "sim_bus")
 #: mypyc's shared library of the group (``ecu/_native__mypyc.*.so``)
 GROUP_NAME = "ecu._native"
 #: written by ``build``: the SHA-256 of each module's source as compiled
@@ -81,6 +83,8 @@ def decide(root: Path = ROOT, environ: Mapping[str, str] = os.environ) -> tuple[
         record = json.loads((root / BUILD_RECORD.relative_to(ROOT)).read_text())
     except (OSError, ValueError):
         return False, "not compiled (no `make native` build)", False
+    if not extensions_of(GROUP_NAME + "__mypyc", root):
+        return False, "mypyc's shared library is missing (run `make native`)", False
     for module in NATIVE_MODULES:
         source = source_of(module, root)
         if not extensions_of(module, root) or module not in record:
@@ -91,13 +95,19 @@ def decide(root: Path = ROOT, environ: Mapping[str, str] = os.environ) -> tuple[
     return True, f"compiled by mypyc ({len(NATIVE_MODULES)} modules)", False
 
 
+def compiled_files(root: Path = ROOT) -> list[Path]:
+    """Every compiled module in the packages (listed or left from an older list)."""
+    return sorted({p for package in PACKAGES for suffix in importlib.machinery.EXTENSION_SUFFIXES
+                   for p in (root / package).glob(f"*{suffix}")})
+
+
 class _SourceFinder(importlib.abc.MetaPathFinder):
-    """Loads the modules of ``NATIVE_MODULES`` from their ``.py`` files (Python's own finder
+    """Loads the modules of the packages from their ``.py`` files (Python's own finder
     would take a compiled file beside the source first)."""
 
     def find_spec(self, fullname: str, path: Sequence[str] | None,
                   target: ModuleType | None = None) -> importlib.machinery.ModuleSpec | None:
-        if fullname not in NATIVE_MODULES:
+        if fullname.partition(".")[0] not in PACKAGES or "." not in fullname:
             return None
         source = source_of(fullname)
         if not source.is_file():

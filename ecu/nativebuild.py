@@ -21,9 +21,9 @@ from ecu.native import (
     GROUP_NAME,
     NATIVE_MODULES,
     ROOT,
+    compiled_files,
     decide,
     digest,
-    extensions_of,
     source_of,
 )
 
@@ -36,7 +36,7 @@ def build(root: Path = ROOT) -> None:
     cwd = Path.cwd()
     os.chdir(root)
     try:
-        BUILD_RECORD.unlink(missing_ok=True)  # a half-finished build is no build
+        clean(root)  # a half-finished build is no build; nor is a module left off the list
         paths = [str(source_of(m, root).relative_to(root)) for m in NATIVE_MODULES]
         setup(name="clutch-native", ext_modules=mypycify(
             paths, opt_level="3", group_name=GROUP_NAME, target_dir="build/native",
@@ -49,13 +49,15 @@ def build(root: Path = ROOT) -> None:
 
 
 def clean(root: Path = ROOT) -> list[Path]:
-    """Remove the compiled modules, the group's shared library and the build record."""
-    removed = [p for m in (*NATIVE_MODULES, GROUP_NAME + "__mypyc") for p in extensions_of(m, root)]
+    """Remove every compiled module of the packages (the group's shared library too, and
+    any left from an older list) and the build record."""
+    removed = compiled_files(root)
     for p in removed:
         p.unlink()
-    if BUILD_RECORD.exists():
-        BUILD_RECORD.unlink()
-        removed.append(BUILD_RECORD)
+    record = root / BUILD_RECORD.relative_to(ROOT)
+    if record.exists():
+        record.unlink()
+        removed.append(record)
     return removed
 
 

@@ -75,6 +75,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from functools import cached_property
+from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
@@ -354,8 +355,10 @@ def _check_expectation(src: str, key: str, e: Expectation) -> None:
         raise ParameterError(src, f"{key}.position_mm", "must be [low, high]")
 
 
-#: The scenarios shipped with the package (``sim_bus/scenarios``, faults in ``faults/``).
-SHIPPED_SCENARIOS = Path(__file__).resolve().parent / "scenarios"
+#: The scenarios shipped with the package (``sim_bus/scenarios``, faults in ``faults/``);
+#: found as package data, not by ``__file__`` (which compiled, ``ecu.native``, is not this
+#: module's path)
+SHIPPED_SCENARIOS = Path(str(files("sim_bus") / "scenarios"))
 
 
 def shipped_scenarios() -> list[str]:

@@ -14,14 +14,25 @@ import pytest
 from ecu import native
 from ecu.contract import load_contract
 from ecu.jit import KERNEL_SOURCES
-from ecu.native import BUILD_RECORD, NATIVE, NATIVE_MODULES, decide, digest, source_of
+from ecu.native import (
+    BUILD_RECORD,
+    GROUP_NAME,
+    NATIVE,
+    NATIVE_MODULES,
+    compiled_files,
+    decide,
+    digest,
+    source_of,
+)
+from ecu.nativebuild import clean
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def _fake_build(root: Path, modules: tuple[str, ...] = NATIVE_MODULES) -> None:
-    """Sources, a compiled file beside each (empty: decide only looks), the build record."""
-    for module in modules:
+    """Sources, a compiled file beside each (empty: decide only looks), the shared library,
+    the build record."""
+    for module in (*modules, GROUP_NAME + "__mypyc"):
         src = source_of(module, root)
         src.parent.mkdir(parents=True, exist_ok=True)
         src.write_text(f"# {module}\n")
@@ -29,6 +40,7 @@ def _fake_build(root: Path, modules: tuple[str, ...] = NATIVE_MODULES) -> None:
             src.with_name(src.stem + suffix).write_bytes(b"")
     record = root / BUILD_RECORD.relative_to(ROOT)
     record.write_text(json.dumps({m: digest(source_of(m, root)) for m in modules}))
+    source_of(GROUP_NAME + "__mypyc", root).unlink()  # the shared library has no source
 
 
 def test_a_fresh_build_runs_compiled_and_an_edited_source_runs_every_module_as_python(
@@ -52,6 +64,35 @@ def test_the_environment_switch_and_a_missing_build_run_python(tmp_path: Path) -
     for ext in source_of("sim_bus.trace", tmp_path).parent.glob("trace.*.so"):
         ext.unlink()  # one module's compiled file missing
     assert decide(tmp_path, {})[:2] == (False, "sim_bus.trace is not compiled (run `make native`)")
+
+
+def test_a_missing_shared_library_runs_python(tmp_path: Path) -> None:
+    _fake_build(tmp_path)
+    for lib in compiled_files(tmp_path):
+        if lib.name.startswith("_native__mypyc"):
+            lib.unlink()
+    assert decide(tmp_path, {})[:2] == (
+        False, "mypyc's shared library is missing (run `make native`)")
+
+
+def test_clean_removes_every_compiled_module_also_one_left_off_the_list(tmp_path: Path) -> None:
+    """A module taken off NATIVE_MODULES must not keep loading its old compiled file."""
+    _fake_build(tmp_path)
+    stray = tmp_path / "sim_bus" / "scenario.cpython-311-x86_64-linux-gnu.so"
+    stray.write_bytes(b"")
+    (tmp_path / "sim_bus" / "scenario.abi3.so").write_bytes(b"")  # matched by two suffixes
+    before = compiled_files(tmp_path)
+    assert stray in before and len(before) == len(set(before))
+    removed = clean(tmp_path)
+    assert compiled_files(tmp_path) == [] and stray in removed
+    assert not (tmp_path / BUILD_RECORD.relative_to(ROOT)).exists()
+
+
+def test_no_compiled_module_locates_files_by_its_own_path() -> None:
+    """Compiled, a module's ``__file__`` is not its path (mypyc gives the shared library's
+    directory): package data is found with importlib.resources instead."""
+    for module in NATIVE_MODULES:
+        assert "__file__" not in source_of(module).read_text(), module
 
 
 def test_no_compiled_module_defines_numba_functions() -> None:

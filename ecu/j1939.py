@@ -409,8 +409,8 @@ class TransportTransmitter:
         (the reason the Linux kernel's J1939 stack gives for a message it cannot take),
         rather than left to the sender's T3 of 1.25 s; a session of the node's own goes on."""
         s = self._session
-        try:
-            v = self.connection_codec.decode(data)
+        try:  # a PGN with its 6 reserved bits set is out of range: malformed, not answered
+            v = self.connection_codec.decode(data, check_range=True)
         except FrameError:  # a length or a PGN that no session has
             self.counters["tp_stray"] += 1
             return []

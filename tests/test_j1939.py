@@ -503,6 +503,10 @@ def test_an_rts_to_the_ecu_is_refused_at_once_and_its_own_session_goes_on() -> N
     assert abort["ControlByte"] == 255 and abort["ConnectionByte2"] == 2
     assert abort["PGNOfPacketedMessage"] == 0xFEE5
     assert tx.busy and tx.counters["rts_refused"] == 1 and tx.counters["rts_aborted"] == 0
+    # an RTS whose PGN has reserved bits set (found by make fuzz: the abort naming it could
+    # not be encoded, an internal error) is malformed: counted, not answered
+    assert tx.on_connection(*rts_frame(30, 0xB2E008), 0.015) == []
+    assert tx.counters["tp_stray"] == 1 and tx.counters["rts_refused"] == 1
     cts = (make_frame_id(7, PGN_TP_CM, TOOL_SA, ECU_SA), contract["TP_CM_Connection"].encode(
         {"ControlByte": 17, "ConnectionByte2": 3, "ConnectionByte3": 1, "ConnectionByte4": 255,
          "ConnectionByte5": 255, "PGNOfPacketedMessage": PGN_DM1}))

@@ -6,7 +6,9 @@ compiler mypy ships, translates those very modules (``NATIVE_MODULES``) to C ext
 modules placed beside their sources: the same source, one implementation, ~2x faster per
 frame (``make bench`` shows both side by side). The numerical kernels stay with numba
 (``ecu.jit``); a module that defines numba functions cannot be compiled by mypyc (numba
-needs Python function objects), so those modules are not in the list.
+needs Python function objects), so those modules are not in the list; nor ``ecu.params``
+(compiled, its YAML loader, a subclass of libyaml's C parser, crashed the interpreter on
+the first load) or the modules that run once per scenario or per process.
 
     python -m ecu.nativebuild build     # compile NATIVE_MODULES in place (``make native``)
     python -m ecu.nativebuild clean     # remove the compiled modules

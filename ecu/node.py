@@ -357,8 +357,10 @@ class EcuNode:
         self.sample_rejected = NO_FAULT
         self.counters.accepted_samples += 1
         self.last_position_t = t_s
-        if self.blind or self._pending_slots > 1:
+        if self.blind:
             self.not_following.gap()
+        elif self._pending_slots > 1:
+            self.not_following.gap(self._pending_slots - 1)
         self.blind = False
         if self.reset_pending:
             self.core.reset()

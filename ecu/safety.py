@@ -208,7 +208,8 @@ class NotFollowingMonitor:
     act_delay_s: float
     physics: ActuatorPhysics
     samples_needed: int = 3
-    holdoff_samples: int = 10
+    holdoff_samples: int = 10   # after a gap of 5 samples or more, or the watchdog's
+    holdoff_per_lost: int = 2   # after a shorter gap: this many samples per sample missing
     supply_off_since_s: float | None = None
     exhaust_off_since_s: float | None = None
     count: int = 0
@@ -219,11 +220,14 @@ class NotFollowingMonitor:
     air_a_kg: float = 0.0           # the least m̂_A since the supply's air settled
     theta_settled: np.ndarray | None = None  # θ̂ when the supply's air settled
 
-    def gap(self) -> None:
-        """Samples were lost (or none came for a while): the velocity filter needs a few
-        samples to settle again, so the check waits ``holdoff_samples``."""
+    def gap(self, missing: int | None = None) -> None:
+        """``missing`` samples were lost or rejected (None: none came for longer than the
+        watchdog's time): the velocity filter needs a few samples to settle again, so the
+        check waits ``holdoff_per_lost`` samples per missing one, at most
+        ``holdoff_samples``."""
         self.count = 0
-        self.holdoff = self.holdoff_samples
+        self.holdoff = (self.holdoff_samples if missing is None
+                        else min(self.holdoff_samples, self.holdoff_per_lost * missing))
 
     def commanded(self, t_s: float, supply: bool, exhaust: bool) -> None:
         off_at = t_s + self.act_delay_s

@@ -18,6 +18,8 @@ from ecu.core import EcuCore, Feedback
 from ecu.node import EcuNode
 from ecu.params import ParameterSet
 from ecu.safety import Fault
+from sim_bus.cosim import run_cosimulation
+from sim_bus.scenario import FaultSpec, ReferencePoint, scenario_parameters
 
 T = 0.001  # the sample period
 
@@ -494,6 +496,53 @@ def test_a_rise_faster_than_the_coast_bound_is_flagged_after_1_mm_of_travel(
     not excuse the rise: it is flagged at 1 mm of travel since the settling, 5.0 mm."""
     flagged = rise_flagged_at_mm(params, 0.06)
     assert flagged is not None and 5.0 <= flagged <= 5.07
+
+
+@pytest.mark.parametrize(("missing", "waits"), [(1, 2), (2, 4), (4, 8), (5, 10), (40, 10),
+                                               (None, 10)])
+def test_after_a_gap_the_check_waits_two_samples_per_missing_one_at_most_ten(
+        params: ParameterSet, missing: int | None, waits: int) -> None:
+    """The velocity filter integrates over lost samples (ẋ from the position over the real
+    time); it needs a sample or two per missing one to settle, not ten after a single lost
+    frame (with 30 % of the position frames lost the check was off most of the time, and
+    12 of 16 supplies stuck open went unflagged). After the watchdog (None) or a long gap:
+    ten. A fast rise 1 mm past the settling is then flagged on the first sample that counts
+    three too-fast samples after the wait."""
+    from ecu.safety import NotFollowingMonitor
+
+    monitor = NotFollowingMonitor(params.safety, 0.003, EcuCore(params).observer.physics)
+    monitor.commanded(0.0, supply=False, exhaust=False)
+    t0 = 0.003 + params.safety.not_following_settle_s
+    assert not monitor.check(t0, 0.0, 0.004, 1e-4, 1.013e5, np.array(params.observer.theta0))
+    monitor.gap(missing)
+    k = 1
+    while not monitor.check(t0 + k * T, 0.2, 0.0052 + k * 1e-5, 1e-4, 1.013e5,
+                            np.array(params.observer.theta0)):
+        k += 1
+        assert k < 30
+    assert k == waits + monitor.samples_needed
+
+
+def test_a_supply_stuck_open_with_30_percent_of_the_position_frames_lost_is_flagged(
+        ) -> None:
+    """A supply stuck open at a 4.5 mm hold while 30 % of the position frames are lost (8
+    trucks of the default fleet): NOT_FOLLOWING within 100 ms of the stick (measured, 16
+    trucks: 21-71 ms; with ten samples' wait after every lost one, 4 of 16 in 1.1 s)."""
+    from test_faults import fleet_truck
+
+    for index in range(8):
+        base = fleet_truck(3, index)
+        scenario = dataclasses.replace(
+            base, duration_s=1.0, expect=(),
+            reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
+            faults=(FaultSpec(t_s=0.0, kind="drop", message="ClutchPosition", probability=0.3,
+                              duration_s=1.0),
+                    FaultSpec(t_s=0.5, kind="stuck_valve", valve="supply", state="open",
+                              duration_s=0.5)))
+        plant, ecu = scenario_parameters(scenario)
+        result = run_cosimulation(scenario, plant, ecu)
+        flagged = [t for t, _, f in result.driver.record.status if f & Fault.NOT_FOLLOWING]
+        assert flagged and 0.5 < flagged[0] <= 0.6, (index, flagged[:1])
 
 
 # --------------------------------------------------------------- AIR_LEAK

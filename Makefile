@@ -15,7 +15,7 @@ setup: $(STAMP)
 
 # the per-frame modules compiled by mypyc (ecu/native.py); rebuilt when one of them changed.
 # Without a C compiler the build fails with a message and the Python sources run.
-NATIVE_RECORD := ecu/_native_build.json
+NATIVE_RECORD := build/native/lib/record.json
 NATIVE_SOURCES := ecu/native.py ecu/nativebuild.py $(shell $(PYTHON) -m ecu.nativebuild sources)
 
 native: $(NATIVE_RECORD)

@@ -1,18 +1,22 @@
 """Build or remove the mypyc-compiled modules (``ecu.native``), and say which code runs.
 
-    python -m ecu.nativebuild build     # compile ecu.native.NATIVE_MODULES in place
-    python -m ecu.nativebuild clean     # remove them
+    python -m ecu.nativebuild build     # compile ecu.native.NATIVE_MODULES into build/native/lib
+    python -m ecu.nativebuild clean     # remove that build
     python -m ecu.nativebuild status    # compiled or Python, and why
+    python -m ecu.nativebuild sources   # the listed sources (the Makefile's dependencies)
 
-``make native`` (a step of ``make test``, ``make demo`` and ``make bench``) runs ``build``
-when a listed source is newer than the build. It needs a C compiler and mypy (a test
-dependency); without them the build fails with a message and the Python sources run.
+``make native`` (a step of ``make test``, ``make demo``, ``make bench`` and ``make fuzz``)
+runs ``build`` when a listed source is newer than the build. It needs a C compiler and
+mypy (a test dependency); without them the build fails with a message and the Python
+sources run. Two builds at once are not supported (they share ``build/native``).
 """
 
 from __future__ import annotations
 
+import importlib.machinery
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -20,44 +24,53 @@ from ecu.native import (
     BUILD_RECORD,
     GROUP_NAME,
     NATIVE_MODULES,
+    PACKAGES,
     ROOT,
-    compiled_files,
     decide,
     digest,
+    native_dir,
     source_of,
 )
 
 
 def build(root: Path = ROOT) -> None:
-    """Compile ``NATIVE_MODULES`` with mypyc into the source tree; record their digests."""
+    """Compile ``NATIVE_MODULES`` with mypyc into ``build/native/lib``; record the digests
+    of the sources as they were read for it."""
     from mypyc.build import mypycify
     from setuptools import setup
 
+    clean(root)  # a half-finished build is no build
+    digests = {m: digest(source_of(m, root)) for m in NATIVE_MODULES}  # before compiling
+    lib = native_dir(root)
     cwd = Path.cwd()
     os.chdir(root)
     try:
-        clean(root)  # a half-finished build is no build; nor is a module left off the list
         paths = [str(source_of(m, root).relative_to(root)) for m in NATIVE_MODULES]
         setup(name="clutch-native", ext_modules=mypycify(
-            paths, opt_level="3", group_name=GROUP_NAME, target_dir="build/native",
-            verbose=False), script_args=["-q", "build_ext", "--inplace",
+            paths, opt_level="3", group_name=GROUP_NAME, target_dir="build/native/c",
+            verbose=False), script_args=["-q", "build_ext", "--build-lib", str(lib),
                                          "--build-temp", "build/native/temp"])
-        BUILD_RECORD.write_text(json.dumps(
-            {m: digest(source_of(m, root)) for m in NATIVE_MODULES}, indent=1) + "\n")
     finally:
         os.chdir(cwd)
+    (root / BUILD_RECORD.relative_to(ROOT)).write_text(json.dumps(digests, indent=1) + "\n")
+
+
+def in_tree_files(root: Path = ROOT) -> list[Path]:
+    """Compiled modules beside the sources (where builds before 2026-12-15 10:00 put them:
+    Python's own finder would load them, so ``clean`` removes them)."""
+    return sorted({p for package in PACKAGES for suffix in importlib.machinery.EXTENSION_SUFFIXES
+                   for p in (root / package).glob(f"*{suffix}")})
 
 
 def clean(root: Path = ROOT) -> list[Path]:
-    """Remove every compiled module of the packages (the group's shared library too, and
-    any left from an older list) and the build record."""
-    removed = compiled_files(root)
+    """Remove the build (and compiled modules beside the sources, if any); return what went."""
+    removed = in_tree_files(root)
     for p in removed:
         p.unlink()
-    record = root / BUILD_RECORD.relative_to(ROOT)
-    if record.exists():
-        record.unlink()
-        removed.append(record)
+    lib = native_dir(root)
+    if lib.exists():
+        removed.append(lib)
+        shutil.rmtree(lib)
     return removed
 
 
@@ -81,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         print(" ".join(str(source_of(m).relative_to(ROOT)) for m in NATIVE_MODULES))
         return 0
     if command == "status":
-        native, why, _ = decide()
+        native, why, _, _ = decide()
         print(("compiled: " if native else "Python: ") + why)
         return 0
     print("usage: python -m ecu.nativebuild build|clean|status|sources", file=sys.stderr)

@@ -77,9 +77,10 @@ LATCHING_FAULTS = (Fault.IMPLAUSIBLE_POSITION | Fault.ESTIMATE_DIVERGED | Fault.
                    | Fault.REQUEST_TIMEOUT | Fault.ADDRESS_LOST | Fault.INTERNAL)
 
 
-def fault_names(flags: int) -> list[str]:
-    """The names of the set bits, lowest first."""
-    return [f.name for f in Fault if flags & f and f.name]
+def fault_names(flags: int | np.integer) -> list[str]:
+    """The names of the set bits, lowest first (``flags`` a Python or numpy integer)."""
+    bits = int(flags)
+    return [f.name for f in Fault if bits & f and f.name]
 
 
 def parse_fault(name: str) -> Fault:
@@ -208,7 +209,7 @@ class NotFollowingMonitor:
     act_delay_s: float
     physics: ActuatorPhysics
     samples_needed: int = 3
-    holdoff_samples: int = 10   # after a gap of 5 samples or more, or the watchdog's
+    holdoff_samples: int = 10   # after the watchdog (3 samples missing), or a longer gap
     holdoff_per_lost: int = 2   # after a shorter gap: this many samples per sample missing
     supply_off_since_s: float | None = None
     exhaust_off_since_s: float | None = None
@@ -224,10 +225,12 @@ class NotFollowingMonitor:
         """``missing`` samples were lost or rejected (None: none came for longer than the
         watchdog's time): the velocity filter needs a few samples to settle again, so the
         check waits ``holdoff_per_lost`` samples per missing one, at most
-        ``holdoff_samples``."""
+        ``holdoff_samples``; a wait under way is not cut short (a single lost frame soon
+        after the watchdog's gap)."""
         self.count = 0
-        self.holdoff = (self.holdoff_samples if missing is None
-                        else min(self.holdoff_samples, self.holdoff_per_lost * missing))
+        wait = (self.holdoff_samples if missing is None
+                else min(self.holdoff_samples, self.holdoff_per_lost * missing))
+        self.holdoff = max(self.holdoff, wait)
 
     def commanded(self, t_s: float, supply: bool, exhaust: bool) -> None:
         off_at = t_s + self.act_delay_s

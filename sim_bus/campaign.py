@@ -91,7 +91,9 @@ def draw_run(spec: RunSpec) -> tuple[Scenario, str, dict[str, Any]]:
 
 
 def run_one(spec: RunSpec) -> dict[str, Any]:
-    """Draw and run one campaign run; its record for the report's ``runs``."""
+    """Draw and run one campaign run; its record for the report's ``runs``: plain data
+    only (it crosses processes, and instances of the mypyc-compiled classes of
+    ``ecu.native`` do not pickle)."""
     scenario, truck, drawn = draw_run(spec)
     record: dict[str, Any] = {"index": spec.index, "seed": scenario.seed, "class": truck,
                               "drawn": drawn, "perturbed_start": scenario.observer_initial

@@ -151,8 +151,11 @@ class PlantSnapshot:
 class ClutchPlant:
     """The truck actuator: eq. (1) and the ``effects``, valves, delays, end stops, sensors."""
 
-    def __init__(self, params: ParameterSet, seed: int = 0, noise: bool = True,
-                 y0_m: float = 0.0, z0: float = 0.0) -> None:
+    def __init__(self, params: ParameterSet, seed: int | np.integer = 0,
+                 noise: bool | np.bool_ = True, y0_m: float = 0.0, z0: float = 0.0) -> None:
+        # a numpy seed or flag as well as Python's (compiled, ecu.native, an int or bool
+        # annotation refuses numpy's scalars)
+        seed, noise = int(seed), bool(noise)
         self.params = params
         a, fx = params.actuator, params.effects
         self.dt = params.simulation.integration_step_s

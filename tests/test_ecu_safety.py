@@ -523,6 +523,29 @@ def test_after_a_gap_the_check_waits_two_samples_per_missing_one_at_most_ten(
     assert k == waits + monitor.samples_needed
 
 
+def test_a_lost_frame_soon_after_the_watchdog_does_not_cut_its_wait_short(
+        params: ParameterSet) -> None:
+    """The watchdog's gap, then 4 samples later a single lost frame: the check still waits
+    out the watchdog's ten samples (found by review: the lost frame's two replaced them)."""
+    from ecu.safety import NotFollowingMonitor
+
+    monitor = NotFollowingMonitor(params.safety, 0.003, EcuCore(params).observer.physics)
+    monitor.commanded(0.0, supply=False, exhaust=False)
+    t0 = 0.003 + params.safety.not_following_settle_s
+    theta = np.array(params.observer.theta0)
+    assert not monitor.check(t0, 0.0, 0.004, 1e-4, 1.013e5, theta)
+    monitor.gap(None)
+    k = 1
+    while True:
+        if k == 5:
+            monitor.gap(1)
+        if monitor.check(t0 + k * T, 0.2, 0.0052 + k * 1e-5, 1e-4, 1.013e5, theta):
+            break
+        k += 1
+        assert k < 30
+    assert k == 10 + monitor.samples_needed
+
+
 def test_a_supply_stuck_open_with_30_percent_of_the_position_frames_lost_is_flagged(
         ) -> None:
     """A supply stuck open at a 4.5 mm hold while 30 % of the position frames are lost (8

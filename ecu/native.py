@@ -76,6 +76,10 @@ def native_dir(root: Path = ROOT) -> Path:
     return root / NATIVE_DIR.relative_to(ROOT)
 
 
+def build_record(root: Path = ROOT) -> Path:
+    return root / BUILD_RECORD.relative_to(ROOT)
+
+
 def compiled_files(root: Path = ROOT) -> dict[str, Path]:
     """{module: compiled file} of every module in the build (listed or not)."""
     lib = native_dir(root)
@@ -99,7 +103,7 @@ def decide(root: Path = ROOT, environ: Mapping[str, str] = os.environ
     if environ.get(ENV_OFF, "") not in ("", "0"):
         return False, f"{ENV_OFF}={environ[ENV_OFF]}", False, {}
     try:
-        record = json.loads((root / BUILD_RECORD.relative_to(ROOT)).read_text())
+        record = json.loads(build_record(root).read_text())
     except (OSError, ValueError):
         return False, "not compiled (no `make native` build)", False, {}
     files = compiled_files(root)

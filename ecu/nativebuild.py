@@ -21,11 +21,11 @@ import sys
 from pathlib import Path
 
 from ecu.native import (
-    BUILD_RECORD,
     GROUP_NAME,
     NATIVE_MODULES,
     PACKAGES,
     ROOT,
+    build_record,
     decide,
     digest,
     native_dir,
@@ -52,7 +52,7 @@ def build(root: Path = ROOT) -> None:
                                          "--build-temp", "build/native/temp"])
     finally:
         os.chdir(cwd)
-    (root / BUILD_RECORD.relative_to(ROOT)).write_text(json.dumps(digests, indent=1) + "\n")
+    build_record(root).write_text(json.dumps(digests, indent=1) + "\n")
 
 
 def in_tree_files(root: Path = ROOT) -> list[Path]:

@@ -149,7 +149,6 @@ class ObserverState:
         self.x[5] = v
 
 
-
 class AdaptiveObserver:
     """Eq. (8)-(10): one call of ``update`` integrates one sample interval at 0.1 ms
     (``ecu.kernels.observer_update``; the loop is ``ecu.kernels.observer_steps``)."""

@@ -271,7 +271,6 @@ class ClutchPlant:
     def vented_kg(self) -> float:
         return float(self.totals[2])
 
-
     @property
     def t(self) -> float:
         """Plant time [s] = tick · integration step."""

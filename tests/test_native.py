@@ -16,10 +16,10 @@ from ecu import native
 from ecu.contract import load_contract
 from ecu.jit import KERNEL_SOURCES
 from ecu.native import (
-    BUILD_RECORD,
     NATIVE,
     NATIVE_MODULES,
     SHARED_LIBRARY,
+    build_record,
     decide,
     digest,
     native_dir,
@@ -44,8 +44,7 @@ def _fake_build(root: Path, modules: tuple[str, ...] = NATIVE_MODULES) -> Path:
             src.write_text(f"# {module}\n")
         (lib / package).mkdir(parents=True, exist_ok=True)
         (lib / package / f"{name}{SUFFIX}").write_bytes(b"")
-    record = root / BUILD_RECORD.relative_to(ROOT)
-    record.write_text(json.dumps({m: digest(source_of(m, root)) for m in modules}))
+    build_record(root).write_text(json.dumps({m: digest(source_of(m, root)) for m in modules}))
     return lib
 
 
@@ -66,7 +65,7 @@ def test_the_environment_switch_and_a_missing_build_run_python(tmp_path: Path) -
     lib = _fake_build(tmp_path)
     assert decide(tmp_path, {"CLUTCH_NO_NATIVE": "1"}) == (False, "CLUTCH_NO_NATIVE=1", False, {})
     assert decide(tmp_path, {"CLUTCH_NO_NATIVE": "0"})[0]
-    (tmp_path / BUILD_RECORD.relative_to(ROOT)).unlink()
+    build_record(tmp_path).unlink()
     assert decide(tmp_path, {})[:2] == (False, "not compiled (no `make native` build)")
     _fake_build(tmp_path)
     (lib / "ecu" / f"_native__mypyc{SUFFIX}").unlink()

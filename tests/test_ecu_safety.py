@@ -447,7 +447,8 @@ def rise_flagged_at_mm(params: ParameterSet, speed_m_s: float,
     up to 7 mm). ``learned``: what the observer's estimates do after the settling, as
     they do against a supply stuck open: m̂_A grows (its l_m term takes the inflow for a
     mass error) up to 1.5×, θ̂ falls (the extra force read as a lighter load) to 0.3×, or
-    p̂_B stands at 2.5 bar (chamber B compressed by the stroke, not yet vented)."""
+    p̂_B stands at 2.5 bar (chamber B compressed by the stroke, not yet vented); or, as
+    when the ECU pulses the exhaust against a coast, m̂_A falls to 0.7× ("vented")."""
     from ecu.safety import NotFollowingMonitor
 
     physics = EcuCore(params).observer.physics
@@ -461,7 +462,7 @@ def rise_flagged_at_mm(params: ParameterSet, speed_m_s: float,
     for k in range(int(0.003 / (speed_m_s * T)) + 1):
         y = 0.004 + k * speed_m_s * T
         share = min(1.0, k / 30)  # what the observer learns, over the first 30 ms
-        m_a = m_hold * (1 + 0.5 * share) if learned == "m_A" else m_hold
+        m_a = m_hold * {"m_A": 1 + 0.5 * share, "vented": 1 - 0.3 * share}.get(learned, 1.0)
         theta = theta0 * (1 - 0.7 * share) if learned == "theta" else theta0
         p_b = 2.5e5 if learned == "p_B" else ambient
         if monitor.check(t0 + k * T, speed_m_s, y, m_a, p_b, theta):
@@ -469,20 +470,23 @@ def rise_flagged_at_mm(params: ParameterSet, speed_m_s: float,
     return None
 
 
-@pytest.mark.parametrize("learned", ["nothing", "m_A", "theta", "p_B"])
+@pytest.mark.parametrize("learned", ["nothing", "m_A", "theta", "p_B", "vented"])
 def test_a_coast_on_chamber_as_own_air_is_excused_up_to_1_mm_past_where_it_holds(
         params: ParameterSet, learned: str) -> None:
     """At 30 mm/s (below the 50 mm/s coast bound) the rise is flagged once the piston stands
     1 mm past 5 mm, where the air of the settling holds it: not before (the air carried it
     there; at 5.0 mm the travel since the settling is 1 mm already), and not later for what
-    the observer learned since. The excuse takes the least m̂_A, the θ̂ of the settling, and
-    p̂_B at most ambient; with the m̂_A, θ̂ of now, or the compressed p̂_B, the rest force
-    there is far from zero (checked first, so the case would show the difference)."""
+    the observer learned since, nor sooner for the air it reckons the ECU let out since
+    (on worn trucks that reckoning ran 20 % high and latched healthy coasts). The excuse
+    takes the m̂_A and θ̂ of the settling, and p̂_B at most ambient; with the m̂_A, θ̂ of
+    now, or the compressed p̂_B, the rest force there is far from zero (checked first, so
+    the case would show the difference)."""
     physics = EcuCore(params).observer.physics
     theta0 = np.array(params.observer.theta0)
     m_hold = physics.holding_pressure_a(HOLD_Y_M, tuple(theta0)) * physics.volume_a(
         HOLD_Y_M) / physics.rt
     at_6mm = {"m_A": physics.rest_force_n(0.005, 1.5 * m_hold, 1.013e5, theta0),
+              "vented": -physics.rest_force_n(0.005, 0.7 * m_hold, 1.013e5, theta0),
               "theta": physics.rest_force_n(0.005, m_hold, 1.013e5, 0.3 * theta0),
               "p_B": -physics.rest_force_n(0.0045, m_hold, 2.5e5, theta0)}
     assert learned == "nothing" or at_6mm[learned] > 1000.0

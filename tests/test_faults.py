@@ -257,6 +257,24 @@ def test_a_healthy_truck_carried_on_by_its_own_air_on_long_strokes_is_not_flagge
     assert result.ecu_node.counters.air_leaks == 0
 
 
+@pytest.mark.parametrize("seed", (9, 12))
+def test_a_healthy_truck_creeping_on_past_a_long_stroke_while_the_ecu_vents_is_not_flagged(
+        seed: int) -> None:
+    """After a stroke to 21 mm a worn truck with a weaker spring than the design model and
+    stick-slip friction overshoots and creeps on at 20-40 mm/s, carried by chamber B
+    relaxing through its vent, while the ECU pulses the exhaust against it. The observer
+    reckons those pulses let out more air than they do (its p̂_A stands 10-23 % above
+    p_A): counted off the coast excuse, that latched NOT_FOLLOWING on 2 of these 16 trucks
+    (seed 9 index 3, seed 12 index 1; 4 of 960 such runs of 160 trucks)."""
+    for index in range(8):
+        scenario = dataclasses.replace(
+            fleet_truck(seed, index), duration_s=1.2, expect=(), faults=(),
+            reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 21.0)))
+        plant, ecu = scenario_parameters(scenario)
+        result = run_cosimulation(scenario, plant, ecu)
+        assert not result.ecu_node.latched, (seed, index, Fault(result.ecu_node.latched))
+
+
 @pytest.mark.parametrize("target_mm", (4.5, 12.0, 21.0))
 @pytest.mark.parametrize("index", range(3))
 def test_a_supply_stuck_open_at_a_hold_is_flagged_before_the_piston_runs_far(

@@ -379,9 +379,9 @@ class EcuNode:
             self._latch(Fault.ESTIMATE_DIVERGED)
             return [self._closed(now, Mode.FAULT)]
         observer = self.core.observer
+        p_b_pa = observer.p_b_pa
         self.not_following_now = self.not_following.check(
-            t_s, observer.ydot_m_s, y_m, observer.state.m_a_kg, observer.p_b_pa,
-            observer.state.theta)
+            t_s, observer.ydot_m_s, y_m, observer.state.m_a_kg, p_b_pa, observer.state.theta)
         if self.not_following_now:
             if not self.latched & Fault.NOT_FOLLOWING:
                 self.counters.not_following += 1
@@ -390,8 +390,8 @@ class EcuNode:
                           "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
             return [self._closed(now, Mode.FAULT)]
-        leaking = self.air_leak.update(t_s, self.target_m, control, y_m, observer.p_b_pa,
-                                       out.supply, out.exhaust)
+        leaking = self.air_leak.update(t_s, self.target_m, control, y_m, p_b_pa, out.supply,
+                                       out.exhaust)
         if leaking:
             if not self.air_leak_now:
                 self.counters.air_leaks += 1

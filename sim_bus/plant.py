@@ -52,10 +52,11 @@ from typing import Any
 import numpy as np
 from mypy_extensions import mypyc_attr
 
+from ecu import kernels
 from ecu.params import ParameterSet
 from ecu.physics import orifice_coefficients
 from ecu.valves import Snapshot as ValveSnapshot
-from ecu.valves import ValveDelayLine
+from ecu.valves import ValveDelayLine, ValveQueue
 from sim_bus import plant_kernels as pk
 
 #: spacing of the table a φ(y)ᵀθ load is tabulated at [m]
@@ -176,11 +177,24 @@ class ClutchPlant:
         self.jitter_rng = np.random.default_rng([seed, 0x7A1E])
         self.x = np.zeros(pk.N_STATES)
         self.totals = np.zeros(3)  # integrated supply, exhaust and vent flow [kg]
+        self._floats, self._ints = self._pack()
         self._last_command = (False, False)
         #: a valve stuck open (True) or closed (False) whatever it is commanded; None: follows
         self.stuck: dict[str, bool | None] = {"supply": None, "exhaust": None}
         self.tick = 0
         self.set_equilibrium(y0_m, z0)
+
+    def _pack(self) -> tuple[np.ndarray, np.ndarray]:
+        """The integration loop's arrays packed for ``plant_kernels.advance_packed`` (two
+        arguments instead of eight); each attribute becomes a view of its part."""
+        q = self.valves.queue
+        floats, ints, f, i = kernels.pack_arrays(
+            [self.x, self.constants, self.load_y, self.load_f, self.totals],
+            [q.due, q.value, q.state])
+        self.x, self.constants, self.load_y, self.load_f, self.totals = f
+        self.valves.queue = ValveQueue(i[pk.I_QUEUE_DUE], i[pk.I_QUEUE_VALUE],
+                                       i[pk.I_QUEUE_STATE])
+        return floats, ints
 
     # ----------------------------------------------------------------- state
     def set_equilibrium(self, y_m: float, z: float = 0.0) -> None:
@@ -348,14 +362,12 @@ class ClutchPlant:
             raise CoSimulationError(
                 f"step h = {h} s is not a positive multiple of the integration step {self.dt} s")
         end = self.tick + n
-        q = self.valves.queue
         stuck_supply, stuck_exhaust = self.stuck["supply"], self.stuck["exhaust"]
         stuck = (-1 if stuck_supply is None else int(stuck_supply),
                  -1 if stuck_exhaust is None else int(stuck_exhaust))
         while self.tick < end:
-            self.tick = int(pk.advance_to_sample(
-                self.x, self.tick, end, self.sample_ticks, self.dt, q.due, q.value, q.state,
-                stuck[0], stuck[1], self.constants, self.load_y, self.load_f, self.totals))
+            self.tick = int(pk.advance_packed(self._floats, self._ints, self.tick, end,
+                                              self.sample_ticks, self.dt, stuck[0], stuck[1]))
             if self.tick % self.sample_ticks == 0:
                 self._check(self.t)
                 self._sample()

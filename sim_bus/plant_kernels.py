@@ -2,7 +2,8 @@
 
 It shares with the ECU only what is the same physical fact: the orifice (valve) flow
 equation, ``ecu.kernels.orifice_flow`` (and, in ``sim_bus.plant``, its coefficients and the
-timed command queue ``ecu.valves.ValveDelayLine``, a FIFO, not a model). Everything else
+timed command queue ``ecu.valves.ValveDelayLine``, a FIFO, not a model; and the packing of
+arrays for one compiled call, ``ecu.kernels.pack_arrays``, no model either). Everything else
 (friction, chamber air, valve dynamics, supply line, clutch load, end stops) is written here
 for the emulated actuator, a superset of the paper's eq. (1); the equations are in
 ``sim_bus.plant``.
@@ -23,7 +24,7 @@ import math
 import numpy as np
 
 from ecu.jit import njit
-from ecu.kernels import end_stop, orifice_flow
+from ecu.kernels import end_stop, float_part, int_part, orifice_flow
 from ecu.valves import OPEN as Q_OPEN
 from ecu.valves import queue_advance, queue_next_change
 
@@ -35,6 +36,11 @@ N_STATES = 10
  STATIC, STRIBECK_V, STICK_SLIP, P_S, P_0, RT, N_POLY, LAG_S, LAG_E, LINE_VOLUME) = range(20)
 SUPPLY, EXHAUST, VENT, FEED = 20, 26, 32, 38  # offsets of the four orifices' coefficients
 N_CONSTANTS = 44
+
+# the plant's arrays packed by ``ecu.kernels.pack_arrays`` (``advance_packed``), in this order
+F_X, F_CONSTANTS, F_LOAD_Y, F_LOAD_F, F_TOTALS = range(5)
+N_FLOAT_PARTS = F_TOTALS + 1
+I_QUEUE_DUE, I_QUEUE_VALUE, I_QUEUE_STATE = range(3)
 
 
 @njit
@@ -151,3 +157,17 @@ def advance_to_sample(x: np.ndarray, tick: int, end: int, sample_ticks: int, h: 
         actuator_steps(x, stop - tick, h, supply_open, exhaust_open, c, load_y, load_f, totals)
         tick = stop
     return tick
+
+
+@njit
+def advance_packed(floats: np.ndarray, ints: np.ndarray, tick: int, end: int,
+                   sample_ticks: int, h: float, stuck_supply: int, stuck_exhaust: int) -> int:
+    """``advance_to_sample`` on the plant's arrays packed in two (the F_* and I_* parts):
+    two array arguments instead of eight (numba's dispatcher costs ~0.1-0.2 µs for each
+    array it is given, and this is called once or twice per 1 ms sample)."""
+    return advance_to_sample(
+        float_part(floats, ints, F_X), tick, end, sample_ticks, h,
+        int_part(ints, N_FLOAT_PARTS, I_QUEUE_DUE), int_part(ints, N_FLOAT_PARTS, I_QUEUE_VALUE),
+        int_part(ints, N_FLOAT_PARTS, I_QUEUE_STATE), stuck_supply, stuck_exhaust,
+        float_part(floats, ints, F_CONSTANTS), float_part(floats, ints, F_LOAD_Y),
+        float_part(floats, ints, F_LOAD_F), float_part(floats, ints, F_TOTALS))

@@ -132,7 +132,9 @@ class EcuCore:
                                    line.exhaust_delay_ticks - self.sample_ticks,
                                    line.supply_delay_ticks * h, line.exhaust_delay_ticks * h],
                                   dtype=float)
-        self._floats, self._ints = self._pack()
+        #: the arrays of ``sample_step`` packed (the F_* and I_* parts), as the compiled
+        #: functions take them
+        self.packed_floats, self.packed_ints = self._pack()
         self.started = False
         self.target_m = 0.0
         self.enabled = False
@@ -188,8 +190,9 @@ class EcuCore:
             slots = 1
         use_pressure = self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None
         supply, exhaust, mode, xi3_s, x3_ref = sample_step(  # floats and ints as typed:
-            self._floats, self._ints, self.d0, float(y_measured_m), int(tick), int(slots),
-            int(tick if command_tick is None else command_tick), self.target_m, self.enabled,
+            self.packed_floats, self.packed_ints, self.d0, float(y_measured_m), int(tick),
+            int(slots), int(tick if command_tick is None else command_tick), self.target_m,
+            self.enabled,
             use_pressure, 0.0 if p_a_measured_pa is None else float(p_a_measured_pa))
         out = ControllerOutput(bool(supply), bool(exhaust), MODES[mode], float(xi3_s),
                                float(x3_ref))

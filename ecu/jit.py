@@ -34,7 +34,7 @@ def _passthrough(fn: F) -> F:
 #: every module with functions compiled through ``njit``, relative to the repository root
 #: (a test checks the list against the sources)
 KERNEL_SOURCES = ("ecu/kernels.py", "ecu/controller.py", "ecu/core.py", "ecu/valves.py",
-                  "sim_bus/plant_kernels.py")
+                  "sim_bus/plant_kernels.py", "sim_bus/cosim_kernels.py")
 STAMP_NAME = "clutch-kernel-sources.sha256"
 
 

@@ -83,6 +83,14 @@ def load_force(kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray, theta: n
 
 
 @njit
+def load_and_friction(kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray,
+                      theta: np.ndarray, x: np.ndarray, y: float, coulomb_n: float) -> float:
+    """The observer's load + damping + friction φ(y)ᵀθ̂ + D̂·v̂ + F·ẑ [N] at y [m], its
+    state ``x`` = [ŷ, v̂, ẑ, m̂_A, m̂_B, D̂], F the Coulomb friction [N]."""
+    return load_force(kinds, gains, rates, theta, y) + x[5] * x[1] + coulomb_n * x[2]
+
+
+@njit
 def load_basis_into(kinds: np.ndarray, gains: np.ndarray, rates: np.ndarray, y: float,
                     out: np.ndarray) -> None:
     """out = φ(y)."""

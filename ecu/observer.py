@@ -288,9 +288,10 @@ class AdaptiveObserver:
 
     def load_and_friction_force_n(self, y_m: float) -> float:
         """Estimated load + damping + friction force φ(y)ᵀθ̂ + D̂·v̂ + F·ẑ [N]."""
-        s = self.state
-        return (self.load_force_n(y_m) + s.d_n_s_per_m * s.v_m_s
-                + self.params.actuator.coulomb_friction_n * s.z)
+        b = self.physics.load.kernel_basis
+        return float(k.load_and_friction(b.kinds, b.gains, b.rates, self.state.theta,
+                                         self.state.x, y_m,
+                                         self.params.actuator.coulomb_friction_n))
 
     def committed_air_j(self, tick: int, horizon_ticks: int) -> float:
         """Air [J of x3] the commands already sent will move into chamber A over

@@ -20,7 +20,6 @@ the actuator's valves.
 from __future__ import annotations
 
 import heapq
-import math
 import time
 from dataclasses import dataclass
 
@@ -32,13 +31,13 @@ from ecu.j1939 import J1939Config, J1939Node, default_config
 from ecu.node import EcuNode
 from ecu.params import ParameterSet
 from ecu.runner import Node, superseded
-from sim_bus import plant_kernels as pk
+from sim_bus.cosim_kernels import record_row
 from sim_bus.driver import ScenarioDriver
 from sim_bus.faults import FaultInjector
 from sim_bus.plant import ClutchPlant
 from sim_bus.plant_node import PlantNode
 from sim_bus.scenario import FaultSpec, Scenario
-from sim_bus.trace import TraceBuilder
+from sim_bus.trace import TraceTable
 
 NS = 1_000_000_000
 
@@ -173,7 +172,8 @@ class CoSimulation:
         self.now_ns = 0       # every event before this time has been processed
         self.wall_s = 0.0
         self._seq = 0
-        self.trace = TraceBuilder()
+        self.trace = TraceTable(round(scenario.duration_s * 1e3) + 2)  # a row per 1 ms
+        self.coulomb_n = ecu_params.actuator.coulomb_friction_n  # the ECU's F (its φᵀθ̂ + F·ẑ)
 
     @property
     def now_s(self) -> float:
@@ -204,18 +204,15 @@ class CoSimulation:
                 bus.queue(sender, frame_id, out[1])
 
     def _record(self, t_ns: int) -> None:
-        plant, ecu_node, observer = self.plant, self.ecu_node, self.core.observer
-        x = plant.x.tolist()  # one read of each state array, not a property per value
-        est = observer.state.x.tolist()
-        theta = observer.state.theta.tolist()
-        y = x[pk.Y]
+        """The trace row at ``t_ns``, in one compiled call (``cosim_kernels.record_row``:
+        every column as the plant's and the observer's properties give it)."""
+        plant, core, node, trace = self.plant, self.core, self.ecu_node, self.trace
         t_s = t_ns / NS
-        self.trace.add_values((  # COLUMNS order
-            t_s, self.scenario.target_at(t_s) * 1e-3, y, plant.y_measured, x[pk.V], x[pk.P_A],
-            x[pk.P_B], x[pk.Z], est[0], est[1], observer.p_a_pa, observer.p_b_pa, est[5],
-            theta[0], theta[1] if len(theta) > 1 else math.nan,
-            float(ecu_node.supply), float(ecu_node.exhaust), float(ecu_node.mode()),
-            plant.load_and_friction_force_n(), observer.load_and_friction_force_n(y)))
+        row = trace.next_row()
+        record_row(trace.buffer, row, plant.packed_floats, plant.packed_ints, core.packed_floats,
+                   core.packed_ints, t_s, self.scenario.target_at(t_s) * 1e-3, plant.y_measured,
+                   float(node.supply), float(node.exhaust), float(node.mode()),
+                   self.coulomb_n)
 
     def run_until(self, t_end_s: float) -> None:
         """Process every event before ``t_end_s`` [s of virtual time]."""

@@ -177,7 +177,9 @@ class ClutchPlant:
         self.jitter_rng = np.random.default_rng([seed, 0x7A1E])
         self.x = np.zeros(pk.N_STATES)
         self.totals = np.zeros(3)  # integrated supply, exhaust and vent flow [kg]
-        self._floats, self._ints = self._pack()
+        #: the integration loop's arrays packed (``plant_kernels.F_*``, ``I_*``), as the
+        #: compiled functions take them
+        self.packed_floats, self.packed_ints = self._pack()
         self._last_command = (False, False)
         #: a valve stuck open (True) or closed (False) whatever it is commanded; None: follows
         self.stuck: dict[str, bool | None] = {"supply": None, "exhaust": None}
@@ -310,9 +312,7 @@ class ClutchPlant:
     def load_and_friction_force_n(self) -> float:
         """F_load(y) + friction + D·v [N], the force the observer's φᵀθ̂ + D̂·v̂ + F·ẑ models;
         a stick-slip seal at rest holds the net pressure force."""
-        if self.constants[pk.STICK_SLIP] and self.v == 0.0:
-            return float(pk.pressure_force(self.constants, self.p_a, self.p_b))
-        return self.load_force(self.y) + self.friction_force()
+        return float(pk.load_and_friction(self.constants, self.load_y, self.load_f, self.x))
 
     def get_state(self) -> PlantSnapshot:
         return PlantSnapshot(
@@ -366,8 +366,9 @@ class ClutchPlant:
         stuck = (-1 if stuck_supply is None else int(stuck_supply),
                  -1 if stuck_exhaust is None else int(stuck_exhaust))
         while self.tick < end:
-            self.tick = int(pk.advance_packed(self._floats, self._ints, self.tick, end,
-                                              self.sample_ticks, self.dt, stuck[0], stuck[1]))
+            self.tick = int(pk.advance_packed(self.packed_floats, self.packed_ints, self.tick,
+                                              end, self.sample_ticks, self.dt, stuck[0],
+                                              stuck[1]))
             if self.tick % self.sample_ticks == 0:
                 self._check(self.t)
                 self._sample()

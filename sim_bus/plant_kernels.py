@@ -69,6 +69,16 @@ def pressure_force(c: np.ndarray, p_a: float, p_b: float) -> float:
 
 
 @njit
+def load_and_friction(c: np.ndarray, load_y: np.ndarray, load_f: np.ndarray,
+                      x: np.ndarray) -> float:
+    """F_load(y) + friction + D·v [N] in state ``x``, the force the observer's φᵀθ̂ + D̂·v̂ +
+    F·ẑ models; a stick-slip seal at rest holds the net pressure force."""
+    if c[STICK_SLIP] != 0.0 and x[V] == 0.0:
+        return pressure_force(c, x[P_A], x[P_B])
+    return table_load(load_y, load_f, x[Y]) + friction_force(c, x[V], x[Z])
+
+
+@njit
 def friction_force(c: np.ndarray, v: float, z: float) -> float:
     """Seal friction + viscous damping [N] opposing the motion (not valid at stick, v = 0,
     for the stick-slip model: there the friction is whatever holds the piston)."""

@@ -1,8 +1,10 @@
 """The trace of a run: one row per observation instant, named columns, SI units.
 
-One builder for every runner, so a column can never be filled from the wrong place: a row
-is a mapping from column name to value; columns a runner cannot observe stay NaN (the
-report says null for figures that need them).
+One column set for every runner, so a column can never be filled from the wrong place: a
+row is a mapping from column name to value (``TraceBuilder``, the wall-clock runs) or a row
+of a float table written by a compiled function (``TraceTable``, the co-simulation);
+columns a runner cannot observe stay NaN (the report says null for figures that need
+them).
 """
 
 from __future__ import annotations
@@ -33,15 +35,35 @@ class TraceBuilder:
         nan = math.nan
         self._values.extend([float(get(name, nan)) for name in COLUMNS])
 
-    def add_values(self, values: tuple[float, ...]) -> None:
-        """A row with every column, in ``COLUMNS`` order (the co-simulation's 1 ms rows)."""
-        if len(values) != len(COLUMNS):
-            raise ValueError(f"a trace row has {len(COLUMNS)} values, not {len(values)}")
-        self._values.extend([float(v) for v in values])  # a bad value fails here, not later
-
     def __len__(self) -> int:
         return len(self._values) // len(COLUMNS)
 
     def array(self) -> dict[str, np.ndarray]:
         table = np.array(self._values, dtype=float).reshape(-1, len(COLUMNS))
+        return {name: table[:, k].copy() for k, name in enumerate(COLUMNS)}
+
+
+class TraceTable:
+    """Rows written in place by a compiled function (the co-simulation's 1 ms rows,
+    ``sim_bus.cosim_kernels.record_row``): a float buffer of ``COLUMNS``, grown by doubling;
+    ``array()`` as ``TraceBuilder``'s."""
+
+    def __init__(self, capacity: int = 1024) -> None:
+        self.buffer = np.full((max(1, capacity), len(COLUMNS)), math.nan)
+        self.rows = 0
+
+    def next_row(self) -> int:
+        """The index of a new row in ``buffer`` (its columns NaN until written)."""
+        if self.rows == self.buffer.shape[0]:
+            grown = np.full((2 * self.rows, len(COLUMNS)), math.nan)
+            grown[:self.rows] = self.buffer
+            self.buffer = grown
+        self.rows += 1
+        return self.rows - 1
+
+    def __len__(self) -> int:
+        return self.rows
+
+    def array(self) -> dict[str, np.ndarray]:
+        table = self.buffer[:self.rows]
         return {name: table[:, k].copy() for k, name in enumerate(COLUMNS)}

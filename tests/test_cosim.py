@@ -223,3 +223,47 @@ def test_compiled_and_plain_python_kernels_agree(tmp_path: Path) -> None:
         assert a["ss_error_mm"] == pytest.approx(b["ss_error_mm"], abs=1e-3)
     assert reports[0]["observer"]["pA_rms_error_kPa"] == pytest.approx(
         reports[1]["observer"]["pA_rms_error_kPa"], abs=1e-2)
+
+
+@pytest.mark.parametrize("truck", ["fig3-perturbed", "worn stick-slip"])
+def test_each_trace_row_is_what_the_plant_and_the_observer_say(truck: str) -> None:
+    """The co-simulation writes its 1 ms trace rows in one compiled call; each column must
+    be what the plant's and the observer's own properties give at that instant, exactly
+    (the derived ones too: p̂_A, p̂_B, the true load + friction, a stick-slip seal at rest
+    holding the net pressure force, and the estimated φᵀθ̂ + D̂·v̂ + F·ẑ at the true
+    position). Checked right after the actuator's tick at 60 instants of a run."""
+    from test_faults import fleet_truck
+
+    from ecu.controller import Mode
+    from sim_bus.scenario import ReferencePoint
+
+    scenario = load_scenario(truck) if truck == "fig3-perturbed" else replace(
+        fleet_truck(9, 3), duration_s=0.6, expect=(), faults=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.05, 4.5),
+                   ReferencePoint(0.3, 12.0)))
+    plant_params, ecu_params = scenario_parameters(scenario)
+    sim = CoSimulation(scenario, plant_params, ecu_params)
+    observer, plant, node = sim.core.observer, sim.plant, sim.ecu_node
+    stuck = 0
+    for k in np.linspace(10, scenario.duration_s * 1e3 - 10, 60).round().astype(int):
+        sim.run_until(k * 1e-3 + 1e-9)  # the actuator's tick at k ms and the row it wrote
+        row = {name: column[-1] for name, column in sim.trace.array().items()}
+        theta = observer.state.theta
+        t_s = int(k) * 1_000_000 / NS
+        expected = {
+            "t_s": t_s, "target_m": scenario.target_at(t_s) * 1e-3, "y_m": plant.y,
+            "y_measured_m": plant.y_measured, "v_m_s": plant.v, "p_a_pa": plant.p_a,
+            "p_b_pa": plant.p_b, "z": plant.z, "y_hat_m": observer.state.y_m,
+            "v_hat_m_s": observer.state.v_m_s, "p_a_hat_pa": observer.p_a_pa,
+            "p_b_hat_pa": observer.p_b_pa, "d_hat": observer.state.d_n_s_per_m,
+            "theta1_hat": theta[0], "theta2_hat": theta[1] if len(theta) > 1 else np.nan,
+            "supply": float(node.supply), "exhaust": float(node.exhaust),
+            "mode": float(Mode(node.mode())),
+            "load_force_n": plant.load_and_friction_force_n(),
+            "load_force_hat_n": observer.load_and_friction_force_n(plant.y)}
+        assert row.keys() == expected.keys()
+        for name, value in expected.items():
+            assert row[name] == value or (np.isnan(value) and np.isnan(row[name])), (k, name)
+        stuck += plant.v == 0.0 and plant.y > 0.0
+    if truck != "fig3-perturbed":
+        assert stuck > 0  # the stick-slip seal's branch of the true load was among them

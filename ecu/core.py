@@ -64,11 +64,13 @@ I_LOAD_KINDS, I_QUEUE_DUE, I_QUEUE_VALUE, I_QUEUE_STATE = range(4)
 @njit
 def sample_step(floats: np.ndarray, ints: np.ndarray, d0: float, y: float, tick: int,
                 slots: int, command_tick: int, target: float, enabled: bool,
-                use_pressure: bool, p_a_measured: float) -> tuple[bool, bool, int, float, float]:
+                use_pressure: bool, p_a_measured: float
+                ) -> tuple[bool, bool, int, float, float, float]:
     """Steps 1-3 of the module docstring in one compiled call: the observer's update
     (``kernels.observer_update``), the controller's decision (``controller.decide``) with
     the air the sent commands still move over each valve's horizon, and the decision into
-    the observer's valve delay line at ``command_tick``. ``floats`` and ``ints`` are the
+    the observer's valve delay line at ``command_tick``. Returns the decision (supply,
+    exhaust, mode, ξ3, x3*) and the observer's p̂_B [Pa] at the sample. ``floats`` and ``ints`` are the
     observer's and the controller's arrays (the F_* and I_* parts); horizons =
     [supply ticks, exhaust ticks, supply s, exhaust s]."""
     x = kernels.float_part(floats, ints, F_X)
@@ -107,7 +109,7 @@ def sample_step(floats: np.ndarray, ints: np.ndarray, d0: float, y: float, tick:
                  target, enabled, y, x2, s[kernels.S_YDOT], x3, p_a, p_b, d, committed_supply,
                  committed_exhaust, horizons[2], horizons[3])
     queue_command(q_due, q_value, q_state, command_tick, out[0], out[1], 0, 0)
-    return out
+    return out[0], out[1], out[2], out[3], out[4], p_b
 
 
 class EcuCore:
@@ -139,6 +141,9 @@ class EcuCore:
         self.target_m = 0.0
         self.enabled = False
         self.last = ControllerOutput(False, False, Mode.OFF, 0.0, 0.0)
+        #: p̂_B [Pa] as the last ``step`` left it (the observer's ``p_b_pa`` then), from the
+        #: same compiled call
+        self.sample_p_b_pa = math.nan
 
     def _pack(self) -> tuple[np.ndarray, np.ndarray]:
         """The observer's and the controller's arrays packed for ``sample_step`` (two
@@ -189,14 +194,15 @@ class EcuCore:
             self.started = True
             slots = 1
         use_pressure = self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None
-        supply, exhaust, mode, xi3_s, x3_ref = sample_step(  # floats and ints as typed:
+        supply, exhaust, mode, xi3_s, x3_ref, p_b = sample_step(  # floats and ints as typed:
             self.packed_floats, self.packed_ints, self.d0, float(y_measured_m), int(tick),
             int(slots), int(tick if command_tick is None else command_tick), self.target_m,
-            self.enabled,
-            use_pressure, 0.0 if p_a_measured_pa is None else float(p_a_measured_pa))
+            self.enabled, use_pressure,
+            0.0 if p_a_measured_pa is None else float(p_a_measured_pa))
         out = ControllerOutput(bool(supply), bool(exhaust), MODES[mode], float(xi3_s),
                                float(x3_ref))
         self.last = out
+        self.sample_p_b_pa = float(p_b)
         return out
 
     def command_closed(self, tick: int, mode: Mode) -> None:

@@ -379,7 +379,7 @@ class EcuNode:
             self._latch(Fault.ESTIMATE_DIVERGED)
             return [self._closed(now, Mode.FAULT)]
         observer = self.core.observer
-        p_b_pa = observer.p_b_pa
+        p_b_pa = self.core.sample_p_b_pa  # observer.p_b_pa, from the sample step
         self.not_following_now = self.not_following.check(
             t_s, observer.ydot_m_s, y_m, observer.state.m_a_kg, p_b_pa, observer.state.theta)
         if self.not_following_now:
@@ -579,11 +579,12 @@ class EcuNode:
 
     def status_frame(self) -> Frame:
         """ClutchECUStatus: mode, fault flags (then cleared of the raised events), estimates."""
-        est = self.core.estimates()
+        state = self.core.observer.state  # ŷ and v̂ only: not all of core.estimates()
         flags = self.fault_flags()
         data = self.status_codec.encode({
             "Mode": int(self.mode()), "FaultFlags": int(flags),
-            "EstimatedPosition": _finite(est.y_m * 1e3), "EstimatedVelocity": _finite(est.v_m_s),
+            "EstimatedPosition": _finite(state.y_m * 1e3),
+            "EstimatedVelocity": _finite(state.v_m_s),
         }, self._status_counter.next(), saturate=True)
         self._last_status_events, self.events = self.events, NO_FAULT
         return self.status_codec.frame_id, data

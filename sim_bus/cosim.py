@@ -219,7 +219,6 @@ class CoSimulation:
         end_ns = round(t_end_s * NS)
         bus, nodes, next_tick, held = self.bus, self.nodes, self.next_tick, self.held
         delayed, injector, order = self.delayed, self.injector, self.order
-        send = self._send
         wall0 = time.perf_counter()
         inf = 1 << 62
         while True:
@@ -250,7 +249,8 @@ class CoSimulation:
                     if injector.stall_end(receiver, t_ns / NS) is not None:
                         held[receiver].append((t_ns, frame_id, data))
                     else:
-                        send(receiver, node.on_frame(frame_id, data, t_ns / NS), t_ns)
+                        self._send(receiver, node.on_frame(frame_id, data, t_ns / NS),
+                                   t_ns)
             elif t == t_delayed:
                 _, _, sender, frame_id, data = heapq.heappop(delayed)
                 bus.queue(sender, frame_id, data)
@@ -275,11 +275,12 @@ class CoSimulation:
                                       getattr(node, "sample_ids", frozenset()))
                     for (t_rx, frame_id, data), stale in zip(waiting, skip, strict=True):
                         if not stale:  # else a newer sample of its identifier waits too
-                            send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS), t)
+                            self._send(name, node.on_frame(frame_id, data, t_rx / NS, t / NS),
+                                       t)
                     waiting.clear()
                 deadlines = self.late_deadlines.pop(name, None) or [t]
                 for deadline in deadlines:  # each tick with its deadline's time
-                    send(name, node.on_tick(deadline / NS), t)
+                    self._send(name, node.on_tick(deadline / NS), t)
                 if name == ACTUATOR:
                     self._record(t)
                 next_tick[name] = (deadlines[-1] // period + 1) * period

@@ -145,12 +145,17 @@ class PlantSnapshot:
     last_command: tuple[bool, bool]
     y_measured_m: float
     p_a_measured_pa: float
+    #: the sensor noise stream where its current block of draws began, and how many of
+    #: the block were used (``ClutchPlant.NOISE_BLOCK``)
     rng_state: dict[str, Any] = field(compare=False)
     jitter_rng_state: dict[str, Any] = field(compare=False)
+    noise_used: int = field(default=0, compare=False)
 
 
 class ClutchPlant:
     """The truck actuator: eq. (1) and the ``effects``, valves, delays, end stops, sensors."""
+
+    NOISE_BLOCK = 256  # sensor noise draws made at a time
 
     def __init__(self, params: ParameterSet, seed: int | np.integer = 0,
                  noise: bool | np.bool_ = True, y0_m: float = 0.0, z0: float = 0.0) -> None:
@@ -173,6 +178,9 @@ class ClutchPlant:
         self.resolution_m = fx.sensor.resolution_m
         self.drift_m_per_s = fx.sensor.drift_m_per_s
         self.rng = np.random.default_rng(seed)
+        self._noise: list[float] = []  # the block of draws in use (``_normal``)
+        self._noise_next = 0
+        self._noise_state: dict[str, Any] = dict(self.rng.bit_generator.state)
         # the valve-delay jitter has its own stream: it never shifts the sensor noise
         self.jitter_rng = np.random.default_rng([seed, 0x7A1E])
         self.x = np.zeros(pk.N_STATES)
@@ -320,7 +328,7 @@ class ClutchPlant:
             totals=(self.supplied_kg, self.exhausted_kg, self.vented_kg),
             valves=self.valves.snapshot(), last_command=self._last_command,
             y_measured_m=self.y_measured, p_a_measured_pa=self.p_a_measured,
-            rng_state=dict(self.rng.bit_generator.state),
+            rng_state=dict(self._noise_state), noise_used=self._noise_next,
             jitter_rng_state=dict(self.jitter_rng.bit_generator.state))
 
     def set_state(self, s: PlantSnapshot) -> None:
@@ -331,6 +339,9 @@ class ClutchPlant:
         self._last_command = s.last_command
         self.y_measured, self.p_a_measured = s.y_measured_m, s.p_a_measured_pa
         self.rng.bit_generator.state = s.rng_state
+        self._noise_state = dict(s.rng_state)
+        self._noise = self.rng.standard_normal(self.NOISE_BLOCK).tolist() if s.noise_used else []
+        self._noise_next = s.noise_used
         self.jitter_rng.bit_generator.state = s.jitter_rng_state
 
     # ----------------------------------------------------------------- co-simulation
@@ -381,12 +392,23 @@ class ClutchPlant:
         )
 
     # ----------------------------------------------------------------- internals
+    def _normal(self) -> float:
+        """The sensor noise stream's next standard normal draw. Drawn ``NOISE_BLOCK`` at a
+        time (a draw of one costs ~0.6 µs from Python, two per sample): the same numbers,
+        in the same order, as one draw at a time."""
+        if self._noise_next == len(self._noise):
+            self._noise_state = dict(self.rng.bit_generator.state)
+            self._noise = self.rng.standard_normal(self.NOISE_BLOCK).tolist()
+            self._noise_next = 0
+        self._noise_next += 1
+        return self._noise[self._noise_next - 1]
+
     def _sample(self) -> None:
         y = self.y + self.drift_m_per_s * self.t
         p_a = self.p_a
         if self.noise:
-            y += self.position_sigma_m * float(self.rng.standard_normal())
-            p_a += self.pressure_sigma_pa * float(self.rng.standard_normal())
+            y += self.position_sigma_m * self._normal()
+            p_a += self.pressure_sigma_pa * self._normal()
         if self.resolution_m > 0.0:
             y = round(y / self.resolution_m) * self.resolution_m
         self.y_measured = y

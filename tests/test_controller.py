@@ -307,3 +307,18 @@ def test_a_non_finite_target_is_refused_before_the_controller() -> None:
         with pytest.raises(ValueError, match="not a finite number"):
             core.set_request(bad, True)
     assert core.target_m == 0.0 and not core.enabled
+
+
+def test_the_sample_steps_p_b_is_the_observers(params: ParameterSet) -> None:
+    """The ECU node's safety checks take p̂_B from the compiled sample step (one call less
+    per sample): it must be the observer's own ``p_b_pa`` after the step, exactly, through
+    a stroke, a hold and a fall (chamber B compressed and relaxing)."""
+    core = EcuCore(params)
+    tick, y = 0, 0.0
+    for k in range(400):
+        target = 0.012 if k < 200 else 0.003
+        core.set_request(target, True)
+        core.step(y, tick)
+        assert core.sample_p_b_pa == core.observer.p_b_pa, k
+        y += min(max(target - y, -2e-4), 2e-4)  # a piston that follows, roughly
+        tick += core.sample_ticks

@@ -202,6 +202,39 @@ def test_state_round_trip_replays_identically(params: ParameterSet) -> None:
     assert plant.outputs() == first
 
 
+def test_a_state_restored_in_another_plant_draws_the_same_sensor_noise(
+        params: ParameterSet) -> None:
+    """The noise is drawn in blocks (``ClutchPlant.NOISE_BLOCK``): a snapshot taken inside a
+    block and restored in a fresh plant gives the same sensor readings, on across the next
+    block's draw, as the plant it was taken from; and the readings are the stream of
+    one-at-a-time draws of the seed."""
+    plant = ClutchPlant(params, seed=3, y0_m=0.004)
+    n_block = plant.NOISE_BLOCK // 2  # two draws a sample
+    for k in range(n_block // 2):
+        plant.do_step(k * MS, MS)
+    snap = plant.get_state()
+    readings = []
+    for k in range(n_block // 2, 2 * n_block):
+        plant.do_step(k * MS, MS)
+        readings.append((plant.y_measured, plant.p_a_measured))
+    other = ClutchPlant(params, seed=99)
+    other.set_state(snap)
+    again = []
+    for k in range(n_block // 2, 2 * n_block):
+        other.do_step(k * MS, MS)
+        again.append((other.y_measured, other.p_a_measured))
+    assert again == readings
+    rng = np.random.default_rng(3)
+    draws = [rng.standard_normal() for _ in range(4 * n_block)]
+    sigma = plant.position_sigma_m
+    first = ClutchPlant(params, seed=3, y0_m=0.004)  # its first reading at t = 0
+    for k in range(2 * n_block):  # past the first block
+        assert first.y_measured == pytest.approx(first.y + sigma * draws[2 * k], abs=1e-15)
+        assert first.p_a_measured == pytest.approx(
+            first.p_a + first.pressure_sigma_pa * draws[2 * k + 1], abs=1e-6)
+        first.do_step(k * MS, MS)
+
+
 def test_do_step_refuses_a_time_the_plant_is_not_at(params: ParameterSet) -> None:
     plant = ClutchPlant(params)
     with pytest.raises(CoSimulationError, match="plant is at 0"):

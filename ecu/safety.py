@@ -192,17 +192,23 @@ class NotFollowingMonitor:
     stroke's end if the ECU does not stop it (until 2026-12-15, 44 of 280 runs of long
     strokes by 40 healthy trucks of the default fleet latched NOT_FOLLOWING). So a rise is
     flagged only once the piston stands ``not_following_travel_m`` beyond the reach of that
-    air: where, even that far back, the air of chamber A (m̂_A when the supply's air
-    settled: what the observer's l_m learns from a stuck valve later cannot raise it), with
-    chamber B vented to ambient (or lower, if p̂_B is), could not hold it against the load
-    the observer estimated then, with no friction (``ActuatorPhysics.rest_force_n`` ≤ 0).
+    air: where, even that far back, the air of chamber A, with chamber B vented to ambient
+    (or lower, if p̂_B is), could not hold it against the load the observer estimated when
+    the supply's air settled, with no friction (``ActuatorPhysics.rest_force_n`` ≤ 0).
     Against a stiff spring (the 3-6 mm area) that is ~0.5 mm above a hold; a supply stuck
-    open pushes on from there. The air the ECU's exhaust pulses let out since is not taken
-    off: on a truck that is not the design model the observer's reckoning of it is the
-    least certain part (worn trucks with a weak spring, past 20 mm: p̂_A 10-23 % above p_A,
-    each short pulse's air overestimated, so m̂_A fell 12-15 % where p_A fell 12-16 % and
-    chamber B relaxing carried the piston on; with the least m̂_A since the settling, 4 of
-    960 long-stroke runs of 160 healthy trucks latched NOT_FOLLOWING, 2026-12-22). The
+    open pushes on from there. That air is m̂_A at the settling, less what left while the
+    piston fell (faster than ``not_following_speed_m_s``): the least m̂_A of those samples.
+    What the observer's l_m learns from a stuck valve cannot raise it; air the ECU's exhaust
+    pulses are reckoned to let out while the piston does not fall is not taken off: on a
+    truck that is not the design model that reckoning is the least certain part (worn
+    trucks with a weak spring, past 20 mm: p̂_A 10-23 % above p_A, each short pulse's air
+    overestimated, so m̂_A fell 12-15 % where p_A fell 12-16 % and chamber B relaxing
+    carried the piston on; counting it, 4 of 960 long-stroke runs of 160 healthy trucks
+    latched NOT_FOLLOWING, 2026-12-22). A fall shows its air left: a supply that sticks
+    open during a fall from 21 mm turns the piston round below the air of the settling,
+    and without the fall's air taken off it went on 3-4 mm further (an independent
+    review: ESTIMATE_DIVERGED 131-181 ms after the stick instead of NOT_FOLLOWING at
+    51-61 ms, 2 of 6 trucks). The
     excuse holds only below ``not_following_coast_speed_m_s`` (50 mm/s): after a long, fast
     stroke that air could carry the piston to the stroke's end, and a supply stuck open
     during the stroke (100-160 mm/s in the shipped stuck-supply scenario) went unflagged to
@@ -223,7 +229,7 @@ class NotFollowingMonitor:
     direction: int = 0
     lowest_m: float | None = None   # since the supply's air settled
     highest_m: float | None = None  # since the exhaust's air settled
-    air_a_kg: float = 0.0           # m̂_A when the supply's air settled
+    air_a_kg: float = 0.0           # m̂_A at the settling, less what left in falls
     theta_settled: np.ndarray | None = None  # θ̂ when the supply's air settled
 
     def gap(self, missing: int | None = None) -> None:
@@ -265,6 +271,8 @@ class NotFollowingMonitor:
             self.lowest_m, self.air_a_kg, self.theta_settled = position_m, air_a_kg, theta.copy()
         else:
             self.lowest_m = min(self.lowest_m, position_m)
+            if speed_m_s < -self.limits.not_following_speed_m_s:  # the venting took it down
+                self.air_a_kg = min(self.air_a_kg, air_a_kg)
         self.highest_m = (None if not exhaust_settled else position_m if self.highest_m is None
                           else max(self.highest_m, position_m))
         if self.holdoff > 0:

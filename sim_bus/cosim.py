@@ -172,7 +172,8 @@ class CoSimulation:
         self.now_ns = 0       # every event before this time has been processed
         self.wall_s = 0.0
         self._seq = 0
-        self.trace = TraceTable(round(scenario.duration_s * 1e3) + 2)  # a row per 1 ms
+        # a row per 1 ms, at most ~8 s ahead (an open-ended ClutchRig's scenario lasts 1e5 s)
+        self.trace = TraceTable(min(round(scenario.duration_s * 1e3) + 2, 8192))
         self.coulomb_n = ecu_params.actuator.coulomb_friction_n  # the ECU's F (its φᵀθ̂ + F·ẑ)
 
     @property

@@ -267,3 +267,22 @@ def test_each_trace_row_is_what_the_plant_and_the_observer_say(truck: str) -> No
         stuck += plant.v == 0.0 and plant.y > 0.0
     if truck != "fig3-perturbed":
         assert stuck > 0  # the stick-slip seal's branch of the true load was among them
+
+
+def test_the_trace_table_grows_as_a_run_goes_on_without_allocating_its_whole_duration(
+        ) -> None:
+    """An open-ended rig (a scenario of 1e5 s) must not allocate its trace for the whole
+    duration up front (16 GB: an independent review found the MemoryError); the table
+    grows by doubling, every row kept in order, also past its first allocation (8192
+    rows)."""
+    from sim_bus.rig import ClutchRig
+
+    with ClutchRig.virtual(seed=2) as rig:
+        assert rig.sim.trace.buffer.nbytes < 2 << 20
+        rig.request(4.0)
+        rig.arm()
+        rig.run_for(9.0)
+        trace, now_s = rig.trace, rig.now()
+    assert abs(len(trace["t_s"]) - now_s * 1e3) <= 1 and len(trace["t_s"]) > 9000
+    assert np.all(np.diff(trace["t_s"]) > 0)
+    assert abs(trace["y_m"][-1] * 1e3 - 4.0) < 0.2 and not np.isnan(trace["y_m"]).any()

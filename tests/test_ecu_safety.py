@@ -494,6 +494,40 @@ def test_a_coast_on_chamber_as_own_air_is_excused_up_to_1_mm_past_where_it_holds
     assert flagged is not None and 6.0 <= flagged <= 6.06
 
 
+@pytest.mark.parametrize("bottom_mm", [4.0, 4.5])
+def test_the_air_that_left_in_a_fall_is_off_the_coast_excuse(params: ParameterSet,
+                                                             bottom_mm: float) -> None:
+    """The supply's air settles at 8 mm; the exhaust takes the piston down at 50 mm/s with
+    m̂_A falling to the air that holds 5 mm; at the bottom the piston turns and rises at
+    30 mm/s (a supply that stuck open as the exhaust closed). The air the fall let out is
+    off the excuse: flagged 1 mm past 5 mm, 6.0-6.06 mm, as after a settling at 5 mm (with
+    the air of the settling kept, a review found such rises carried 3-4 mm further)."""
+    from ecu.safety import NotFollowingMonitor
+
+    physics = EcuCore(params).observer.physics
+    theta0 = np.array(params.observer.theta0)
+    air = {y: physics.holding_pressure_a(y, tuple(theta0)) * physics.volume_a(y) / physics.rt
+           for y in (0.008, HOLD_Y_M)}
+    monitor = NotFollowingMonitor(params.safety, 0.003, physics)
+    monitor.commanded(0.0, supply=False, exhaust=True)
+    t = 0.003 + params.safety.not_following_settle_s
+    assert not monitor.check(t, 0.0, 0.008, air[0.008], 1.013e5, theta0)
+    n_fall = round((8.0 - bottom_mm) / 0.05)
+    for k in range(1, n_fall + 1):  # 0.05 mm a sample: 50 mm/s
+        share = min(1.0, k / round(3.0 / 0.05))  # the air of 5 mm reached 3 mm down
+        t += T
+        assert not monitor.check(t, -0.05, 0.008 - k * 5e-5,
+                                 air[0.008] + share * (air[HOLD_Y_M] - air[0.008]), 1.013e5,
+                                 theta0)
+    monitor.commanded(t, supply=False, exhaust=False)
+    y, flagged = bottom_mm * 1e-3, None
+    while y < 0.0075 and flagged is None:
+        t, y = t + T, y + 0.03 * T
+        if monitor.check(t, 0.03, y, air[HOLD_Y_M], 1.013e5, theta0):
+            flagged = y * 1e3
+    assert flagged is not None and 6.0 <= flagged <= 6.06
+
+
 def test_a_rise_faster_than_the_coast_bound_is_flagged_after_1_mm_of_travel(
         params: ParameterSet) -> None:
     """At 60 mm/s, above ``not_following_coast_speed_m_s``, the air of the settling does

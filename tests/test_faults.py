@@ -275,6 +275,26 @@ def test_a_healthy_truck_creeping_on_past_a_long_stroke_while_the_ecu_vents_is_n
         assert not result.ecu_node.latched, (seed, index, Fault(result.ecu_node.latched))
 
 
+def test_a_supply_stuck_open_during_a_fall_is_flagged_not_following() -> None:
+    """A fall from 21 mm towards 4.5 mm, the supply sticking open 50 ms into it (8 trucks):
+    the piston turns round below where the air of the settling would hold it and rises;
+    NOT_FOLLOWING within 100 ms of the stick (measured, 72 runs of seeds 4-6: 41-71 ms;
+    with the air of the settling kept whole, trucks 4/1 and 4/4 were caught only by
+    ESTIMATE_DIVERGED, 151-181 ms after the stick, the piston 3-4 mm further on)."""
+
+    for index in range(8):
+        scenario = dataclasses.replace(
+            fleet_truck(4, index), duration_s=0.8, expect=(),
+            reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 21.0),
+                       ReferencePoint(0.5, 4.5)),
+            faults=(FaultSpec(t_s=0.55, kind="stuck_valve", valve="supply", state="open",
+                              duration_s=0.25),))
+        plant, ecu = scenario_parameters(scenario)
+        result = run_cosimulation(scenario, plant, ecu)
+        flagged = [t for t, _, f in result.driver.record.status if f & Fault.NOT_FOLLOWING]
+        assert flagged and 0.55 < flagged[0] <= 0.65, (index, flagged[:1])
+
+
 @pytest.mark.parametrize("target_mm", (4.5, 12.0, 21.0))
 @pytest.mark.parametrize("index", range(3))
 def test_a_supply_stuck_open_at_a_hold_is_flagged_before_the_piston_runs_far(

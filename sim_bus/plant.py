@@ -416,8 +416,8 @@ class ClutchPlant:
 
     def _check(self, t: float) -> None:
         """Raise PlantDivergedError if a state left its domain (checked every sample)."""
-        p_a, p_b = self.p_a, self.p_b
-        if math.isfinite(sum(self.x.tolist())) and p_a > 0.0 and p_b > 0.0:
+        x = self.x.tolist()  # one read of the state, not a property per value
+        if math.isfinite(sum(x)) and x[pk.P_A] > 0.0 and x[pk.P_B] > 0.0:
             return  # the common case, without building the report
         checks = (("y", self.y), ("v", self.v), ("z", self.z), ("p_A", self.p_a),
                   ("p_B", self.p_b), ("m_A", self.m_a), ("m_B", self.m_b))

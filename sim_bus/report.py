@@ -294,9 +294,13 @@ def format_table(report: dict[str, Any]) -> str:
             + (f" (unexpected, no fault injected: {', '.join(faults['unexpected'])})"
                if faults["unexpected"] else ""))
     o = report["observer"]
-    force = ("n/a (the true force is not on the bus)"
-             if o["load_force_rms_error_in_area_N"] is None
-             else f"{o['load_force_rms_error_in_area_N']} N RMS in the area")
+    if o["load_force_rms_error_in_area_N"] is not None:
+        force = f"{o['load_force_rms_error_in_area_N']} N RMS in the area"
+    elif o["load_force_error_N"] is None:
+        force = "n/a (the true force is not on the bus)"
+    else:  # the true force is in the trace, but no sample of the window is in the area
+        force = (f"n/a in the area (no sample there after the first step), "
+                 f"{o['load_force_error_N']} N at the end")
     lines.append(f"observer: p_A RMS error {o['pA_rms_error_kPa']} kPa (max "
                  f"{o['pA_max_error_kPa']} kPa) after the first step; load+friction force "
                  f"error {force}; theta {o['theta_final']}, D {o['D_final']}")

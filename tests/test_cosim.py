@@ -286,3 +286,22 @@ def test_the_trace_table_grows_as_a_run_goes_on_without_allocating_its_whole_dur
     assert abs(len(trace["t_s"]) - now_s * 1e3) <= 1 and len(trace["t_s"]) > 9000
     assert np.all(np.diff(trace["t_s"]) > 0)
     assert abs(trace["y_m"][-1] * 1e3 - 4.0) < 0.2 and not np.isnan(trace["y_m"]).any()
+
+
+def test_the_report_says_why_the_force_error_in_the_area_is_missing() -> None:
+    """In virtual time the true load + friction force is in the trace: a run that never
+    holds the piston in the 3-6 mm area reports its force error as missing for that reason
+    (with the error at the end), not as a force the bus does not carry."""
+    from sim_bus.report import format_table
+    from sim_bus.scenario import ReferencePoint
+
+    scenario = replace(load_scenario("fig3-perturbed"), duration_s=0.8, expect=(),
+                       reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 12.0),
+                                  ReferencePoint(0.4, 15.0)))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    report = build_report(scenario, result.trace, result.wall_s, result.driver.record)
+    assert report["observer"]["load_force_rms_error_in_area_N"] is None
+    assert report["observer"]["load_force_error_N"] is not None
+    text = format_table(report)
+    assert "no sample there after the first step" in text and "not on the bus" not in text

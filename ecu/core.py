@@ -55,8 +55,9 @@ class EcuEstimates:
 
 # the arrays of the sample step, packed by ``kernels.pack_arrays`` in this order
 (F_X, F_THETA, F_SCALARS, F_SETTINGS, F_CONSTANTS, F_GAINS, F_GAINS_AREA, F_LOAD_GAINS,
- F_LOAD_RATES, F_PHI, F_CONTROLLER_SETTINGS, F_CONTROLLER_MEMORY, F_THETA0, F_HORIZONS) = range(14)
-N_FLOAT_PARTS = F_HORIZONS + 1
+ F_LOAD_RATES, F_PHI, F_CONTROLLER_SETTINGS, F_CONTROLLER_MEMORY, F_THETA0, F_HORIZONS,
+ F_LIMITS) = range(15)
+N_FLOAT_PARTS = F_LIMITS + 1
 MODES = {int(mode): mode for mode in Mode}  # by value: Mode(n) costs a microsecond
 I_LOAD_KINDS, I_QUEUE_DUE, I_QUEUE_VALUE, I_QUEUE_STATE = range(4)
 
@@ -65,14 +66,16 @@ I_LOAD_KINDS, I_QUEUE_DUE, I_QUEUE_VALUE, I_QUEUE_STATE = range(4)
 def sample_step(floats: np.ndarray, ints: np.ndarray, d0: float, y: float, tick: int,
                 slots: int, command_tick: int, target: float, enabled: bool,
                 use_pressure: bool, p_a_measured: float
-                ) -> tuple[bool, bool, int, float, float, float]:
+                ) -> tuple[bool, bool, int, float, float, float, int]:
     """Steps 1-3 of the module docstring in one compiled call: the observer's update
     (``kernels.observer_update``), the controller's decision (``controller.decide``) with
     the air the sent commands still move over each valve's horizon, and the decision into
     the observer's valve delay line at ``command_tick``. Returns the decision (supply,
-    exhaust, mode, ξ3, x3*) and the observer's p̂_B [Pa] at the sample. ``floats`` and ``ints`` are the
-    observer's and the controller's arrays (the F_* and I_* parts); horizons =
-    [supply ticks, exhaust ticks, supply s, exhaust s]."""
+    exhaust, mode, ξ3, x3*), the observer's p̂_B [Pa] at the sample, and
+    ``kernels.estimates_check``'s verdict on the estimates then, with the F_LIMITS part
+    (margin, max position error, max speed, max pressure; ``EcuCore.set_limits``).
+    ``floats`` and ``ints`` are the observer's and the controller's arrays (the F_* and
+    I_* parts); horizons = [supply ticks, exhaust ticks, supply s, exhaust s]."""
     x = kernels.float_part(floats, ints, F_X)
     theta = kernels.float_part(floats, ints, F_THETA)
     s = kernels.float_part(floats, ints, F_SCALARS)
@@ -109,7 +112,9 @@ def sample_step(floats: np.ndarray, ints: np.ndarray, d0: float, y: float, tick:
                  target, enabled, y, x2, s[kernels.S_YDOT], x3, p_a, p_b, d, committed_supply,
                  committed_exhaust, horizons[2], horizons[3])
     queue_command(q_due, q_value, q_state, command_tick, out[0], out[1], 0, 0)
-    return out[0], out[1], out[2], out[3], out[4], p_b
+    lim = kernels.float_part(floats, ints, F_LIMITS)
+    verdict = kernels.estimates_check(x, theta, s, c, lim[0], lim[1], lim[2], lim[3])
+    return out[0], out[1], out[2], out[3], out[4], p_b, verdict
 
 
 class EcuCore:
@@ -134,6 +139,7 @@ class EcuCore:
                                    line.exhaust_delay_ticks - self.sample_ticks,
                                    line.supply_delay_ticks * h, line.exhaust_delay_ticks * h],
                                   dtype=float)
+        self._limits = np.zeros(4)  # the estimates' bounds (set_limits), F_LIMITS
         #: the arrays of ``sample_step`` packed (the F_* and I_* parts), as the compiled
         #: functions take them
         self.packed_floats, self.packed_ints = self._pack()
@@ -144,6 +150,17 @@ class EcuCore:
         #: p̂_B [Pa] as the last ``step`` left it (the observer's ``p_b_pa`` then), from the
         #: same compiled call
         self.sample_p_b_pa = math.nan
+        #: ``kernels.estimates_check``'s verdict on the estimates the last ``step`` left,
+        #: with the limits of ``set_limits`` (``step_divergence`` words it)
+        self.sample_verdict = kernels.CREDIBLE
+        self.limits = params.safety
+        self.set_limits(params.safety)
+
+    def set_limits(self, limits: SafetyParams) -> None:
+        """The bounds each ``step`` checks the estimates against (``sample_verdict``)."""
+        self.limits = limits
+        self._limits[:] = (limits.estimate_margin_m, limits.max_position_error_m,
+                           limits.max_estimated_speed_m_s, limits.max_estimated_pressure_pa)
 
     def _pack(self) -> tuple[np.ndarray, np.ndarray]:
         """The observer's and the controller's arrays packed for ``sample_step`` (two
@@ -153,11 +170,11 @@ class EcuCore:
         floats, ints, f, i = kernels.pack_arrays(
             [obs.state.x, obs.state.theta, obs.scalars, obs.settings, obs.physics.constants,
              obs.gains, obs.gains_area, basis.gains, basis.rates, obs.phi, ctrl.settings,
-             ctrl.memory, self._theta0_array, self._horizons],
+             ctrl.memory, self._theta0_array, self._horizons, self._limits],
             [basis.kinds, q.due, q.value, q.state])
         (obs.state.x, obs.state.theta, obs.scalars, obs.settings, obs.physics.constants,
          obs.gains, obs.gains_area, load_gains, load_rates, obs.phi, ctrl.settings,
-         ctrl.memory, self._theta0_array, self._horizons) = f
+         ctrl.memory, self._theta0_array, self._horizons, self._limits) = f
         obs.velocity_filter.state = obs.scalars[kernels.S_FILTER_POSITION:
                                                 kernels.S_FILTER_VELOCITY + 1]
         obs.physics.load.kernel_basis = kernels.LoadBasis(i[I_LOAD_KINDS], load_gains, load_rates)
@@ -194,7 +211,7 @@ class EcuCore:
             self.started = True
             slots = 1
         use_pressure = self.feedback is Feedback.PRESSURE_SENSOR and p_a_measured_pa is not None
-        supply, exhaust, mode, xi3_s, x3_ref, p_b = sample_step(  # floats and ints as typed:
+        supply, exhaust, mode, xi3_s, x3_ref, p_b, verdict = sample_step(  # as typed:
             self.packed_floats, self.packed_ints, self.d0, float(y_measured_m), int(tick),
             int(slots), int(tick if command_tick is None else command_tick), self.target_m,
             self.enabled, use_pressure,
@@ -203,6 +220,7 @@ class EcuCore:
                                float(x3_ref))
         self.last = out
         self.sample_p_b_pa = float(p_b)
+        self.sample_verdict = int(verdict)
         return out
 
     def command_closed(self, tick: int, mode: Mode) -> None:
@@ -216,10 +234,20 @@ class EcuCore:
         """Why the estimates are not credible (non-finite or beyond physical bounds), or None."""
         obs = self.observer
         s = obs.state
-        verdict = kernels.estimates_check(s.x, s.theta, obs.scalars, obs.physics.constants,
-                                          limits.estimate_margin_m, limits.max_position_error_m,
-                                          limits.max_estimated_speed_m_s,
-                                          limits.max_estimated_pressure_pa)
+        return self._why(kernels.estimates_check(
+            s.x, s.theta, obs.scalars, obs.physics.constants, limits.estimate_margin_m,
+            limits.max_position_error_m, limits.max_estimated_speed_m_s,
+            limits.max_estimated_pressure_pa))
+
+    def step_divergence(self) -> str | None:
+        """``diverged`` for the estimates the last ``step`` left, with ``set_limits``'s bounds,
+        from the verdict the step's compiled call reached (one call less per sample)."""
+        return self._why(self.sample_verdict)
+
+    def _why(self, verdict: int) -> str | None:
+        """``estimates_check``'s verdict in words (None: credible)."""
+        obs = self.observer
+        s = obs.state
         if verdict == kernels.CREDIBLE:
             return None
         if verdict == kernels.NOT_FINITE:

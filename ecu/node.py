@@ -127,6 +127,7 @@ class EcuNode:
         self.contract = contract
         params = core.params
         self.safety = safety or params.safety
+        core.set_limits(self.safety)  # the bounds of the estimates' check in every step
         self.valve_codec = contract["ValveCommand"]
         self.status_codec = contract["ClutchECUStatus"]
         self.estimates_codec = contract["ObserverEstimates"]
@@ -371,7 +372,7 @@ class EcuNode:
         self._before_valves(now)
         out = self.core.step(y_m, tick, p_a, self._pending_slots, self.command_tick(now))
         self._pending_slots = 0
-        why = self.core.diverged(self.safety)
+        why = self.core.step_divergence()  # core.diverged(self.safety), from the step
         if why is not None:
             self.counters.divergences += 1
             self._log(t_s, "diverged", logging.ERROR,

@@ -322,3 +322,24 @@ def test_the_sample_steps_p_b_is_the_observers(params: ParameterSet) -> None:
         assert core.sample_p_b_pa == core.observer.p_b_pa, k
         y += min(max(target - y, -2e-4), 2e-4)  # a piston that follows, roughly
         tick += core.sample_ticks
+
+
+def test_the_sample_steps_verdict_on_the_estimates_is_diverged(params: ParameterSet) -> None:
+    """The ECU node takes the estimates' check from the compiled sample step: after every
+    step ``step_divergence()`` must say what ``diverged(limits)`` says, credible samples and
+    a position that jumps 8 mm (ŷ far from the measured position) alike, with the node's
+    own (tighter) bounds too."""
+    tight = dataclasses.replace(params.safety, max_position_error_m=0.002)
+    for limits in (params.safety, tight):
+        core = EcuCore(params)
+        core.set_limits(limits)
+        core.set_request(0.004, True)
+        tick, said = 0, []
+        for k in range(60):
+            y = 0.004 if k < 30 else 0.012  # the sensor jumps: not what the observer expects
+            core.step(y, tick)
+            assert core.step_divergence() == core.diverged(limits), k
+            said.append(core.step_divergence())
+            tick += core.sample_ticks
+        assert said[0] is None and any(why and "from the measured position" in why
+                                       for why in said)

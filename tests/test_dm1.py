@@ -212,7 +212,7 @@ def _node_dm1s(trigger: str) -> list[tuple[float, bytes]]:
                     raise RuntimeError("injected")
                 node.core.step = broken  # type: ignore[method-assign]
             elif trigger == "diverged":
-                node.core.diverged = lambda _limits: "injected"  # type: ignore[method-assign]
+                node.core.step_divergence = lambda: "injected"  # type: ignore[method-assign]
             elif trigger == "transmit":
                 node.transmit_failed(contract["ValveCommand"].frame_id)
             elif trigger == "pressure":

@@ -153,12 +153,10 @@ class EcuCore:
         #: ``kernels.estimates_check``'s verdict on the estimates the last ``step`` left,
         #: with the limits of ``set_limits`` (``step_divergence`` words it)
         self.sample_verdict = kernels.CREDIBLE
-        self.limits = params.safety
         self.set_limits(params.safety)
 
     def set_limits(self, limits: SafetyParams) -> None:
         """The bounds each ``step`` checks the estimates against (``sample_verdict``)."""
-        self.limits = limits
         self._limits[:] = (limits.estimate_margin_m, limits.max_position_error_m,
                            limits.max_estimated_speed_m_s, limits.max_estimated_pressure_pa)
 

@@ -282,10 +282,6 @@ class AdaptiveObserver:
         """Accumulated air x3 = p̂_A·V_A = m̂_A·R·T0 [J] (eq. 7)."""
         return self.state.m_a_kg * self.physics.rt
 
-    def load_force_n(self, y_m: float) -> float:
-        """Estimated clutch load φ(y)ᵀθ̂ [N]."""
-        return self.physics.load.force(y_m, self.state.theta)
-
     def load_and_friction_force_n(self, y_m: float) -> float:
         """Estimated load + damping + friction force φ(y)ᵀθ̂ + D̂·v̂ + F·ẑ [N]."""
         b = self.physics.load.kernel_basis

@@ -312,11 +312,6 @@ class ClutchPlant:
         """The clutch load F_load(y) [N], pushing towards y = 0."""
         return float(pk.table_load(self.load_y, self.load_f, y))
 
-    def friction_force(self) -> float:
-        """Friction + viscous damping [N] now (for a stick-slip seal at rest: 0, it holds
-        whatever the net force is, up to F_s)."""
-        return float(pk.friction_force(self.constants, self.v, self.z))
-
     def load_and_friction_force_n(self) -> float:
         """F_load(y) + friction + D·v [N], the force the observer's φᵀθ̂ + D̂·v̂ + F·ẑ models;
         a stick-slip seal at rest holds the net pressure force."""

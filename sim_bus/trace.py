@@ -39,8 +39,7 @@ class TraceBuilder:
         return len(self._values) // len(COLUMNS)
 
     def array(self) -> dict[str, np.ndarray]:
-        table = np.array(self._values, dtype=float).reshape(-1, len(COLUMNS))
-        return {name: table[:, k].copy() for k, name in enumerate(COLUMNS)}
+        return _by_column(np.array(self._values, dtype=float).reshape(-1, len(COLUMNS)))
 
 
 class TraceTable:
@@ -65,5 +64,9 @@ class TraceTable:
         return self.rows
 
     def array(self) -> dict[str, np.ndarray]:
-        table = self.buffer[:self.rows]
-        return {name: table[:, k].copy() for k, name in enumerate(COLUMNS)}
+        return _by_column(self.buffer[:self.rows])
+
+
+def _by_column(table: np.ndarray) -> dict[str, np.ndarray]:
+    """A table of rows in ``COLUMNS`` order as {column: its values} (copies)."""
+    return {name: table[:, k].copy() for k, name in enumerate(COLUMNS)}

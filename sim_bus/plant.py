@@ -345,9 +345,16 @@ class ClutchPlant:
         """(supply, exhaust) as last commanded by ``set_inputs``."""
         return self._last_command
 
-    def set_inputs(self, supply: bool, exhaust: bool) -> None:
-        """Command the valves now; each acts after its response delay (and, with
-        ``effects.valves.delay_jitter_s``, a seeded jitter on every switching edge)."""
+    def set_inputs(self, supply: bool, exhaust: bool, tick: int | None = None) -> None:
+        """Command the valves now, or at integration ``tick`` (not before the plant's own:
+        a command the next ``do_step`` reaches, which need not integrate up to it first);
+        each acts after its response delay (and, with ``effects.valves.delay_jitter_s``, a
+        seeded jitter on every switching edge)."""
+        if tick is None:
+            tick = self.tick
+        elif tick < self.tick:
+            raise CoSimulationError(f"a valve command at tick {tick}, but the plant is at tick "
+                                    f"{self.tick}")
         supply, exhaust = bool(supply), bool(exhaust)
         jitter = [0, 0]
         if self.jitter_ticks:
@@ -357,7 +364,7 @@ class ClutchPlant:
                     jitter[i] = int(self.jitter_rng.integers(-self.jitter_ticks,
                                                              self.jitter_ticks + 1))
         self._last_command = (supply, exhaust)
-        self.valves.command(self.tick, supply, exhaust, jitter[0], jitter[1])
+        self.valves.command(tick, supply, exhaust, jitter[0], jitter[1])
 
     def do_step(self, t: float, h: float) -> None:
         """Advance from ``t`` (must be the plant's time) to ``t + h`` (a multiple of the step)."""

@@ -72,11 +72,15 @@ class PlantNode:
         #: fault injection: (frame, t_s) -> the frame as it goes out, or None (lost)
         self.outgoing_faults: Callable[[Frame, float], Frame | None] | None = None
 
-    def advance_to(self, t_s: float) -> None:
-        """Integrate the plant to the integration tick at or after ``t_s``."""
+    def tick_of(self, t_s: float) -> int:
+        """The plant's integration tick at or after ``t_s`` (counted from the first event)."""
         if self.t_origin is None:
             self.t_origin = t_s
-        tick = math.ceil((t_s - self.t_origin) / self.plant.dt - 1e-6)
+        return math.ceil((t_s - self.t_origin) / self.plant.dt - 1e-6)
+
+    def advance_to(self, t_s: float) -> None:
+        """Integrate the plant to the integration tick at or after ``t_s``."""
+        tick = self.tick_of(t_s)
         if tick > self.plant.tick:
             self.plant.do_step(self.plant.t, (tick - self.plant.tick) * self.plant.dt)
 
@@ -145,8 +149,14 @@ class PlantNode:
         if self._valve_monitor.update(int(values["AliveCounter"]), t_s, self.period_s) < 0:
             self.stale_frames += 1
             return []
-        self.advance_to(t_s if now_s is None else now_s)
-        self.plant.set_inputs(bool(values["SupplyValve"]), bool(values["ExhaustValve"]))
+        if now_s is not None and now_s != t_s:
+            # handled late (this node was stalled): the plant has run on to now, and the
+            # samples of the deadlines it missed, sent now, read it as it is now
+            self.advance_to(now_s)
+        # the command from the tick it is handled at; the plant integrates up to it (and on,
+        # with the valves as the delay line makes them) at its next tick or event
+        tick = max(self.tick_of(t_s if now_s is None else now_s), self.plant.tick)
+        self.plant.set_inputs(bool(values["SupplyValve"]), bool(values["ExhaustValve"]), tick)
         self.valve_frames += 1
         self.last_command_t = t_s
         self._timed_out = False

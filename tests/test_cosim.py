@@ -196,6 +196,41 @@ def test_valve_frames_reach_the_plant_after_the_bus_latency_the_observer_assumes
     assert result.ecu_node.counters.ignored_frames == 19  # PlantTruth (test tools only), from 10 ms
 
 
+def test_the_actuator_queues_a_command_at_its_tick_and_runs_on_to_a_late_one(
+        contract: BusContract) -> None:
+    """A ValveCommand between two samples is queued at the tick it reached the actuator, to
+    act a valve delay later, without integrating the plant up to it; one handled late (the
+    emulator was stalled) finds the plant run on to the handling time, and the sample of a
+    deadline it missed, sent then, reads the plant as it is then."""
+    from sim_bus.plant import ClutchPlant
+    from sim_bus.plant_node import PlantNode
+
+    scenario = load_scenario(SCENARIOS / "fig3-nominal.yaml")
+    plant_params, _ = scenario_parameters(scenario)
+    node = PlantNode(ClutchPlant(plant_params, noise=False), contract)
+    valves, position = contract["ValveCommand"], contract["ClutchPosition"]
+    for k in range(11):
+        node.on_tick(k * 1e-3)
+    plant = node.plant
+    assert plant.tick == 100
+    delay = plant.valves.supply_delay_ticks
+    frame = valves.encode({"SupplyValve": 1, "ExhaustValve": 0}, 1)
+    node.on_frame(valves.frame_id, frame, 0.01044)
+    assert plant.tick == 100  # not integrated up to the frame
+    assert plant.valves.supply_queue == [(105 + delay, True)]
+    # a stall: the next command, received at 11.4 ms, is handled at 15.0 ms, then the
+    # missed 14 ms deadline
+    frame = valves.encode({"SupplyValve": 0, "ExhaustValve": 0}, 2)
+    node.on_frame(valves.frame_id, frame, 0.0114, 0.0150)
+    assert plant.tick == 150
+    assert plant.valves.supply_queue[-1] == (150 + delay, False)
+    y_then = plant.y_measured
+    (frame_id, data), = node.on_tick(0.014)
+    assert frame_id == position.frame_id
+    assert position.decode(data)["PistonPosition"] == pytest.approx(y_then * 1e3, abs=0.01)
+    assert plant.tick == 150
+
+
 def test_compiled_and_plain_python_kernels_agree(tmp_path: Path) -> None:
     """The numba-compiled kernels and the same functions run as Python give the same run."""
     import json

@@ -235,6 +235,36 @@ def test_a_state_restored_in_another_plant_draws_the_same_sensor_noise(
         first.do_step(k * MS, MS)
 
 
+def test_a_command_queued_for_a_later_tick_acts_as_one_given_there(params: ParameterSet) -> None:
+    """``set_inputs(..., tick)`` ahead of the plant (what the actuator node does with a
+    ValveCommand between two samples): the same state, bit for bit, at every sample as when
+    the plant is integrated to that tick and commanded there; a tick behind it is refused."""
+    h = params.simulation.integration_step_s
+    edges = [(0.0004, True, False), (0.0127, False, False), (0.0209, False, True),
+             (0.0301, True, False), (0.0413, False, False)]  # between the 1 ms samples
+    given_there = ClutchPlant(params, seed=3)
+    queued = ClutchPlant(params, seed=3)
+    states = []
+    for k in range(60):
+        for plant, integrate in ((given_there, True), (queued, False)):
+            for t_s, supply, exhaust in edges:
+                if k * MS <= t_s < (k + 1) * MS:
+                    tick = round(t_s / h)
+                    if integrate:
+                        plant.do_step(plant.t, tick * h - plant.t)
+                        plant.set_inputs(supply, exhaust)
+                    else:
+                        plant.set_inputs(supply, exhaust, tick)
+            plant.do_step(plant.t, (k + 1) * MS - plant.t)
+        states.append((given_there.x.tolist(), given_there.y_measured,
+                       queued.x.tolist(), queued.y_measured))
+    for k, (x_there, y_there, x_queued, y_queued) in enumerate(states):
+        assert x_queued == x_there and y_queued == y_there, k
+    assert given_there.y > 0.001  # the commands moved it
+    with pytest.raises(CoSimulationError, match="plant is at tick 600"):
+        queued.set_inputs(True, False, 599)
+
+
 def test_do_step_refuses_a_time_the_plant_is_not_at(params: ParameterSet) -> None:
     plant = ClutchPlant(params)
     with pytest.raises(CoSimulationError, match="plant is at 0"):

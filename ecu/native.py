@@ -25,7 +25,8 @@ imported (``decide``):
   build that does not hold exactly the listed modules and mypyc's shared library: the
   Python sources;
 * any compiled module whose source changed since the build (an edited ``ecu/safety.py``):
-  every module from its Python source, with a warning naming the file. All or none,
+  every module from its Python source, with a warning naming the file (under journald,
+  ``$JOURNAL_STREAM`` set, a line of warning priority ``<4>``). All or none,
   because compiled modules call each other directly: a fresh ``ecu.node`` would still run
   the stale compiled ``ecu.safety``;
 * else the compiled modules.
@@ -42,6 +43,7 @@ import importlib.abc
 import importlib.machinery
 import importlib.util
 import json
+import logging
 import os
 import sys
 import warnings
@@ -141,4 +143,9 @@ NATIVE, WHY, _stale, _files = decide()
 if NATIVE:
     sys.meta_path.insert(0, _NativeFinder(_files))
 elif _stale:
-    warnings.warn(f"clutch: {WHY}", RuntimeWarning, stacklevel=2)
+    if os.environ.get("JOURNAL_STREAM"):  # a service's stderr, read by journald: a line
+        from ecu.systemd import SYSLOG_PRIORITY  # of warning priority (<4>), as its logs
+
+        sys.stderr.write(f"<{SYSLOG_PRIORITY[logging.WARNING]}>clutch: {WHY}\n")
+    else:
+        warnings.warn(f"clutch: {WHY}", RuntimeWarning, stacklevel=2)

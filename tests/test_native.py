@@ -167,6 +167,10 @@ def test_a_process_with_an_edited_source_runs_every_module_from_its_source(
     assert edited["native"] is False
     assert edited["files"] == {m: str(source_of(m, tmp_path)) for m in NATIVE_MODULES}
     assert "ecu/safety.py changed since it was compiled" in stderr
+    # under journald (a service), the warning is one line of warning priority
+    _, journal = _loaded(tmp_path, PYTHONPATH=str(tmp_path), JOURNAL_STREAM="8:12345")
+    line, = [x for x in journal.splitlines() if "changed since it was compiled" in x]
+    assert line.startswith("<4>clutch: ecu/safety.py changed since it was compiled"), journal
 
 
 @pytest.mark.skipif(not NATIVE, reason=f"the compiled modules are not in use: {native.WHY}")

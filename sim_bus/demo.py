@@ -32,6 +32,8 @@ from sim_bus.report import build_report, format_table, write_plot, write_report
 from sim_bus.scenario import Scenario, load_scenario, scenario_parameters, scenario_path
 
 CHANNEL = "clutch"
+#: how long the demo waits for the first frames of the plant and the ECU [s]
+START_WAIT_S = 120.0
 
 
 def set_args(overrides: dict[str, Any]) -> list[str]:
@@ -169,14 +171,23 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
                 timer.start()
             return epoch
 
-        try:
-            result = run_realtime(scenario, bus, load_contract(), wait_s=20.0,
-                                  start=start if scenario.faults else None)
-        except RealTimeRunError as exc:
+        def gone() -> str | None:
             ended = [f"{name} exited with code {proc.returncode}"
                      for name, proc in procs.children if proc.poll() is not None]
-            print(f"error: {exc}" + (f" ({'; '.join(ended)}: its error is above)"
-                                     if ended else ""), file=sys.stderr)
+            return "; ".join(ended) or None
+
+        # a first start (a fresh clone, an edited kernel) compiles the numerical kernels
+        # before the nodes send anything: ~15 s for the ECU on a quiet machine of this kind,
+        # more on a loaded one; a node that exits ends the wait at once
+        print(f"demo: waiting for the plant and the ECU (at most {START_WAIT_S:.0f} s)",
+              flush=True)
+        try:
+            result = run_realtime(scenario, bus, load_contract(), wait_s=START_WAIT_S,
+                                  start=start if scenario.faults else None, gone=gone)
+        except RealTimeRunError as exc:
+            why = gone()
+            text = str(exc) if why is None or why in str(exc) else f"{exc} ({why})"
+            print(f"error: {text}" + (" (its error is above)" if why else ""), file=sys.stderr)
             return 2
         finally:
             bus.shutdown()

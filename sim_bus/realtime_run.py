@@ -48,23 +48,34 @@ def driver_can_inject(f: FaultSpec) -> bool:
         "drop", "corrupt", "repeat_counter", "set", "freeze")
 
 
-def wait_for_nodes(bus: can.BusABC, contract: BusContract, timeout_s: float) -> None:
+def wait_for_nodes(bus: can.BusABC, contract: BusContract, timeout_s: float,
+                   gone: Callable[[], str | None] | None = None) -> None:
+    """Wait up to ``timeout_s`` for a frame of the plant and one of the ECU; ``gone``
+    (polled every 0.1 s) says why a node can no longer come (a process that exited), which
+    ends the wait at once."""
     wanted = {contract["ClutchPosition"].frame_id: "the plant (ClutchPosition)",
               contract["ClutchECUStatus"].frame_id: "the ECU (ClutchECUStatus)"}
     seen: set[int] = set()
+
+    def missing() -> str:
+        return ", ".join(v for k, v in wanted.items() if k not in seen)
+
     deadline = time.monotonic() + timeout_s
     while seen != set(wanted) and time.monotonic() < deadline:
         msg = bus.recv(timeout=0.1)
         if msg is not None and msg.arbitration_id in wanted:
             seen.add(msg.arbitration_id)
+        why = None if gone is None or seen == set(wanted) else gone()
+        if why is not None:
+            raise RealTimeRunError(f"no frames from {missing()}: {why}")
     if seen != set(wanted):
-        missing = ", ".join(v for k, v in wanted.items() if k not in seen)
-        raise RealTimeRunError(f"no frames from {missing} within {timeout_s} s")
+        raise RealTimeRunError(f"no frames from {missing()} within {timeout_s} s")
 
 
 def run_realtime(scenario: Scenario, bus: can.BusABC, contract: BusContract,
                  wait_s: float = 15.0, realtime: bool = False,
-                 start: Callable[[], float] | None = None) -> RealTimeResult:
+                 start: Callable[[], float] | None = None,
+                 gone: Callable[[], str | None] | None = None) -> RealTimeResult:
     """Play the scenario on ``bus``; return the trace, the bus record and the figures.
 
     Without ``start`` the driver injects the faults it can produce itself. With it (the
@@ -72,7 +83,7 @@ def run_realtime(scenario: Scenario, bus: can.BusABC, contract: BusContract,
     nodes are up and returns the wall-clock time (time.time()) of the scenario's t = 0,
     which the driver waits for; it injects nothing itself.
     """
-    wait_for_nodes(bus, contract, wait_s)
+    wait_for_nodes(bus, contract, wait_s, gone)
     start_at = None
     injector: FaultInjector | None = None
     if start is None:

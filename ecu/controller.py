@@ -71,6 +71,14 @@ Choices the paper leaves open, and why:
   friction stopped it within 0.05 mm and the brake's air, still in flight, pushed it back
   through the band. The friction coast for the driving valve too failed more steps of
   worn and cold trucks: it drives a seal whose friction is not the nominal on for longer.)
+  For a target outside the precise area a brake is judged on the free coast x1 + ẏ·t:
+  after a long stroke chamber B, compressed by it to 2-2.5 bar, vents and pushes the
+  piston on at 20-40 mm/s with the supply closed, driven rather than slowed by its
+  friction, and judged against the friction the exhaust opened only once the piston stood
+  0.4 mm past the target (the paper's actuator overshot a 22 mm target by 0.83 mm). 0 ->
+  18, 20, 22 mm, 8 trucks of each of seeds 1-5 of the default fleet, settled within
+  0.3 s / 0.5 mm: 26, 5, 0 of 40 before, 36, 29, 16 after; campaign seed 1 (targets
+  0-15 mm) strict 8 -> 7 and relaxed 81 -> 82 failed of 2076 and 5924.
 * Detuning: a lightly damped or heavy actuator can fall into a limit cycle, supply and
   exhaust pulses alternating around the target at its mechanical period (~30 ms). Every
   ``detune_reversals`` reversals of the valve direction since the last new target multiply
@@ -380,13 +388,20 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
     # saves (with the brake for a piston moving away from the target judged like the
     # driving valve, 3 steps of tests/test_robustness.py failed so).
     coast = x1 + ydot * cc[ANTICIPATION]
-    coast_against_friction = coasting_position(c, cc, x1, ydot)
+    # where a brake is judged: for a target in the precise area against the piston's
+    # friction; for the others (the ends of long strokes) on the free coast, since there a
+    # piston that chamber B, compressed by the stroke and venting, pushes on is driven,
+    # not slowed by its friction (the module doc)
+    if cc[PRECISE_LO] <= target <= cc[PRECISE_HI]:
+        brake_coast = coasting_position(c, cc, x1, ydot)
+    else:
+        brake_coast = coast
     # moving down, supply brakes (and the friction coast is the higher of the two); moving
     # up, exhaust brakes (the friction coast is the lower)
     supply_band = hold_exit if ydot < -cc[REST_SPEED] else hold_enter
     exhaust_band = hold_exit if ydot > cc[REST_SPEED] else hold_enter
-    supply = supply and max(coast, coast_against_friction) < target - supply_band
-    exhaust = exhaust and min(coast, coast_against_friction) > target + exhaust_band
+    supply = supply and max(coast, brake_coast) < target - supply_band
+    exhaust = exhaust and min(coast, brake_coast) > target + exhaust_band
     # samples from the last pulse to this one (SINCE_PULSE counts those without a pulse)
     since = cs[SINCE_PULSE] + 1.0
     nudge_due = (since >= cc[NUDGE_SAMPLES]  # the last pulse has acted

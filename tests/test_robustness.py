@@ -202,3 +202,30 @@ def test_from_too_low_a_load_estimate_the_piston_still_reaches_its_targets(
     assert all(s.settle_s is not None for s in steps), steps
     assert steps[1].settle_s is not None and steps[1].settle_s < 0.6, steps[1]
     assert all(s.passed for s in steps[2:]), steps[2:]
+
+
+def test_a_piston_driven_on_past_the_end_of_a_long_stroke_is_braked_in_time() -> None:
+    """0 -> 20 mm: with the supply closed, chamber B (compressed by the stroke to 2-2.5 bar,
+    venting) pushes the piston on at 20-40 mm/s, driven rather than slowed by its friction;
+    braked only when it would pass the band even against its friction (as in the precise
+    area), the exhaust opened 0.4 mm past the target and the piston stood beyond the band
+    for 0.1-0.3 s. 8 trucks of each of the default fleet's campaign seeds 6-9 (not used to
+    choose the controller's settings): 5 of 32 settled within the relaxed 0.3 s / 0.5 mm
+    then, 23 of 32 with the brake judged on the free coast."""
+    from sim_bus.campaign import RunSpec, draw_run
+    from sim_bus.scenario import ReferencePoint
+    from sim_bus.spread import load_spread
+
+    spread = load_spread(None)
+    settled = []
+    for seed in (6, 7, 8, 9):
+        for index in range(8):
+            scenario = dataclasses.replace(
+                draw_run(RunSpec(seed, index, spread, None, False))[0], duration_s=0.8,
+                expect=(), faults=(),
+                reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 20.0)))
+            plant, ecu = scenario_parameters(scenario)
+            trace = run_cosimulation(scenario, plant, ecu).trace
+            step = judge_steps(scenario, trace["t_s"], trace["y_m"])[1]
+            settled.append(step.passed)
+    assert sum(settled) >= 18, f"{sum(settled)} of 32 settled within 0.3 s / 0.5 mm"

@@ -124,7 +124,12 @@ Choices the paper leaves open, and why:
   0 mm stop (``hold_tracks_back_pressure``), 1 ms pulses keep the net air force A_A·p_A -
   A_B·p̂_B where it was on entering HOLD, while chamber B, compressed (or expanded) by a long
   stroke, relaxes through its vent: without them the piston slid past the band on the
-  relaxing p_B and stuck there against a worn seal for hundreds of ms. For
+  relaxing p_B and stuck there against a worn seal for hundreds of ms. They follow p̂_B
+  only as far as it has relaxed towards P_0: a p̂_B moving away from P_0 again is the
+  piston's own motion, and a supply stuck open at a 21 mm hold, compressing B, got a
+  supply pulse that hid it from NOT_FOLLOWING on 3 of 16 trucks (16 of 16 flagged in
+  31-41 ms after); an exhaust stuck open at a 9 mm hold was flagged after 171/231 ms
+  (median/max of 16 trucks), now 31/51 ms. For
   targets outside ``precise_area_m`` (where the requirement is relaxed and one pulse moves
   the piston about as far as the fine band) the wider relaxed bands apply.
 """
@@ -191,11 +196,11 @@ PULSE_S, STUCK_LOAD_RATE = 18, 19
 N_SETTINGS = 20
 # ... and its memory (``cs``): the mode, whether there is a last target and its value, the
 # samples since the last pulse, the last valve direction (+1 supply, -1 exhaust), the
-# reversals since the last new target, and HOLD's A_B·p̂_B + A_0·P_0 at entry and the air its
-# pulses moved since
+# reversals since the last new target, and HOLD's A_B·p̂_B + A_0·P_0 at entry, the air its
+# pulses moved since, and how far towards ambient that back force has relaxed since
 MODE, HAS_TARGET, LAST_TARGET, SINCE_PULSE, LAST_DIRECTION, REVERSALS = range(6)
-HOLD_BACK_FORCE, HOLD_AIR = 6, 7
-N_MEMORY = 8
+HOLD_BACK_FORCE, HOLD_AIR, HOLD_RELAXED = 6, 7, 8
+N_MEMORY = 9
 # the modes as plain numbers for the compiled code
 _OFF, _HOLD, _W1, _W2 = int(Mode.OFF), int(Mode.HOLD), int(Mode.W1), int(Mode.W2)
 
@@ -303,7 +308,20 @@ def _hold(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, target: float, x1: floa
     # leaves behind it would have to be exhausted before a release
     off_zero = cc[RELAXED_HOLD_EXIT] < target
     if cc[HOLD_TRACKS] != 0.0 and not precise and off_zero:
-        due = kn.volume_a(c, x1) / c[kn.AREA_A] * (kn.back_force(c, p_b) - cs[HOLD_BACK_FORCE])
+        # B relaxes from its entry value towards ambient, and the tracking follows it only
+        # as far as it has come that way: a p̂_B going back (or past ambient) is the
+        # piston's own motion compressing or expanding chamber B, and to follow that would
+        # feed the motion (a supply stuck open at a hold drives the piston up and
+        # compresses B; the supply pulse that answered it restarted NOT_FOLLOWING's
+        # settling time, and on 3 of 16 trucks at 21 mm the monitor then saw the piston
+        # only at the end stop)
+        at_ambient = kn.back_force(c, c[kn.P_0])
+        entry, now = cs[HOLD_BACK_FORCE], kn.back_force(c, p_b)
+        if entry >= at_ambient:
+            cs[HOLD_RELAXED] = max(min(cs[HOLD_RELAXED], now), at_ambient)
+        else:
+            cs[HOLD_RELAXED] = min(max(cs[HOLD_RELAXED], now), at_ambient)
+        due = kn.volume_a(c, x1) / c[kn.AREA_A] * (cs[HOLD_RELAXED] - entry)
         pending = due - cs[HOLD_AIR]
         if pending < -cc[DEADBAND] * pulse_out * 2:
             exhaust = True
@@ -348,7 +366,7 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
     at_rest = abs(ydot) < cc[REST_SPEED]
     if error < hold_enter and at_rest:
         cs[MODE] = _HOLD
-        cs[HOLD_BACK_FORCE] = kn.back_force(c, p_b)
+        cs[HOLD_BACK_FORCE] = cs[HOLD_RELAXED] = kn.back_force(c, p_b)
         cs[HOLD_AIR] = 0.0
         # settled: whatever cycle detuned k has ended; the next disturbance starts afresh
         cs[REVERSALS] = 0.0

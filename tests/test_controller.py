@@ -277,6 +277,31 @@ def test_hold_keeps_the_net_air_force_while_chamber_b_relaxes(
     assert all(i <= 201 for i in pulses)  # p̂_B steady from sample 200: nothing more due
 
 
+def test_hold_follows_chamber_b_only_as_it_relaxes_towards_ambient(
+        params: ParameterSet) -> None:
+    """HOLD at 13 mm entered with p̂_B 20 kPa above P_0: it vents 10 kPa, is compressed back
+    up by 20 kPa (the piston's own motion, as when a supply stuck open drives it up), falls
+    to where it had vented to, then on to 10 kPa below P_0. Only the relaxation towards P_0
+    is tracked, 20 kPa in all: exhaust pulses worth that, none while p̂_B is above where it
+    had come to, and no supply pulse ever (once the tracking answered the compression with
+    supply, which restarted NOT_FOLLOWING's settling time)."""
+    ctl = SwitchedController(params)
+    held = state(13.0, 13.0)
+    ramp = [i / 100 for i in range(1, 101)]
+    p_b = ([P0 + 20e3] + [P0 + 20e3 - 10e3 * r for r in ramp]    # vents to +10 kPa
+           + [P0 + 10e3 + 20e3 * r for r in ramp]                # compressed to +30 kPa
+           + [P0 + 30e3 - 20e3 * r for r in ramp]                # back to +10 kPa
+           + [P0 + 10e3 - 20e3 * r for r in ramp] + [P0 - 10e3] * 20)  # to -10 kPa
+    outs = [ctl(dataclasses.replace(held, p_b_pa=pb)) for pb in p_b]
+    assert {o.mode for o in outs} == {Mode.HOLD}
+    assert not any(o.supply for o in outs)
+    pulses = [i for i, o in enumerate(outs) if o.exhaust]
+    assert not [i for i in pulses if 102 < i <= 301], pulses  # while above +10 kPa
+    due_j = (V_A0 + A_A * 13e-3) * params.actuator.area_b_m2 * 20e3 / A_A
+    pulse_j = ctl.exhaust_pulse_j(held.p_a_pa)
+    assert abs(len(pulses) * pulse_j - due_j) <= pulse_j
+
+
 def test_a_limit_cycle_detunes_the_gain_and_a_new_target_or_settling_restores_it(
         params: ParameterSet) -> None:
     """Reversals detune k; a new target restores it, and so does settling into HOLD (a

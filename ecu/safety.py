@@ -213,7 +213,14 @@ class NotFollowingMonitor:
     stroke that air could carry the piston to the stroke's end, and a supply stuck open
     during the stroke (100-160 mm/s in the shipped stuck-supply scenario) went unflagged to
     the end stop without this bound (an independent review: 0 of 88 such runs at 21 mm
-    flagged, all of them before the excuse).
+    flagged, all of them before the excuse). The bound holds for the filtered speed and for
+    the mean speed over the last ``coast_window_s`` (20 ms) of positions: a seal letting go
+    past a 23 mm target, chamber B venting behind the piston, jumps 0.4 mm at up to 54 mm/s
+    and sticks again, a few samples over the bound, and is then judged by the air (which
+    held it there); on the filtered speed alone 2 of 1440 healthy long-stroke runs of 240
+    trucks latched, both 0 -> 23 mm (2026-12-22). A stuck supply's run passes both; positions with their
+    times are not disturbed by lost frames (a run that restarted at each lost frame missed
+    8 of 16 supplies stuck at 21 mm with 30 % of the frames lost).
     """
 
     limits: SafetyParams
@@ -231,6 +238,8 @@ class NotFollowingMonitor:
     highest_m: float | None = None  # since the exhaust's air settled
     air_a_kg: float = 0.0           # m̂_A at the settling, less what left in falls
     theta_settled: np.ndarray | None = None  # θ̂ when the supply's air settled
+    coast_window_s: float = 0.02    # the coast bound holds for the mean speed over this
+    recent: deque[tuple[float, float]] = field(default_factory=deque)  # (t, y) of that span
 
     def gap(self, missing: int | None = None) -> None:
         """``missing`` samples were lost or rejected (None: none came for longer than the
@@ -275,6 +284,10 @@ class NotFollowingMonitor:
                 self.air_a_kg = min(self.air_a_kg, air_a_kg)
         self.highest_m = (None if not exhaust_settled else position_m if self.highest_m is None
                           else max(self.highest_m, position_m))
+        recent = self.recent
+        recent.append((t_s, position_m))
+        while len(recent) > 1 and t_s - recent[1][0] >= self.coast_window_s - 1e-9:
+            recent.popleft()  # keep one sample at least the window old
         if self.holdoff > 0:
             self.holdoff -= 1
             return False
@@ -298,7 +311,12 @@ class NotFollowingMonitor:
             travel = self.highest_m - position_m
         if self.count < self.samples_needed or travel < margin:
             return False
-        if falling or speed_m_s >= self.limits.not_following_coast_speed_m_s:
+        if falling:
+            return True
+        coast_bound = self.limits.not_following_coast_speed_m_s
+        t_then, y_then = recent[0]
+        if (speed_m_s >= coast_bound and t_s - t_then >= self.coast_window_s - 1e-9
+                and position_m - y_then >= coast_bound * (t_s - t_then)):
             return True  # rising faster than chamber A's own air carries the piston
         assert self.theta_settled is not None
         p_b = min(p_b_pa, self.physics.p.ambient_pressure_pa)

@@ -459,6 +459,8 @@ def rise_flagged_at_mm(params: ParameterSet, speed_m_s: float,
     monitor = NotFollowingMonitor(params.safety, 0.003, physics)
     monitor.commanded(0.0, supply=False, exhaust=False)
     t0 = 0.003 + params.safety.not_following_settle_s
+    for k in range(-20, 0):  # at rest at 4 mm while the supply's air settles
+        assert not monitor.check(t0 + k * T, 0.0, 0.004, m_hold, ambient, theta0)
     for k in range(int(0.003 / (speed_m_s * T)) + 1):
         y = 0.004 + k * speed_m_s * T
         share = min(1.0, k / 30)  # what the observer learns, over the first 30 ms
@@ -531,9 +533,44 @@ def test_the_air_that_left_in_a_fall_is_off_the_coast_excuse(params: ParameterSe
 def test_a_rise_faster_than_the_coast_bound_is_flagged_after_1_mm_of_travel(
         params: ParameterSet) -> None:
     """At 60 mm/s, above ``not_following_coast_speed_m_s``, the air of the settling does
-    not excuse the rise: it is flagged at 1 mm of travel since the settling, 5.0 mm."""
+    not excuse the rise: it is flagged at 1 mm of travel since the settling, 5.0 mm (where
+    the mean speed over the last 20 ms, from rest, reaches the bound too)."""
     flagged = rise_flagged_at_mm(params, 0.06)
     assert flagged is not None and 5.0 <= flagged <= 5.07
+
+
+def test_a_stick_slip_jump_over_the_coast_bound_is_judged_by_the_air(
+        params: ParameterSet) -> None:
+    """A seal letting go past a 23 mm target (chamber B venting behind the piston) jumps
+    0.4 mm at up to 54 mm/s and sticks again: over the coast bound for a few samples, not
+    for a run. The mean speed over 20 ms stays below the bound, so the air of the settling
+    judges it, and that air holds the piston far beyond (not flagged); the same jump kept
+    up for 20 ms is flagged. (Judged on the filtered speed alone, such a jump latched 2 of
+    1440 healthy long-stroke runs, both 0 -> 23 mm, 2026-12-22.)"""
+    from ecu.safety import NotFollowingMonitor
+
+    physics = EcuCore(params).observer.physics
+    theta0 = np.array(params.observer.theta0)
+    ambient = physics.p.ambient_pressure_pa
+    y0 = 0.023
+    m_far = 1.5 * physics.holding_pressure_a(y0, tuple(theta0)) * physics.volume_a(
+        y0) / physics.rt  # the air after a long stroke: it could carry the piston on
+    assert physics.rest_force_n(y0 + 0.002, m_far, ambient, theta0) > 0.0
+
+    def run(jump_samples: int) -> bool:
+        monitor = NotFollowingMonitor(params.safety, 0.003, physics)
+        monitor.commanded(0.0, supply=False, exhaust=False)
+        t, y = 0.003 + params.safety.not_following_settle_s, y0
+        assert not monitor.check(t, 0.0, y, m_far, ambient, theta0)
+        flagged = False
+        for k in range(90):  # creep at 25 mm/s for 1.1 mm, the jump at 54 mm/s, creep again
+            speed = 0.054 if 45 <= k < 45 + jump_samples else 0.025
+            t, y = t + T, y + speed * T
+            flagged = flagged or monitor.check(t, speed, y, m_far, ambient, theta0)
+        return flagged
+
+    assert not run(8)
+    assert run(25)
 
 
 @pytest.mark.parametrize(("missing", "waits"), [(1, 2), (2, 4), (4, 8), (5, 10), (40, 10),

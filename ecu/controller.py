@@ -355,7 +355,8 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         cs[REVERSALS] = 0.0
         cs[LAST_DIRECTION] = 0.0
     error = abs(x1 - target)
-    if cc[PRECISE_LO] <= target <= cc[PRECISE_HI]:
+    precise = cc[PRECISE_LO] <= target <= cc[PRECISE_HI]
+    if precise:
         hold_enter, hold_exit = cc[HOLD_ENTER], cc[HOLD_EXIT]
     else:
         hold_enter, hold_exit = cc[RELAXED_HOLD_ENTER], cc[RELAXED_HOLD_EXIT]
@@ -410,7 +411,7 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
     # friction; for the others (the ends of long strokes) on the free coast, since there a
     # piston that chamber B, compressed by the stroke and venting, pushes on is driven,
     # not slowed by its friction (the module doc)
-    if cc[PRECISE_LO] <= target <= cc[PRECISE_HI]:
+    if precise:
         brake_coast = coasting_position(c, cc, x1, ydot)
     else:
         brake_coast = coast

@@ -218,9 +218,9 @@ class NotFollowingMonitor:
     past a 23 mm target, chamber B venting behind the piston, jumps 0.4 mm at up to 54 mm/s
     and sticks again, a few samples over the bound, and is then judged by the air (which
     held it there); on the filtered speed alone 2 of 1440 healthy long-stroke runs of 240
-    trucks latched, both 0 -> 23 mm (2026-12-22). A stuck supply's run passes both; positions with their
-    times are not disturbed by lost frames (a run that restarted at each lost frame missed
-    8 of 16 supplies stuck at 21 mm with 30 % of the frames lost).
+    trucks latched, both 0 -> 23 mm (2026-12-22). A stuck supply's run passes both;
+    positions with their times are not disturbed by lost frames (a run that restarted at
+    each lost frame missed 8 of 16 supplies stuck at 21 mm with 30 % of the frames lost).
     """
 
     limits: SafetyParams

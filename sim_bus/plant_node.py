@@ -149,13 +149,14 @@ class PlantNode:
         if self._valve_monitor.update(int(values["AliveCounter"]), t_s, self.period_s) < 0:
             self.stale_frames += 1
             return []
-        if now_s is not None and now_s != t_s:
+        now = t_s if now_s is None else now_s
+        if now != t_s:
             # handled late (this node was stalled): the plant has run on to now, and the
             # samples of the deadlines it missed, sent now, read it as it is now
-            self.advance_to(now_s)
+            self.advance_to(now)
         # the command from the tick it is handled at; the plant integrates up to it (and on,
         # with the valves as the delay line makes them) at its next tick or event
-        tick = max(self.tick_of(t_s if now_s is None else now_s), self.plant.tick)
+        tick = max(self.tick_of(now), self.plant.tick)
         self.plant.set_inputs(bool(values["SupplyValve"]), bool(values["ExhaustValve"]), tick)
         self.valve_frames += 1
         self.last_command_t = t_s

@@ -56,19 +56,20 @@ def wait_for_nodes(bus: can.BusABC, contract: BusContract, timeout_s: float,
     wanted = {contract["ClutchPosition"].frame_id: "the plant (ClutchPosition)",
               contract["ClutchECUStatus"].frame_id: "the ECU (ClutchECUStatus)"}
     seen: set[int] = set()
+    all_ids = set(wanted)
 
     def missing() -> str:
         return ", ".join(v for k, v in wanted.items() if k not in seen)
 
     deadline = time.monotonic() + timeout_s
-    while seen != set(wanted) and time.monotonic() < deadline:
+    while seen != all_ids and time.monotonic() < deadline:
         msg = bus.recv(timeout=0.1)
         if msg is not None and msg.arbitration_id in wanted:
             seen.add(msg.arbitration_id)
-        why = None if gone is None or seen == set(wanted) else gone()
+        why = None if gone is None or seen == all_ids else gone()
         if why is not None:
             raise RealTimeRunError(f"no frames from {missing()}: {why}")
-    if seen != set(wanted):
+    if seen != all_ids:
         raise RealTimeRunError(f"no frames from {missing()} within {timeout_s} s")
 
 

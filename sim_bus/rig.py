@@ -201,7 +201,10 @@ class ClutchRig:
         hi = next(s.maximum for s in limit if s.name == "TargetPosition")
         if not (isinstance(position_mm, int | float) and 0.0 <= position_mm <= hi):
             raise RigError(f"request({position_mm!r}): TargetPosition carries 0..{hi} mm")
-        t = round(self._next_request_time(), 9)
+        # the driver's first request (t = 0) carries the rig's initial Enable = 0: a request
+        # made before it went out takes effect from the next one, so that an enabled first
+        # request is an Enable 0 -> 1 edge and arms the ECU
+        t = max(round(self._next_request_time(), 9), self.request_period_s)
         point = ReferencePoint(t_s=t, position_mm=float(position_mm), enable=bool(enable))
         if self.points and self.points[-1].t_s >= t - 1e-9:
             self.points[-1] = replace(point, t_s=self.points[-1].t_s)

@@ -34,6 +34,19 @@ def test_virtual_rig_arms_on_the_edge_and_meets_the_requirement_in_the_area() ->
         assert all(s["passed"] for s in report["steps"] if s["judged"]), report["steps"]
 
 
+def test_an_enabled_first_request_of_a_fresh_rig_is_the_arming_edge() -> None:
+    """The driver's first request carries Enable = 0 even when the test's first call is an
+    enabled request (it takes effect from the next request), so the ECU sees the edge."""
+    with ClutchRig.virtual(seed=2) as rig:
+        t = rig.request(4.5)
+        assert t == pytest.approx(rig.request_period_s)
+        rig.run_for(0.3)
+        assert rig.status()["Mode"] in (1, 2, 3), rig.status()
+        assert abs(rig.position_mm() - 4.5) < 0.2
+        enables = [int(v["Enable"]) for _, v in rig.frames("PositionRequest")]
+        assert enables[0] == 0 and all(enables[1:])
+
+
 @pytest.mark.clutch_rig(observer_initial=OBSERVER_PERTURBED)
 def test_a_lost_position_closes_the_valves_and_reports_the_timeout(clutch_rig: ClutchRig) -> None:
     rig = clutch_rig

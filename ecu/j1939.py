@@ -45,7 +45,7 @@ from dataclasses import dataclass, field, fields
 from enum import Enum
 
 from ecu.contract import NAME_SIGNALS, BusContract, Frame, FrameError, MessageCodec
-from ecu.runner import Node
+from ecu.runner import Node, NodeHalt
 
 log = logging.getLogger("ecu.j1939")
 
@@ -732,6 +732,8 @@ class J1939Node:
                  now_s: float | None = None) -> list[Frame]:
         try:
             return self._on_frame(frame_id, data, t_s, now_s)
+        except NodeHalt:  # the node's model failed: the end of the run, not of a frame
+            raise
         except Exception:  # never the end of the node: this frame is lost, logged
             self.counters.internal_errors += 1
             log.exception("J1939 layer: error on frame 0x%08X %s", frame_id, data.hex())
@@ -799,6 +801,8 @@ class J1939Node:
     def on_tick(self, t_s: float) -> list[Frame]:
         try:
             return self._on_tick(t_s)
+        except NodeHalt:
+            raise
         except Exception:
             self.counters.internal_errors += 1
             log.exception("J1939 layer: error on the tick at %.6f s", t_s)
@@ -814,6 +818,8 @@ class J1939Node:
     def on_stop(self, t_s: float) -> list[Frame]:
         try:
             return self._outgoing(self.inner.on_stop(t_s), t_s)
+        except NodeHalt:
+            raise
         except Exception:
             self.counters.internal_errors += 1
             log.exception("J1939 layer: error at stop")

@@ -312,8 +312,9 @@ class LoadEffect:
     """The clutch spring of the emulated actuator."""
 
     table: tuple[tuple[float, ...], ...] = field(default=(), metadata={
-        "doc": "[[position_mm, force_n], ...] with increasing positions, interpolated linearly "
-        "(held flat beyond the ends); empty = the load section's phi(y)^T theta"})
+        "doc": "[[position_mm, force_n], ...] with increasing positions and forces >= 0 (the "
+        "spring pushes the piston back), interpolated linearly (held flat beyond the ends); "
+        "empty = the load section's phi(y)^T theta"})
 
 
 @dataclass(frozen=True)
@@ -463,6 +464,10 @@ def _check_consistency(p: ParameterSet) -> None:
             if i and point[0] <= table[i - 1][0]:
                 raise ParameterError(src, f"effects.load.table[{i}]",
                                      f"position {point[0]} mm does not increase")
+            if not point[1] >= 0.0:  # NaN too
+                raise ParameterError(src, f"effects.load.table[{i}]",
+                                     f"force {point[1]} N is negative: the clutch spring "
+                                     f"pushes the piston back (force >= 0)")
 
 
 def _type_name(value: object) -> str:

@@ -58,6 +58,14 @@ class Node(Protocol):
     def on_stop(self, t_s: float) -> list[Frame]: ...
 
 
+class NodeHalt(Exception):
+    """A failure of a node's own model that no layer may survive for it: the emulated plant
+    left its physical domain (``sim_bus.plant.PlantDivergedError``). The J1939 layer, which
+    otherwise loses the frame and serves on, lets it through, so that it ends the run in
+    virtual time and the process on the wall clock, with its message; the ECU node never
+    raises it (nothing ends the ECU)."""
+
+
 SAMPLE_ID_MASK = 0x03FFFFFF  # a 29-bit identifier without its 3 priority bits
 
 

@@ -55,6 +55,7 @@ from mypy_extensions import mypyc_attr
 from ecu import kernels
 from ecu.params import ParameterSet
 from ecu.physics import orifice_coefficients
+from ecu.runner import NodeHalt
 from ecu.valves import Snapshot as ValveSnapshot
 from ecu.valves import ValveDelayLine, ValveQueue
 from sim_bus import plant_kernels as pk
@@ -109,8 +110,9 @@ def load_table(params: ParameterSet) -> tuple[np.ndarray, np.ndarray]:
 
 
 @mypyc_attr(native_class=False)  # mypyc compiles no subclass of RuntimeError (ecu.native)
-class PlantDivergedError(RuntimeError):
-    """A plant state left its physical domain; the message names the state and the time."""
+class PlantDivergedError(NodeHalt, RuntimeError):
+    """A plant state left its physical domain; the message names the state and the time.
+    A ``NodeHalt``: it ends the run (the J1939 layer does not swallow it)."""
 
 
 @mypyc_attr(native_class=False)

@@ -137,6 +137,23 @@ def test_a_fault_the_ecu_latches_fails_a_run_that_injects_none() -> None:
                         )["ecu_faults"]["unexpected"] == []
 
 
+def test_a_plant_that_leaves_its_domain_ends_the_run_with_the_state_named(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """A diverged plant model is the end of the run (``sim_bus run`` exits 3 with one line),
+    not a frame the actuator's J1939 layer loses and logs every sample from then on."""
+    from sim_bus import plant_kernels as pk
+    from sim_bus.plant import PlantDivergedError
+
+    scenario = load_scenario(SCENARIOS / "fig3-nominal.yaml")
+    sim = CoSimulation(scenario, *scenario_parameters(scenario))
+    sim.run_until(0.2)
+    sim.plant.x[pk.P_A] = -1.0e5  # what a load table pulling the piston out did at rest
+    with pytest.raises(PlantDivergedError, match="p_A"):
+        sim.run_until(0.3)
+    assert sim.plant_j1939.counters.internal_errors == 0
+    assert "J1939 layer" not in caplog.text
+
+
 def test_simulated_bus_arbitrates_by_id_and_occupies_bit_time() -> None:
     bus = SimulatedBus(500_000)
     bus.queue("a", 0x1CFF1521, bytes(8))

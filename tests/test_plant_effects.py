@@ -194,6 +194,7 @@ def test_sensor_resolution_and_drift() -> None:
     ({"air": {"polytropic_exponent": 1.6}}, "effects.air.polytropic_exponent"),
     ({"load": {"table": [[0, 0], [5, 100], [4, 200]]}}, "effects.load.table[2]"),
     ({"load": {"table": [[0, 0, 1], [5, 100]]}}, "effects.load.table[0]"),
+    ({"load": {"table": [[0, -5000], [25, -3000]]}}, "effects.load.table[0]"),
     ({"valves": {"lag_s": 0.001}}, "effects.valves.lag_s"),
 ])
 def test_a_bad_effect_names_its_key(effects: dict[str, Any], key: str) -> None:

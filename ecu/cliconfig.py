@@ -103,7 +103,7 @@ def config_argv(parser: argparse.ArgumentParser, argv: Sequence[str],
     front: list[str] = []
     if path:
         try:
-            data = yaml_load(Path(path).read_text())
+            data = yaml_load(Path(path).read_text(), str(path))
         except OSError as exc:
             raise ParameterError(str(path), "", f"cannot read the configuration: {exc}") from exc
         except yaml.YAMLError as exc:

@@ -600,12 +600,35 @@ def flatten_overrides(mapping: Mapping[str, Any], prefix: str = "") -> list[tupl
     return items
 
 
-class _Yaml12FloatLoader(yaml.SafeLoader):
+class _UniqueKeys:
+    """A mapping that gives a key twice is an error naming the key and both lines (PyYAML
+    keeps the last silently: a second ``faults:`` block replaced the first)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> Any:
+        first: dict[Any, yaml.Mark] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # << merges may repeat keys
+                continue
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[attr-defined]
+            try:
+                seen = first.get(key)
+            except TypeError:  # an unhashable key: the constructor's own error follows
+                continue
+            if seen is not None:
+                raise yaml.constructor.ConstructorError(
+                    "while constructing a mapping", node.start_mark,
+                    f"found the key {key!r} twice (first on line {seen.line + 1})",
+                    key_node.start_mark)
+            first[key] = key_node.start_mark
+        return super().construct_mapping(node, deep)  # type: ignore[misc]
+
+
+class _Yaml12FloatLoader(_UniqueKeys, yaml.SafeLoader):
     """SafeLoader that also reads ``5e6`` / ``1.0e-4`` as floats (YAML 1.2; PyYAML's 1.1
-    resolver would read them as strings)."""
+    resolver would read them as strings), and refuses a key given twice in a mapping."""
 
 
-class _FastYaml12FloatLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # type: ignore[misc]
+class _FastYaml12FloatLoader(_UniqueKeys, getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # type: ignore[misc]
     """The same with libyaml's parser where PyYAML has it (its wheels do): the same
     documents, ~5x faster (a fleet spread's check loads the parameter file 62 times: 0.7 s
     with the pure-Python parser, 0.15 s with this one)."""
@@ -624,14 +647,21 @@ for _loader in (_Yaml12FloatLoader, _FastYaml12FloatLoader):
                                   list("-+0123456789."))
 
 
-def yaml_load(text: str) -> Any:
-    """Parse YAML text (safe, YAML 1.2 floats). Text that libyaml refuses is parsed again
-    by the pure-Python parser, whose error names the place better (the line shown, the
-    character where the problem is)."""
+def yaml_load(text: str, name: str | None = None) -> Any:
+    """Parse YAML text (safe, YAML 1.2 floats, no key twice in a mapping). Text that libyaml
+    refuses is parsed again by the pure-Python parser, whose error names the place better
+    (the line shown, the character where the problem is); ``name`` (a file's) is the name
+    the error's marks give instead of ``<unicode string>``."""
     try:
         return yaml.load(text, Loader=_FastYaml12FloatLoader)
     except yaml.YAMLError:
-        return yaml.load(text, Loader=_Yaml12FloatLoader)
+        try:
+            return yaml.load(text, Loader=_Yaml12FloatLoader)
+        except yaml.MarkedYAMLError as exc:
+            for mark in (exc.context_mark, exc.problem_mark):
+                if mark is not None and name is not None:
+                    mark.name = name
+            raise
 
 
 def read_yaml(path: Path | str) -> Any:
@@ -642,7 +672,7 @@ def read_yaml(path: Path | str) -> Any:
     except OSError as exc:
         raise ParameterError(str(path), "<file>", f"cannot read: {exc.strerror}") from exc
     try:
-        return yaml_load(text)
+        return yaml_load(text, str(path))
     except yaml.YAMLError as exc:
         raise ParameterError(str(path), "<file>", f"invalid YAML: {exc}") from exc
 

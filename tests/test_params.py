@@ -7,7 +7,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from ecu.params import DEFAULT_PARAMETER_FILE, ParameterError, load_parameters, parse_override
+from ecu.params import (
+    DEFAULT_PARAMETER_FILE,
+    ParameterError,
+    load_parameters,
+    parse_override,
+    read_yaml,
+)
 
 
 def write_variant(tmp_path: Path, edit) -> Path:  # type: ignore[no-untyped-def]
@@ -79,6 +85,19 @@ def test_yaml_syntax_error_and_missing_file_are_named(tmp_path: Path) -> None:
         load_parameters(path)
     with pytest.raises(ParameterError, match="cannot read"):
         load_parameters(tmp_path / "nope.yaml")
+
+
+def test_a_key_given_twice_is_an_error_naming_the_key_and_both_lines(tmp_path: Path) -> None:
+    """PyYAML keeps the last of two equal keys silently (a second ``faults:`` block of a
+    scenario replaced the first); a file here names the key, the lines and the file."""
+    path = tmp_path / "twice.yaml"
+    path.write_text("actuator:\n  mass_kg: 1.2\n  mass_kg: 2.0\n")
+    with pytest.raises(ParameterError, match=r"found the key 'mass_kg' twice \(first on line 2\)"
+                       ) as err:
+        load_parameters(path)
+    assert f'in "{path}", line 3' in str(err.value)
+    path.write_text("a: 1\nb: &m {x: 1}\nc:\n  <<: *m\n  x: 2\n")  # a merge is no repeat
+    assert read_yaml(path) == {"a": 1, "b": {"x": 1}, "c": {"x": 2}}
 
 
 def test_overrides_apply_and_are_validated() -> None:

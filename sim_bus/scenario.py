@@ -88,6 +88,7 @@ from ecu.params import (
     load_parameters,
     read_yaml,
 )
+from sim_bus.plant import PLANT_SECTIONS
 
 
 @dataclass(frozen=True)
@@ -397,11 +398,17 @@ def scenario_parameters(scenario: Scenario, params_file: Path | str | None = Non
                         ) -> tuple[ParameterSet, ParameterSet]:
     """(plant parameters, ECU parameters): the parameter file with the scenario's overrides.
     The ECU's design model has no plant effects: an ``ecu:`` override of ``effects`` is
-    refused."""
+    refused; the plant reads no observer, controller or safety settings: a ``plant:``
+    override of them is refused (``sim_bus.plant.PLANT_SECTIONS``)."""
     for key, _ in flatten_overrides(scenario.ecu):
         if key == "effects" or key.startswith("effects."):
             raise ParameterError(scenario.source, f"ecu.{key}", "the ECU's design model has no "
                                  "plant effects (set them under plant:)")
+    for key, _ in flatten_overrides(scenario.plant):
+        if key.split(".")[0] not in PLANT_SECTIONS:
+            raise ParameterError(scenario.source, f"plant.{key}", (
+                f"the emulated actuator has no {key.split('.')[0]} settings (it reads "
+                f"{', '.join(PLANT_SECTIONS)}): set the ECU's under ecu:"))
     plant = load_parameters(params_file, scenario.plant, f"{scenario.source}: plant")
     ecu = load_parameters(params_file, scenario.ecu, f"{scenario.source}: ecu")
     from ecu.contract import load_contract

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from ecu.params import ParameterError, ParameterSet, load_parameters, read_yaml
+from sim_bus.plant import PLANT_SECTIONS
 
 DEFAULT_SPREAD_FILE = Path(str(files("sim_bus") / "data" / "fleet.yaml"))
 _FORMS = ("uniform", "choice", "scale", "times")
@@ -154,6 +155,11 @@ def _mapping_items(data: Any, where: str, source: str) -> tuple[tuple[str, Any],
     if not isinstance(data, dict):
         raise ParameterError(source, where, "expected a mapping of dotted parameter keys")
     for key, spec in data.items():
+        section = str(key).split(".")[0]
+        if section not in PLANT_SECTIONS:  # the ECU's own settings are not the truck's
+            raise ParameterError(source, f"{where}.{key}", (
+                f"a spread draws the truck, which has no {section} settings (it reads "
+                f"{', '.join(PLANT_SECTIONS)})"))
         _check_spec(spec, f"{where}.{key}", source)
     return tuple(data.items())
 

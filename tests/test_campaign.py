@@ -68,6 +68,10 @@ def test_the_default_fleet_draws_every_class_and_every_effect() -> None:
     ("classes: {a: {weight: 0, draw: {}}}", "classes.a.weight"),
     ("classes: {a: {draw: {actuator.mass_kg: -3}}}", "actuator.mass_kg"),
     ("clases: {}", "clases"),
+    # the ECU's settings are not the truck's: a campaign listed them among the causes
+    ("classes: {a: {draw: {observer.theta0: [5, 9]}}}", "classes.a.draw.observer.theta0"),
+    ("common: {safety.watchdog_s: {uniform: [0.003, 0.5]}}\nclasses: {a: {draw: {}}}",
+     "common.safety.watchdog_s"),
 ])
 def test_a_bad_spread_file_names_the_file_and_the_key(tmp_path: Path, text: str, key: str) -> None:
     path = tmp_path / "fleet.yaml"

@@ -106,6 +106,11 @@ def test_bad_plant_override_names_the_scenario(tmp_path: Path) -> None:
     path = write(tmp_path, GOOD + "plant: {actuator: {coulomb_friction_n: -3}}\n")
     with pytest.raises(ParameterError, match=rf"{path}: plant: actuator.coulomb_friction_n: -3.0 N"):
         scenario_parameters(load_scenario(path))
+    # the ECU's own settings under plant: would do nothing; refused, pointing to ecu:
+    path = write(tmp_path, GOOD + "plant: {safety: {watchdog_s: 0.5}}\n")
+    with pytest.raises(ParameterError, match=rf"{path}: plant.safety.watchdog_s: the emulated "
+                                             r"actuator has no safety settings .* under ecu:"):
+        scenario_parameters(load_scenario(path))
     path = write(tmp_path, GOOD.replace("position_mm: 5.0", "position_mm: 24.0"))
     with pytest.raises(ParameterError, match=r"reference\[1\].position_mm: 24.0 mm is beyond "
                                              r"the plant stroke \(20.0 mm\)"):

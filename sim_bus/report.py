@@ -88,10 +88,15 @@ def judge_steps(scenario: Scenario, t: np.ndarray, y_m: np.ndarray) -> list[Step
     previous = scenario.initial_position_mm
     points = scenario.reference
     faults = scenario.fault_windows()
+    followed = True  # the ECU was asked to control to the previous point
     for i, point in enumerate(points):
         t_end = points[i + 1].t_s if i + 1 < len(points) else scenario.duration_s
         # auto / rearm: the driver's first request is the Enable = 0 of the edge
         armed = scenario.arm != "manual" or _edge_before(points, i)
+        if not followed and len(t):  # nothing moved the piston there: it starts where it is
+            at = min(int(np.searchsorted(t, point.t_s - 1e-9)), len(t) - 1)
+            previous = round(float(y_m[at]) * 1e3, 2)
+        followed = point.enable and armed
         in_area = lo <= previous <= hi and lo <= point.position_mm <= hi
         limit, band = ((req.settle_s, req.band_mm) if in_area
                        else (req.relaxed_settle_s, req.relaxed_band_mm))

@@ -192,3 +192,23 @@ def test_the_plot_has_the_papers_panels_and_none_empty_in_a_real_time_run(tmp_pa
     assert write_plot(scenario, real_time, tmp_path / "r.png") == [
         "position", "pressure", "valves", "adaptation"]
     assert (tmp_path / "r.png").stat().st_size > 20_000
+
+
+def test_a_step_after_a_point_the_ecu_was_not_asked_to_follow_starts_where_the_piston_is(
+        tmp_path: Path) -> None:
+    """4 mm requested with Enable = 0, then 5 mm enabled: the piston never left 0 mm, so the
+    5 mm step is a stroke from 0 into the area (the relaxed limit), not a 4 -> 5 mm step of
+    the area judged strictly."""
+    from sim_bus.cosim import run_cosimulation
+    from sim_bus.report import judge_steps
+
+    path = write(tmp_path, "name: t\nduration_s: 0.9\nseed: 3\nreference:\n"
+                 "  - {t_s: 0.0, position_mm: 0.0}\n"
+                 "  - {t_s: 0.1, position_mm: 4.0, enable: false}\n"
+                 "  - {t_s: 0.5, position_mm: 5.0}\n")
+    scenario = load_scenario(path)
+    trace = run_cosimulation(scenario, *scenario_parameters(scenario)).trace
+    steps = judge_steps(scenario, trace["t_s"], trace["y_m"])
+    assert steps[1].not_judged == "requested with enable false"
+    assert abs(steps[2].from_mm) < 0.05 and not steps[2].in_area
+    assert steps[2].judged and steps[2].passed, steps[2]

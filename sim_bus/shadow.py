@@ -52,8 +52,9 @@ def read_log(path: Path | str) -> list[can.Message]:
     """Every data frame of a log, in time order (the file's order among equal stamps)."""
     try:
         messages = [m for m in can.LogReader(str(path)) if not m.is_error_frame]
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot read the log: {exc}") from exc
+    except Exception as exc:  # python-can's parsers of a damaged file raise what they meet
+        # (OSError, ValueError, struct.error, zlib.error, BLFParseError, ...): all the file's
+        raise ValueError(f"{path}: cannot read the log: {type(exc).__name__}: {exc}") from exc
     if not messages:
         raise ValueError(f"{path}: no CAN frames in the log")
     return sorted(messages, key=lambda m: m.timestamp)

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ecu.contract import frame_time_s
 from sim_bus.buslog import write_log
 from sim_bus.cosim import run_cosimulation
 from sim_bus.scenario import load_scenario, scenario_parameters
@@ -74,6 +75,12 @@ def test_the_cli_writes_report_and_plot_and_says_what_is_wrong_with_a_bad_log(
     bad = subprocess.run([sys.executable, "-m", "sim_bus", "shadow", str(empty)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "empty.log: no CAN frames in the log" in bad.stderr
+    damaged = tmp_path / "damaged.blf"  # python-can's BLF parser raised struct.error
+    damaged.write_bytes(b"x\n")
+    bad = subprocess.run([sys.executable, "-m", "sim_bus", "shadow", str(damaged)],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "damaged.blf: cannot read the log: " in bad.stderr
+    assert "Traceback" not in bad.stderr
 
 
 def test_a_stalled_ecu_is_replayed_exactly_up_to_its_stall_and_closely_after(
@@ -91,16 +98,19 @@ def test_a_stalled_ecu_is_replayed_exactly_up_to_its_stall_and_closely_after(
     assert report["agreement_pct"] is not None and report["agreement_pct"] >= 95.0
 
 
-def test_a_log_with_relative_stamps_replays_closely(tmp_path: Path) -> None:
-    """python-can's ASC writer stamps frames relative to the first one: the stamps' phase
-    within the 0.1 ms integration step is lost, so the replay is close, not exact."""
+def test_an_asc_log_replays_exactly(tmp_path: Path) -> None:
+    """python-can's ASC writer stamps frames relative to its first event: with the time
+    origin written as an event of its own (virtual time's 0), the stamps keep their phase
+    within the 0.1 ms integration step and the replay is exact, as from a candump log."""
     path, _ = recorded(tmp_path, "fig3-perturbed", ".asc")
+    messages = read_log(path)
+    assert abs(messages[0].timestamp - frame_time_s(8, 500_000)) < 2e-6  # not 0: the origin
     scenario = load_scenario(ROOT / "scenarios" / "fig3-perturbed.yaml")
     _, ecu = scenario_parameters(scenario)
     init = scenario.observer_initial
     assert init is not None
-    report = shadow(read_log(path), ecu, init.theta, init.D)
-    assert report["compared"] >= 1890 and report["agreement_pct"] >= 99.0
+    report = shadow(messages, ecu, init.theta, init.D)
+    assert report["compared"] >= 1890 and report["agreement_pct"] == 100.0
 
 
 def test_a_log_without_position_frames_compares_nothing_and_fails_the_gate(

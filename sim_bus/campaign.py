@@ -7,8 +7,9 @@ for any n, so a run does not depend on the campaign's size, the executor or the 
 * the truck: a class of the spread file and its parameters and structural effects
   (``--spread FILE``, default ``sim_bus/data/fleet.yaml``; format in ``sim_bus.spread``);
 * the sequence: 8 requests on the driver's 10 ms request grid, each held 0.4-0.6 s (longer
-  than the relaxed settle time): half inside the 3-6 mm area, some anywhere in 0-15 mm, some
-  engaged; the resting start (t = 0, 0 -> 0 mm) is not counted;
+  than the relaxed settle time): half inside the 3-6 mm area, some anywhere in 0-15 mm (or
+  to 1 mm short of a shorter stroke, the truck's or the ECU's), some engaged; the resting
+  start (t = 0, 0 -> 0 mm) is not counted;
 * the observer's start: the file's θ0, D0 or (half the runs) the perturbed θ0 = [5, 9],
   D0 = 4500 of the paper's Fig. 5-6;
 * the seed of the plant's sensor noise and valve jitter.
@@ -45,7 +46,13 @@ import numpy as np
 from ecu.params import ParameterError, load_parameters
 from sim_bus.cosim import run_cosimulation
 from sim_bus.report import judge_steps
-from sim_bus.scenario import ObserverInitial, ReferencePoint, Scenario, scenario_parameters
+from sim_bus.scenario import (
+    ObserverInitial,
+    ReferencePoint,
+    Requirement,
+    Scenario,
+    scenario_parameters,
+)
 from sim_bus.spread import Spread, design_model_overrides, load_spread
 
 PERTURBED = ObserverInitial(theta=(5.0, 9.0), D=4500.0)
@@ -63,20 +70,37 @@ class RunSpec:
     calibrated: bool
 
 
+#: the area of the strict requirement (the scenarios' default), where half the targets lie
+AREA_MM = Requirement().area_mm
+#: the farthest target of a run's sequence [mm], on a stroke long enough
+FARTHEST_TARGET_MM = 15.0
+#: how far short of the end of the stroke a target stays [mm]
+STROKE_MARGIN_MM = 1.0
+
+
+def farthest_target_mm(stroke_m: float) -> float:
+    """The farthest target a run asks for [mm]: 15 mm, or 1 mm short of ``stroke_m`` [m]
+    (the shorter of the truck's and the ECU's strokes) where that is less."""
+    return min(FARTHEST_TARGET_MM, round(stroke_m * 1e3 - STROKE_MARGIN_MM, 1))
+
+
 def draw_run(spec: RunSpec) -> tuple[Scenario, str, dict[str, Any]]:
     """(scenario, truck class, drawn parameters) of one run; the scenario's ``plant`` carries
     the truck, its ``ecu`` the same parameters only when calibrated."""
     rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(spec.index,)))
     plant_seed = int(rng.integers(2**31))
-    truck, drawn = spec.spread.draw(rng, load_parameters(spec.params_file))
+    nominal = load_parameters(spec.params_file)
+    truck, drawn = spec.spread.draw(rng, nominal)
+    far = farthest_target_mm(min(nominal.actuator.stroke_m,
+                                 float(drawn.get("actuator.stroke_m", nominal.actuator.stroke_m))))
     reference = [ReferencePoint(0.0, 0.0)]
     t, position = 0.1, 0.0
     for _ in range(8):
         kind = rng.random()
-        target = (round(float(rng.uniform(3.0, 6.0)), 1) if kind < 0.5 else
-                  round(float(rng.uniform(0.0, 15.0)), 1) if kind < 0.8 else 0.0)
-        if abs(target - position) < 0.3:  # not a step: 0.5 mm on, inside the stroke's 0-15
-            target = round(position + 0.5 if position <= 14.5 else position - 0.5, 1)
+        target = (round(float(rng.uniform(AREA_MM[0], AREA_MM[1])), 1) if kind < 0.5 else
+                  round(float(rng.uniform(0.0, far)), 1) if kind < 0.8 else 0.0)
+        if abs(target - position) < 0.3:  # not a step: 0.5 mm on, inside 0 .. far
+            target = round(position + 0.5 if position <= far - 0.5 else position - 0.5, 1)
         reference.append(ReferencePoint(round(t, 2), target))  # the 10 ms request grid
         position = target
         t += float(rng.uniform(0.4, 0.6))
@@ -217,6 +241,12 @@ def run_campaign(runs: int, seed: int, spread_file: str | Path | None = None,
         raise ValueError("--scheduler is for --executor dask, whose workers are the "
                          "scheduler's (leave out --workers)")
     spread = load_spread(spread_file, params_file)
+    stroke_m = load_parameters(params_file).actuator.stroke_m
+    if farthest_target_mm(stroke_m) < AREA_MM[1]:
+        raise ParameterError(params_file or "<the packaged parameter file>", "actuator.stroke_m",
+                             f"{stroke_m * 1e3:g} mm: the campaign's sequences need the "
+                             f"{AREA_MM[0]:g}-{AREA_MM[1]:g} mm area and "
+                             f"{STROKE_MARGIN_MM:g} mm beyond it")
     specs = [RunSpec(seed, i, spread, params_file, calibrated) for i in range(runs)]
     if executor == "local":
         source = _local_results(specs, workers)

@@ -36,6 +36,28 @@ def test_a_run_is_drawn_from_its_own_seed_whatever_the_campaign_size() -> None:
     assert all(abs(t * 100 - round(t * 100)) < 1e-9 for t in times)  # the 10 ms request grid
 
 
+def test_the_targets_stay_on_a_shorter_stroke_than_15_mm(tmp_path: Path) -> None:
+    """On a 10 mm stroke the targets outside the area reach 9 mm at most (they were drawn
+    in 0-15 mm whatever the stroke, and a run failed naming the spread file); the default
+    25 mm stroke keeps 0-15 mm; a stroke with no room for the area is refused up front."""
+    from ecu.params import DEFAULT_PARAMETER_FILE
+
+    text = DEFAULT_PARAMETER_FILE.read_text()
+    assert "stroke_m: 0.025" in text
+    short = tmp_path / "short.yaml"
+    short.write_text(text.replace("stroke_m: 0.025", "stroke_m: 0.010"))
+    targets = [p.position_mm for i in range(30) for p in
+               draw_run(RunSpec(7, i, load_spread(), str(short), False))[0].reference]
+    assert max(targets) <= 9.0 and max(targets) > 7.0
+    default = [p.position_mm for i in range(30) for p in draw_run(spec(i))[0].reference]
+    assert max(default) > 12.0
+    tiny = tmp_path / "tiny.yaml"
+    tiny.write_text(text.replace("stroke_m: 0.025", "stroke_m: 0.006"))
+    with pytest.raises(ParameterError, match=r"actuator.stroke_m: 6 mm: the campaign's "
+                                             r"sequences need the 3-6 mm area"):
+        run_campaign(2, 1, params_file=str(tiny), workers=1)
+
+
 def test_the_ecu_is_told_nothing_of_the_truck_unless_calibrated_and_never_its_effects() -> None:
     scenario, truck, drawn = draw_run(spec(0))
     assert drawn and scenario.plant == drawn and scenario.ecu == {}

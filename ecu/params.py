@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 import re
 import types
@@ -665,16 +666,25 @@ def yaml_load(text: str, name: str | None = None) -> Any:
 
 
 def read_yaml(path: Path | str) -> Any:
-    """Read a YAML file; a syntax error names the file and the line."""
+    """Read a YAML file; a syntax error names the file and the line. The file is read
+    every time; the parse of a text read before is a copy of the last one (a spread's check
+    and a campaign's runs load the one parameter file hundreds of times: 5.6 ms a load)."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as exc:
         raise ParameterError(str(path), "<file>", f"cannot read: {exc.strerror}") from exc
     try:
-        return yaml_load(text, str(path))
+        return copy.deepcopy(_parsed(text, str(path)))
     except yaml.YAMLError as exc:
         raise ParameterError(str(path), "<file>", f"invalid YAML: {exc}") from exc
+
+
+@functools.lru_cache(maxsize=16)
+def _parsed(text: str, name: str) -> Any:
+    """``yaml_load(text, name)``, kept for the next read of the same text (``read_yaml``
+    hands out copies: the caller may change what it gets)."""
+    return yaml_load(text, name)
 
 
 def check_sample_period(params: ParameterSet, cycle_s: float, what: str,

@@ -222,7 +222,12 @@ class _Pinned(np.random.Generator):
 def _check_every_value(spread: Spread, cls: TruckClass, nominal: ParameterSet,
                        params_file: Path | str | None) -> None:
     """Load the parameters with every key of the class (and of ``common``) at both ends of
-    its range and with every option of every choice; an error names the file and where."""
+    its range and with every option of every choice; an error names the file and where.
+    Every key at its low end together, then at its high end: two ranged keys at opposite
+    ends (a static friction drawn low against a Coulomb friction drawn high) are not tried
+    (for a fleet's 20 keys, every such pair took 11 s); a run that draws an impossible
+    truck so is reported with its error, naming the key, and counts as a run with an
+    error."""
     items = [(f"classes.{cls.name}.draw", k, v) for k, v in cls.draw] + \
         [("common", k, v) for k, v in spread.common]
     options = max([len(v["choice"]) for _, _, v in items if isinstance(v, dict) and "choice" in v],

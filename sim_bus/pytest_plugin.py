@@ -40,6 +40,9 @@ def pytest_configure(config: pytest.Config) -> None:
                             "--clutch-bus (skipped without it)")
     config.addinivalue_line("markers", "clutch_rig(**kwargs): keyword arguments of "
                             "ClutchRig.virtual for the test's clutch_rig")
+    spec = config.getoption("--clutch-bus", None)
+    if spec:  # a malformed value is the command line's error, said once, before any test
+        bus_kwargs(spec)
 
 
 def bus_kwargs(spec: str) -> dict[str, Any]:
@@ -76,10 +79,15 @@ def clutch_rig(request: pytest.FixtureRequest) -> Iterator[Any]:
         from ecu.busconfig import can_bus
 
         wait_s = request.config.getoption("--clutch-bus-wait")
-        try:  # a bus that is not there fails the test with one line, not a traceback
-            bus = can_bus(bus_kwargs(spec), wait_s)
-        except ConnectionError as exc:
-            pytest.fail(f"--clutch-bus {spec}: {exc}", pytrace=False)
+        import can
+
+        try:  # a bus that is not there, or that python-can cannot open, fails the test with
+            bus = can_bus(bus_kwargs(spec), wait_s)  # one line, not a traceback
+        except (ConnectionError, can.CanError, OSError, ValueError, ImportError) as exc:
+            hint = (" (a ~/.canrc section must name its interface)"
+                    if ":" not in spec and "None" in str(exc) else "")
+            pytest.fail(f"--clutch-bus {spec}: {type(exc).__name__}: {exc}{hint}",
+                        pytrace=False)
         try:
             with ClutchRig.on_bus(bus, wait_s=wait_s,
                                   seed=seed_of(request.node.nodeid)) as rig:

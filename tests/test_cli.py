@@ -133,6 +133,25 @@ def test_a_clutch_bus_that_is_not_there_fails_with_one_line(tmp_path: Path) -> N
     assert "Traceback" not in out.stdout and "TimeoutError" not in out.stdout
 
 
+@pytest.mark.parametrize(("spec", "said"), [
+    # malformed: the command line's error, once, before any test
+    ("socketcand:clutch@127.0.0.1", "ERROR: --clutch-bus socketcand:clutch@127.0.0.1: "
+                                    "expected INTERFACE:CHANNEL@HOST:PORT"),
+    # a ~/.canrc section that is not there: python-can's error in one line, with the hint
+    ("nosuchsection", "--clutch-bus nosuchsection: CanInterfaceNotImplementedError"),
+])
+def test_a_clutch_bus_python_can_cannot_open_is_one_line(tmp_path: Path, spec: str,
+                                                         said: str) -> None:
+    test_file = Path(__file__).resolve().parent / "test_rig_api.py"
+    out = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          str(test_file), "-m", "clutch_bus", f"--clutch-bus={spec}"],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                         env={**os.environ, "HOME": str(tmp_path)})  # no ~/.canrc of ours
+    text = out.stdout + out.stderr
+    assert out.returncode in (1, 4), text[-2000:]  # failed tests / a usage error
+    assert said in text and "Traceback" not in text, text[-2000:]
+
+
 def test_a_socketcan_channel_that_cannot_be_opened_says_what_is_missing() -> None:
     """Here the kernel has no AF_CAN; where it has, the channel does not exist: either way
     one line that names the channel and how to get it (once a bare '[Errno 97]')."""

@@ -79,6 +79,7 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
+from ecu.buscheck import MAX_LOAD
 from ecu.params import (
     ParameterError,
     ParameterSet,
@@ -265,6 +266,14 @@ def _check(s: Scenario) -> None:
         raise ParameterError(src, "requirement.area_mm", "must be [low, high] with low < high")
     if not 10_000 <= s.bitrate <= 1_000_000:
         raise ParameterError(src, "bitrate", f"{s.bitrate} bit/s is outside 10000..1000000")
+    # the ECU's start check on a real bus (ecu.buscheck): its frames, not the emulator's
+    uses = {"production"} | ({"optional"} if s.feedback == "pressure_sensor" else set())
+    load = sum(row.load for row in load_contract().bus_load(s.bitrate, uses))
+    if load > MAX_LOAD:
+        raise ParameterError(src, "bitrate", (
+            f"{s.bitrate} bit/s: the ECU's periodic frames need {100 * load:.0f} % of it, "
+            f"more than the {100 * MAX_LOAD:.0f} % the ECU accepts on a real bus (at least "
+            f"{math.ceil(s.bitrate * load / MAX_LOAD / 1000)} kbit/s)"))
     for i, f in enumerate(s.faults):
         _check_fault(src, f"faults[{i}]", f)
         if f.t_s >= s.duration_s:

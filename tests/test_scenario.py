@@ -88,6 +88,9 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
      r"expect\[0\].no_fault: unknown fault 'SPARKS' \(known: POSITION_TIMEOUT"),
     (GOOD + "expect: [{from_s: 0.1, to_s: 0.2, fault: INTERNAL, no_fault: INTERNAL}]\n",
      r"expect\[0\]: needs exactly one of valves, fault, no_fault, mode, position_mm"),
+    # the ECU refuses such a bus at its start: a run on it failed every step, unexplained
+    (GOOD + "bitrate: 250000\n", r"bitrate: 250000 bit/s: the ECU's periodic frames need "
+                                  r"106 % of it, more than the 80 %"),
     (GOOD + "expect: [{from_s: 0.6, to_s: 0.7, valves: closed}]\n",
      r"expect\[0\].from_s: 0.6 s is not before duration_s \(0.5 s\): nothing would be observed"),
 ])

@@ -98,6 +98,11 @@ class ClutchRig:
         self._decoded: dict[str, list[tuple[float, dict[str, Any]]]] = {}
         self._decoded_upto: dict[str, int] = {}
         self.closed = False
+        limit = self.contract["PositionRequest"].signals
+        #: the farthest target ``request`` takes [mm] and why: what TargetPosition carries;
+        #: a virtual rig's strokes too (a scenario file refuses a target beyond them)
+        self.max_target_mm = next(s.maximum for s in limit if s.name == "TargetPosition")
+        self.max_target_why = "TargetPosition carries"
 
     def _require_open(self, call: str) -> None:
         """A closed rig drives nothing more (its reads still work: frames, trace, report)."""
@@ -197,10 +202,9 @@ class ClutchRig:
     def request(self, position_mm: float, enable: bool = True) -> float:
         """Request ``position_mm`` [mm] from the driver's next request on; returns that time."""
         self._require_open("request")
-        limit = self.contract["PositionRequest"].signals
-        hi = next(s.maximum for s in limit if s.name == "TargetPosition")
+        hi = self.max_target_mm
         if not (isinstance(position_mm, int | float) and 0.0 <= position_mm <= hi):
-            raise RigError(f"request({position_mm!r}): TargetPosition carries 0..{hi} mm")
+            raise RigError(f"request({position_mm!r}): {self.max_target_why} 0..{hi:g} mm")
         # the driver's first request (t = 0) carries the rig's initial Enable = 0: a request
         # made before it went out takes effect from the next one, so that an enabled first
         # request is an Enable 0 -> 1 edge and arms the ECU
@@ -331,6 +335,10 @@ class VirtualRig(ClutchRig):
         self.sim = CoSimulation(scenario, plant_params, ecu_params, self.contract,
                                 record_frames=record_frames)
         self.scripted = scripted
+        for who, params in (("the plant's", plant_params), ("the ECU's", ecu_params)):
+            stroke_mm = params.actuator.stroke_m * 1e3
+            if stroke_mm < self.max_target_mm:
+                self.max_target_mm, self.max_target_why = stroke_mm, f"{who} stroke is"
 
     def now(self) -> float:
         return self.sim.now_s

@@ -429,6 +429,12 @@ def scenario_parameters(scenario: Scenario, params_file: Path | str | None = Non
                             "the DBC's ClutchPosition cycle time",
                             f"{scenario.source}: {key}" if "sensor.sample_period_s" in overridden
                             else None)
+    for key, params in (("plant", plant), ("ecu", ecu)):  # first: a rig's first point is it
+        stroke_mm = params.actuator.stroke_m * 1e3
+        if scenario.initial_position_mm > stroke_mm:
+            raise ParameterError(scenario.source, "initial_position_mm",
+                                 f"{scenario.initial_position_mm} mm is beyond the {key} stroke "
+                                 f"({stroke_mm} mm)")
     target = next(sig for sig in contract["PositionRequest"].signals
                   if sig.name == "TargetPosition")
     for i, p in enumerate(scenario.reference):
@@ -442,10 +448,6 @@ def scenario_parameters(scenario: Scenario, params_file: Path | str | None = Non
             if p.position_mm > stroke_mm:
                 raise ParameterError(scenario.source, f"reference[{i}].position_mm",
                                      f"{p.position_mm} mm is beyond the {key} stroke ({stroke_mm} mm)")
-        if scenario.initial_position_mm > stroke_mm:
-            raise ParameterError(scenario.source, "initial_position_mm",
-                                 f"{scenario.initial_position_mm} mm is beyond the {key} stroke "
-                                 f"({stroke_mm} mm)")
     init = scenario.observer_initial
     if init is not None:
         if len(init.theta) != len(ecu.load.basis):

@@ -85,6 +85,13 @@ def test_bad_rig_input_is_an_error_naming_the_key() -> None:
             rig.frames("Valve")
         with pytest.raises(RigError, match=r"inject\('drop'\): a fault is a mapping"):
             rig.inject("drop")  # type: ignore[arg-type]
+    # the rig's own keys are named, and a target is held to the strokes as in a scenario file
+    with pytest.raises(ParameterError, match=r"initial_position_mm: 30.0 mm is beyond"):
+        ClutchRig.virtual(initial_position_mm=30.0)
+    with ClutchRig.virtual(seed=2, plant={"actuator": {"stroke_m": 0.010}}) as rig:
+        with pytest.raises(RigError, match=r"request\(12.0\): the plant's stroke is 0\.\.10 mm"):
+            rig.request(12.0)
+        rig.request(9.5)
 
 
 @pytest.mark.clutch_bus

@@ -264,6 +264,10 @@ def _check(s: Scenario) -> None:
     r = s.requirement
     if len(r.area_mm) != 2 or r.area_mm[0] >= r.area_mm[1]:
         raise ParameterError(src, "requirement.area_mm", "must be [low, high] with low < high")
+    if r.area_mm[1] - r.area_mm[0] < r.band_mm:  # e.g. given in metres: nothing is strict
+        raise ParameterError(src, "requirement.area_mm", (
+            f"{list(r.area_mm)} mm is narrower than band_mm ({r.band_mm} mm): no step could be "
+            f"judged strictly (millimetres, not metres)"))
     if not 10_000 <= s.bitrate <= 1_000_000:
         raise ParameterError(src, "bitrate", f"{s.bitrate} bit/s is outside 10000..1000000")
     # the ECU's start check on a real bus (ecu.buscheck): its frames, not the emulator's
@@ -286,6 +290,11 @@ def _check(s: Scenario) -> None:
             raise ParameterError(src, f"expect[{i}].{'t_s' if e.t_s is not None else 'from_s'}",
                                  f"{start} s is not before duration_s ({s.duration_s} s): nothing "
                                  f"would be observed")
+        end = e.window[1]
+        if end > s.duration_s + 1e-9:  # it would be cut at the end without a word
+            raise ParameterError(src, f"expect[{i}].{'within_s' if e.t_s is not None else 'to_s'}",
+                                 f"the window ends at {end:g} s, after duration_s "
+                                 f"({s.duration_s} s): nothing is observed after the end")
 
 
 def _check_fault(src: str, key: str, f: FaultSpec) -> None:

@@ -69,6 +69,12 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
     (GOOD.replace("t_s: 0.1", "t_s: 0.7"), r"reference\[1\].t_s: 0.7 s is not before duration_s"),
     (GOOD.replace("position_mm: 5.0", "position_mm: five"), r"reference\[1\].position_mm: expected a number"),
     (GOOD + "requirement: {band_mm: 0.2, area_mm: [6, 3]}\n", r"requirement.area_mm: must be \[low, high\]"),
+    (GOOD + "requirement: {area_mm: [0.003, 0.006]}\n",  # metres: nothing was strict
+     r"requirement.area_mm: \[0.003, 0.006\] mm is narrower than band_mm \(0.2 mm\)"),
+    (GOOD + "expect: [{from_s: 0.3, to_s: 0.8, valves: closed}]\n",
+     r"expect\[0\].to_s: the window ends at 0.8 s, after duration_s \(0.5 s\)"),
+    (GOOD + "expect: [{t_s: 0.45, within_s: 0.1, fault: POSITION_TIMEOUT}]\n",
+     r"expect\[0\].within_s: the window ends at 0.55 s, after duration_s"),
     (GOOD + "observer_initial: {theta: [1, 2]}\n", r"observer_initial.D: missing key"),
     (GOOD + "faults: [{t_s: 0.6, kind: drop, message: ClutchPosition}]\n",
      r"faults\[0\].t_s: 0.6 s is not before duration_s \(0.5 s\): the fault would never act"),

@@ -513,6 +513,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from sim_bus.plant import PlantDivergedError
 
     try:
+        if getattr(args, "plot", None):
+            from sim_bus.report import check_plot_path
+
+            check_plot_path(args.plot)
         return int(args.func(args))
     except PlantDivergedError as exc:  # the run failed, not the input
         print(f"error: the plant emulator diverged: {exc}", file=sys.stderr)

@@ -209,7 +209,8 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
                               {"mode": "realtime", "driver": result.runner.as_dict(),
                                "processes": timing})
         print(format_table(report))
-        judged = [s for s in report["steps"] if s["judged"]]
+        # the steps report["judged"] counts: judged, and moving the target (not the rest)
+        judged = [s for s in report["steps"] if s["judged"] and s["target_mm"] != s["from_mm"]]
         expectations = report["expectations"]
         met = (f"; {sum(e['passed'] for e in expectations)} of {len(expectations)} "
                f"expectations met" if expectations else "")

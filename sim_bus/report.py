@@ -344,6 +344,21 @@ def style_axes(fig: Any, axes: Any) -> None:
             ax.legend(loc="upper right", fontsize=8)
 
 
+def check_plot_path(path: Path | str) -> None:
+    """Before a command runs: a plot file whose extension matplotlib cannot write is an
+    error now (ValueError naming the types it writes), not after the run. Without
+    matplotlib nothing is said here: the plot's own ImportError says what to install."""
+    try:
+        from matplotlib.backend_bases import FigureCanvasBase
+    except ImportError:
+        return
+    types = FigureCanvasBase.get_supported_filetypes()
+    suffix = Path(path).suffix.lstrip(".").lower()
+    if suffix not in types:
+        raise ValueError(f"--plot {path}: matplotlib writes {', '.join(sorted(types))}, not "
+                         f"{repr(suffix) if suffix else 'a file without an extension'}")
+
+
 def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | str) -> list[str]:
     """The paper's Fig. 3/5/6 layout, one panel each: position against the reference with
     the requirement's band (strict in the 3-6 mm area, relaxed outside); p_A true and

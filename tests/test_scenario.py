@@ -221,3 +221,10 @@ def test_a_step_after_a_point_the_ecu_was_not_asked_to_follow_starts_where_the_p
     assert steps[1].not_judged == "requested with enable false"
     assert abs(steps[2].from_mm) < 0.05 and not steps[2].in_area
     assert steps[2].judged and steps[2].passed, steps[2]
+
+
+def test_a_plot_matplotlib_cannot_write_is_refused_before_the_run(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "sim_bus", "run", "fig3-nominal", "--plot",
+                          str(tmp_path / "r.pgn")], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "matplotlib writes" in out.stderr and "'pgn'" in out.stderr
+    assert "PASSED" not in out.stdout  # said before the run, not after it

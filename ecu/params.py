@@ -392,7 +392,8 @@ def _check_consistency(p: ParameterSet) -> None:
             f"(needs > area_b_m2 * stroke_m = {a.area_b_m2 * a.stroke_m:.3e} m^3)")
     if a.supply_pressure_pa <= a.ambient_pressure_pa:
         raise ParameterError(src, "actuator.supply_pressure_pa",
-                             "must be above ambient_pressure_pa")
+                             f"{a.supply_pressure_pa:g} Pa must be above ambient_pressure_pa "
+                             f"({a.ambient_pressure_pa:g} Pa)")
     h = p.simulation.integration_step_s
     for key in ("supply_delay_s", "exhaust_delay_s"):
         if not _is_multiple(getattr(a, key), h):
@@ -440,7 +441,9 @@ def _check_consistency(p: ParameterSet) -> None:
     if sf.pressure_expiry_samples < 1:
         raise ParameterError(src, "safety.pressure_expiry_samples", "must be at least 1")
     if sf.pressure_min_pa >= sf.pressure_max_pa:
-        raise ParameterError(src, "safety.pressure_min_pa", "must be below pressure_max_pa")
+        raise ParameterError(src, "safety.pressure_min_pa",
+                             f"{sf.pressure_min_pa:g} Pa must be below pressure_max_pa "
+                             f"({sf.pressure_max_pa:g} Pa)")
     jitter = p.effects.valves.delay_jitter_s
     if not _is_multiple(jitter, h):
         raise ParameterError(src, "effects.valves.delay_jitter_s",

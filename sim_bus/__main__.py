@@ -53,6 +53,12 @@ def cmd_openloop(args: argparse.Namespace) -> int:
     from sim_bus.openloop import run_open_loop
 
     params = _load_params(args)
+    stroke_mm = params.actuator.stroke_m * 1e3
+    if not 0.0 <= args.from_mm <= stroke_mm:
+        raise ValueError(f"--from-mm {args.from_mm:g}: the stroke is 0..{stroke_mm:g} mm")
+    for mark in args.mark:
+        if not 0.0 <= mark <= stroke_mm:  # it would print "reached ... at never"
+            raise ValueError(f"--mark {mark:g}: the stroke is 0..{stroke_mm:g} mm")
     result = run_open_loop(params, args.valve, args.duration, args.from_mm, noise=args.noise,
                            seed=args.seed, marks_mm=tuple(args.mark), approach=args.approach)
     d = result.as_dict()

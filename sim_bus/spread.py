@@ -182,9 +182,13 @@ def load_spread(path: Path | str | None = None, params_file: Path | str | None =
     classes = []
     for name, body in raw_classes.items():
         where = f"classes.{name}"
-        if not isinstance(body, dict) or set(body) - {"weight", "draw", "description"}:
+        if not isinstance(body, dict):
             raise ParameterError(source, where, "must be a mapping with weight, draw "
                                  "(and description)")
+        strange = sorted(set(body) - {"weight", "draw", "description"}, key=str)
+        if strange:
+            raise ParameterError(source, f"{where}.{strange[0]}", "unknown key (known keys "
+                                 "here: description, draw, weight)")
         weight = body.get("weight", 1.0)
         if isinstance(weight, bool) or not isinstance(weight, (int, float)) or weight <= 0:
             raise ParameterError(source, f"{where}.weight", "must be a positive number")

@@ -88,6 +88,7 @@ def test_the_default_fleet_draws_every_class_and_every_effect() -> None:
     ("classes: {a: {draw: {actuator.mass_kg: {normal: [10, 1]}}}}",
      "classes.a.draw.actuator.mass_kg"),
     ("classes: {a: {weight: 0, draw: {}}}", "classes.a.weight"),
+    ("classes: {a: {weigth: 2, draw: {}}}", "classes.a.weigth"),
     ("classes: {a: {draw: {actuator.mass_kg: -3}}}", "actuator.mass_kg"),
     ("clases: {}", "clases"),
     # the ECU's settings are not the truck's: a campaign listed them among the causes

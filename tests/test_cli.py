@@ -26,6 +26,13 @@ def test_openloop_json_supply_from_rest() -> None:
     assert d["pA_bar"] == pytest.approx(4.70, abs=0.02)
 
 
+@pytest.mark.parametrize(("option", "value"), [("--from-mm", "30"), ("--mark", "40")])
+def test_openloop_refuses_a_position_off_the_stroke_naming_the_option(option: str,
+                                                                      value: str) -> None:
+    out = run("sim_bus", "openloop", "--valve", "supply", "--duration", "0.1", option, value)
+    assert out.returncode == 2 and f"error: {option} {value}: the stroke is 0..25 mm" in out.stderr
+
+
 def test_openloop_hold_from_a_held_position_stays_there() -> None:
     out = run("sim_bus", "openloop", "--valve", "hold", "--duration", "0.5", "--from-mm", "4",
               "--json")

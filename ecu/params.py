@@ -606,25 +606,45 @@ def flatten_overrides(mapping: Mapping[str, Any], prefix: str = "") -> list[tupl
 
 class _UniqueKeys:
     """A mapping that gives a key twice is an error naming the key and both lines (PyYAML
-    keeps the last silently: a second ``faults:`` block replaced the first)."""
+    keeps the last silently: a second ``faults:`` block replaced the first).
 
-    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> Any:
-        first: dict[Any, yaml.Mark] = {}
-        for key_node, _ in node.value:
-            if key_node.tag == "tag:yaml.org,2002:merge":  # << merges may repeat keys
-                continue
-            key = self.construct_object(key_node, deep=deep)  # type: ignore[attr-defined]
-            try:
-                seen = first.get(key)
-            except TypeError:  # an unhashable key: the constructor's own error follows
-                continue
-            if seen is not None:
-                raise yaml.constructor.ConstructorError(
-                    "while constructing a mapping", node.start_mark,
-                    f"found the key {key!r} twice (first on line {seen.line + 1})",
-                    key_node.start_mark)
-            first[key] = key_node.start_mark
-        return super().construct_mapping(node, deep)  # type: ignore[misc]
+    Checked on the composed document before anything is constructed: constructing a
+    mapping with a merge (``<<: *anchor``) flattens the merged mappings into it in place,
+    after which a merged key and the mapping's own override of it would look like a key
+    given twice. A key given by a merge and again by the mapping itself is no repeat."""
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        _check_unique_keys(node)
+        return super().construct_document(node)  # type: ignore[misc]
+
+
+def _check_unique_keys(root: yaml.Node) -> None:
+    """Raise ConstructorError at the first mapping of ``root``'s tree that gives a scalar
+    key twice (merge keys ``<<`` aside); each node is visited once (aliases share nodes)."""
+    seen_nodes: set[int] = set()
+    stack = [root]
+    while stack:
+        node = stack.pop()
+        if id(node) in seen_nodes:
+            continue
+        seen_nodes.add(id(node))
+        if isinstance(node, yaml.MappingNode):
+            first: dict[tuple[str, str], yaml.Mark] = {}
+            for key_node, value_node in node.value:
+                stack.append(value_node)
+                if key_node.tag == "tag:yaml.org,2002:merge" or not isinstance(
+                        key_node, yaml.ScalarNode):
+                    stack.append(key_node)
+                    continue
+                key = (key_node.tag, key_node.value)
+                if key in first:
+                    raise yaml.constructor.ConstructorError(
+                        "while constructing a mapping", node.start_mark,
+                        f"found the key {key_node.value!r} twice (first on line "
+                        f"{first[key].line + 1})", key_node.start_mark)
+                first[key] = key_node.start_mark
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend(node.value)
 
 
 class _Yaml12FloatLoader(_UniqueKeys, yaml.SafeLoader):

@@ -98,6 +98,12 @@ def test_a_key_given_twice_is_an_error_naming_the_key_and_both_lines(tmp_path: P
     assert f'in "{path}", line 3' in str(err.value)
     path.write_text("a: 1\nb: &m {x: 1}\nc:\n  <<: *m\n  x: 2\n")  # a merge is no repeat
     assert read_yaml(path) == {"a": 1, "b": {"x": 1}, "c": {"x": 2}}
+    # nor a merge of a mapping that merges and overrides itself, when a mapping constructed
+    # before it merges it in turn (that flattens it in place first: a check of the
+    # flattened keys saw y twice)
+    path.write_text("a:\n  m: &m {x: 1, y: 1}\n  n: {w: &n {<<: *m, y: 2}}\nb: {<<: *n}\n")
+    assert read_yaml(path) == {"a": {"m": {"x": 1, "y": 1}, "n": {"w": {"x": 1, "y": 2}}},
+                               "b": {"x": 1, "y": 2}}
 
 
 def test_overrides_apply_and_are_validated() -> None:

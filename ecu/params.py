@@ -359,6 +359,12 @@ class PlantEffects:
         return [name for name, on in active.items() if on]
 
 
+#: the sections of a parameter set the plant emulator (``sim_bus.plant``) reads; the others
+#: (observer, controller, safety) are the ECU's alone, and a scenario's plant override or a
+#: spread key in them is refused
+PLANT_SECTIONS = ("actuator", "load", "sensor", "simulation", "effects")
+
+
 @dataclass(frozen=True)
 class ParameterSet:
     """Everything the plant (and, as its model, the ECU) needs."""

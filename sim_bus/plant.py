@@ -109,11 +109,6 @@ def load_table(params: ParameterSet) -> tuple[np.ndarray, np.ndarray]:
     return ys, forces
 
 
-#: the parameter sections the emulated actuator reads; the others (observer, controller,
-#: safety) are the ECU's alone, and a plant override or a spread key in them is refused
-PLANT_SECTIONS = ("actuator", "load", "sensor", "simulation", "effects")
-
-
 @mypyc_attr(native_class=False)  # mypyc compiles no subclass of RuntimeError (ecu.native)
 class PlantDivergedError(NodeHalt, RuntimeError):
     """A plant state left its physical domain; the message names the state and the time.

@@ -81,6 +81,7 @@ from typing import Any
 
 from ecu.buscheck import MAX_LOAD
 from ecu.params import (
+    PLANT_SECTIONS,
     ParameterError,
     ParameterSet,
     build,
@@ -89,7 +90,6 @@ from ecu.params import (
     load_parameters,
     read_yaml,
 )
-from sim_bus.plant import PLANT_SECTIONS
 
 
 @dataclass(frozen=True)

@@ -32,8 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from ecu.params import ParameterError, ParameterSet, load_parameters, read_yaml
-from sim_bus.plant import PLANT_SECTIONS
+from ecu.params import PLANT_SECTIONS, ParameterError, ParameterSet, load_parameters, read_yaml
 
 DEFAULT_SPREAD_FILE = Path(str(files("sim_bus") / "data" / "fleet.yaml"))
 _FORMS = ("uniform", "choice", "scale", "times")

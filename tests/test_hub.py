@@ -349,3 +349,16 @@ def test_a_paced_channel_refuses_frames_beyond_its_queue_and_counts_them() -> No
     finally:
         tx.close()
         h.close()
+
+
+def test_the_hub_and_the_scenario_format_do_not_load_the_numerical_kernels() -> None:
+    """The hub (and what reads a scenario or a spread file) runs no model: importing it
+    must not pull in numba and the plant (60 MB and 0.2 s more, once, for every hub)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, sim_bus.hub, sim_bus.faults, sim_bus.scenario, sim_bus.spread; "
+            "print(sorted(m for m in ('numba', 'sim_bus.plant') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert out.stdout.strip() == "[]", out.stdout

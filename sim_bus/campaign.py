@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from ecu.params import ParameterError, load_parameters
+from ecu.params import ParameterError, ParameterSet, load_parameters
 from sim_bus.cosim import run_cosimulation
 from sim_bus.report import judge_steps
 from sim_bus.scenario import (
@@ -84,6 +84,20 @@ def farthest_target_mm(stroke_m: float) -> float:
     return min(FARTHEST_TARGET_MM, round(stroke_m * 1e3 - STROKE_MARGIN_MM, 1))
 
 
+def shorter_stroke_m(nominal: ParameterSet, drawn: dict[str, Any]) -> float:
+    """The shorter of the ECU's stroke (its parameter file's) and the drawn truck's [m]."""
+    return min(nominal.actuator.stroke_m,
+               float(drawn.get("actuator.stroke_m", nominal.actuator.stroke_m)))
+
+
+def _no_room_for_the_area(stroke_m: float) -> str | None:
+    """Why a stroke is too short for the campaign's sequences, or None."""
+    if farthest_target_mm(stroke_m) >= AREA_MM[1]:
+        return None
+    return (f"{stroke_m * 1e3:g} mm: the campaign's sequences need the {AREA_MM[0]:g}-"
+            f"{AREA_MM[1]:g} mm area and {STROKE_MARGIN_MM:g} mm beyond it")
+
+
 def draw_run(spec: RunSpec) -> tuple[Scenario, str, dict[str, Any]]:
     """(scenario, truck class, drawn parameters) of one run; the scenario's ``plant`` carries
     the truck, its ``ecu`` the same parameters only when calibrated."""
@@ -91,8 +105,7 @@ def draw_run(spec: RunSpec) -> tuple[Scenario, str, dict[str, Any]]:
     plant_seed = int(rng.integers(2**31))
     nominal = load_parameters(spec.params_file)
     truck, drawn = spec.spread.draw(rng, nominal)
-    far = farthest_target_mm(min(nominal.actuator.stroke_m,
-                                 float(drawn.get("actuator.stroke_m", nominal.actuator.stroke_m))))
+    far = farthest_target_mm(shorter_stroke_m(nominal, drawn))
     reference = [ReferencePoint(0.0, 0.0)]
     t, position = 0.1, 0.0
     for _ in range(8):
@@ -122,6 +135,10 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     record: dict[str, Any] = {"index": spec.index, "seed": scenario.seed, "class": truck,
                               "drawn": drawn, "perturbed_start": scenario.observer_initial
                               is not None}
+    short = _no_room_for_the_area(shorter_stroke_m(load_parameters(spec.params_file), drawn))
+    if short is not None:  # a drawn stroke (the file's is checked before the campaign)
+        return {**record, "effects": [], "steps": [],
+                "error": f"{spec.spread.source}: actuator.stroke_m: drawn {short}"}
     try:
         plant, ecu = scenario_parameters(scenario, spec.params_file)
     except ParameterError as exc:
@@ -241,12 +258,10 @@ def run_campaign(runs: int, seed: int, spread_file: str | Path | None = None,
         raise ValueError("--scheduler is for --executor dask, whose workers are the "
                          "scheduler's (leave out --workers)")
     spread = load_spread(spread_file, params_file)
-    stroke_m = load_parameters(params_file).actuator.stroke_m
-    if farthest_target_mm(stroke_m) < AREA_MM[1]:
+    short = _no_room_for_the_area(load_parameters(params_file).actuator.stroke_m)
+    if short is not None:
         raise ParameterError(params_file or "<the packaged parameter file>", "actuator.stroke_m",
-                             f"{stroke_m * 1e3:g} mm: the campaign's sequences need the "
-                             f"{AREA_MM[0]:g}-{AREA_MM[1]:g} mm area and "
-                             f"{STROKE_MARGIN_MM:g} mm beyond it")
+                             short)
     specs = [RunSpec(seed, i, spread, params_file, calibrated) for i in range(runs)]
     if executor == "local":
         source = _local_results(specs, workers)

@@ -346,7 +346,8 @@ def style_axes(fig: Any, axes: Any) -> None:
 
 def check_plot_path(path: Path | str) -> None:
     """Before a command runs: a plot file whose extension matplotlib cannot write is an
-    error now (ValueError naming the types it writes), not after the run. Without
+    error now (ValueError naming the types it writes), not after the run (a path without
+    an extension is written as PNG, with ``.png`` added, as matplotlib does). Without
     matplotlib nothing is said here: the plot's own ImportError says what to install."""
     try:
         from matplotlib.backend_bases import FigureCanvasBase
@@ -354,9 +355,9 @@ def check_plot_path(path: Path | str) -> None:
         return
     types = FigureCanvasBase.get_supported_filetypes()
     suffix = Path(path).suffix.lstrip(".").lower()
-    if suffix not in types:
+    if suffix and suffix not in types:  # without one matplotlib writes PATH.png
         raise ValueError(f"--plot {path}: matplotlib writes {', '.join(sorted(types))}, not "
-                         f"{repr(suffix) if suffix else 'a file without an extension'}")
+                         f"{suffix!r}")
 
 
 def write_plot(scenario: Scenario, trace: dict[str, np.ndarray], path: Path | str) -> list[str]:

@@ -266,8 +266,8 @@ def _check(s: Scenario) -> None:
         raise ParameterError(src, "requirement.area_mm", "must be [low, high] with low < high")
     if r.area_mm[1] - r.area_mm[0] < r.band_mm:  # e.g. given in metres: nothing is strict
         raise ParameterError(src, "requirement.area_mm", (
-            f"{list(r.area_mm)} mm is narrower than band_mm ({r.band_mm} mm): no step could be "
-            f"judged strictly (millimetres, not metres)"))
+            f"{list(r.area_mm)} mm is narrower than band_mm ({r.band_mm} mm): every step "
+            f"inside it would start within the band and pass (millimetres, not metres)"))
     if not 10_000 <= s.bitrate <= 1_000_000:
         raise ParameterError(src, "bitrate", f"{s.bitrate} bit/s is outside 10000..1000000")
     # the ECU's start check on a real bus (ecu.buscheck): its frames, not the emulator's

@@ -56,6 +56,12 @@ def test_the_targets_stay_on_a_shorter_stroke_than_15_mm(tmp_path: Path) -> None
     with pytest.raises(ParameterError, match=r"actuator.stroke_m: 6 mm: the campaign's "
                                              r"sequences need the 3-6 mm area"):
         run_campaign(2, 1, params_file=str(tiny), workers=1)
+    # a spread drawing strokes that short: each run's error names the key, not a target
+    spread = tmp_path / "short-trucks.yaml"
+    spread.write_text("classes: {a: {draw: {actuator.stroke_m: {uniform: [0.0055, 0.0065]}}}}\n")
+    runs = run_campaign(3, 1, spread_file=spread, workers=1)["runs"]
+    assert all("actuator.stroke_m: drawn " in r["error"] and "need the 3-6 mm area" in r["error"]
+               for r in runs), [r.get("error") for r in runs]
 
 
 def test_the_ecu_is_told_nothing_of_the_truck_unless_calibrated_and_never_its_effects() -> None:

@@ -143,6 +143,9 @@ class RunnerSummary:
     #: samples that waited longer than two periods and had a newer one of their identifier
     #: waiting too (after a stall): not handled (``superseded``)
     frames_superseded: int = 0
+    #: the node's own failure that ended the run (a ``NodeHalt``: the emulated plant
+    #: diverged), "Type: message"; None when it ran until stopped
+    node_halted: str | None = None
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready: a figure the run could not measure (no latency of a node that
@@ -198,6 +201,7 @@ class WallClockRunner:
         self.tx_dropped = 0
         self.stop_requested = False
         self.bus_error: str | None = None
+        self.node_halted: str | None = None
         self._failing_since: float | None = None
         self._connection_gone = False  # the last failure said the bus itself is gone
         self._epoch_offset = epoch_offset(self.clock.now())
@@ -218,6 +222,10 @@ class WallClockRunner:
         except BusLostError as exc:
             self.bus_error = str(exc)
             log.error("the bus failed: %s; stopping", self.bus_error)
+        except NodeHalt as exc:  # the node's model failed: no stop frame from it either
+            self.node_halted = f"{type(exc).__name__}: {exc}"
+            log.error("the node stopped: %s", self.node_halted)
+            return self.summary()
         for frame in self.node.on_stop(self.clock.now()):
             if not self._send(frame, raise_when_lost=False):
                 log.error("could not send the last frame 0x%08X", frame[0])
@@ -407,4 +415,5 @@ class WallClockRunner:
             lateness_p50_us=l50, lateness_p99_us=l99, lateness_p999_us=l999,
             lateness_max_us=self.lateness.maximum * 1e6, realtime=self.realtime,
             bus_error=self.bus_error, frames_before_start=self.frames_before_start,
-            remote_frames=self.remote_frames, frames_superseded=self.frames_superseded)
+            remote_frames=self.remote_frames, frames_superseded=self.frames_superseded,
+            node_halted=self.node_halted)

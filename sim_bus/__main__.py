@@ -198,6 +198,9 @@ def cmd_plant(args: argparse.Namespace) -> int:
             "stale_frames": node.stale_frames, "command_timeouts": node.command_timeouts,
             "faulted_frames": node.faulted_frames}},
             indent=2) + "\n")
+    if summary.node_halted:  # the summary is out first: what ran until the divergence
+        print(f"error: the plant emulator diverged: {summary.node_halted}", file=sys.stderr)
+        return 3
     return 1 if summary.bus_error else 0
 
 

@@ -193,6 +193,7 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
             bus.shutdown()
             for timer in stalls:
                 timer.cancel()
+        ended = gone()  # a node that exited during the run (the plant diverged: code 3)
         ecu_out = procs.stop("ecu")
         plant_out = procs.stop("plant")
         if recorder is not None:
@@ -203,6 +204,9 @@ def run_demo(scenario_path: Path, out_dir: Path, realtime_priority: bool = True,
         for text in (ecu_out, plant_out, hub_out):
             if text.strip():
                 print(text.strip())
+        if ended is not None:
+            print(f"error: {ended} during the run (its error is above)", file=sys.stderr)
+            return 3
         timing = {"machine_jitter": jitter, "ecu": json.loads(ecu_json.read_text()),
                   "plant": json.loads(plant_json.read_text())}
         report = build_report(scenario, result.trace, result.wall_s, result.record,

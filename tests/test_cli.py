@@ -159,6 +159,33 @@ def test_a_clutch_bus_python_can_cannot_open_is_one_line(tmp_path: Path, spec: s
     assert said in text and "Traceback" not in text, text[-2000:]
 
 
+def test_a_plant_process_that_diverges_prints_and_writes_its_summary_and_exits_3(
+        tmp_path: Path) -> None:
+    """A supply stuck open into a chamber A of 10 ml with a valve 30x the usual one: the
+    plant leaves its domain at once. The process ends with its summary printed and written
+    (``node_halted``), the error in one line and exit code 3, not a traceback and no
+    summary (the layer used to swallow it every sample; then it escaped the runner)."""
+    import json
+    import time
+
+    faults = tmp_path / "stuck.yaml"
+    faults.write_text("name: stuck\nduration_s: 100.0\nreference: [{t_s: 0.0, position_mm: 0.0}]"
+                      "\nfaults: [{t_s: 0.0, duration_s: 99.0, kind: stuck_valve, valve: supply,"
+                      " state: open}]\n")
+    epoch = tmp_path / "epoch"
+    epoch.write_text(str(time.time()))
+    summary = tmp_path / "plant.json"
+    out = run("sim_bus", "plant", "--interface", "virtual", "--channel", f"diverge-{os.getpid()}",
+              "--no-realtime", "--duration", "60", "--faults", str(faults),
+              "--faults-epoch-file", str(epoch), "--set", "actuator.volume_a0_m3=1e-8",
+              "--set", "actuator.supply_valve_cda_m2=1e-3", "--summary-json", str(summary))
+    assert out.returncode == 3, out.stderr[-2000:]
+    assert "error: the plant emulator diverged: PlantDivergedError: plant state p_A" in out.stderr
+    assert "Traceback" not in out.stderr and "plant summary:" in out.stdout
+    assert json.loads(summary.read_text())["runner"]["node_halted"].startswith(
+        "PlantDivergedError: plant state p_A")
+
+
 def test_a_socketcan_channel_that_cannot_be_opened_says_what_is_missing() -> None:
     """Here the kernel has no AF_CAN; where it has, the channel does not exist: either way
     one line that names the channel and how to get it (once a bare '[Errno 97]')."""

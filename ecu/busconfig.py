@@ -134,15 +134,20 @@ def resolved_config(args: argparse.Namespace) -> dict[str, Any]:
 
 
 #: The frames each role reads (``can_filters``): the rest never reaches Python.
+#: by PDU format (any priority, destination, source): what the J1939 layer handles itself.
+#: TP.CM carries the CTS and End of Message Acknowledgment of a node's own RTS/CTS session
+#: (a DM1 of 2+ DTCs to a requester) and another node's RTS, which the layer refuses
+#: (Abort, reason 2); without it a session could never complete nor an RTS be refused
 J1939_NM_FILTERS = ({"can_id": 0xEA << 16, "can_mask": 0xFF << 16, "extended": True},   # Request
-                    {"can_id": 0xEE << 16, "can_mask": 0xFF << 16, "extended": True})   # Claims
+                    {"can_id": 0xEE << 16, "can_mask": 0xFF << 16, "extended": True},   # Claims
+                    {"can_id": 0xEC << 16, "can_mask": 0xFF << 16, "extended": True})   # TP.CM
 
 
 def node_filters(contract: BusContract, role: str, listen_only: bool = False
                  ) -> list[dict[str, Any]]:
     """python-can ``can_filters`` of a role: the ECU's inputs by PGN and source address (any
-    priority), the actuator's ValveCommand by PGN from any source, J1939 Request and Address
-    Claimed for both; a listen-only ECU also reads the bus's ValveCommand."""
+    priority), the actuator's ValveCommand by PGN from any source, J1939 Request, Address
+    Claimed and TP.CM for both; a listen-only ECU also reads the bus's ValveCommand."""
     def exact(name: str) -> dict[str, Any]:
         return {"can_id": contract[name].frame_id & 0x03FFFFFF, "can_mask": 0x03FFFFFF,
                 "extended": True}

@@ -123,15 +123,20 @@ def test_each_role_reads_only_its_frames() -> None:
     valve_from_0x81 = (ids["ValveCommand"] & ~0xFF) | 0x81
     request_to_ecu = make_frame_id(6, 0xEA00, 0xF9, 0x20)
     claim_of_other = make_frame_id(6, 0xEE00, 0x42)
+    # a requester's CTS to the ECU's RTS of a long DM1, and another node's RTS to it (the
+    # layer answers both: packets, or an Abort): the filters once dropped every TP.CM
+    cts_to_ecu = make_frame_id(7, 0xEC00, 0xF9, 0x20)
+    tp_data_to_ecu = make_frame_id(7, 0xEB00, 0xF9, 0x20)  # never read: RTS are refused
     position_from_other = (ids["ClutchPosition"] & ~0xFF) | 0x42
     candidates = [ids["ClutchPosition"], position_prio6, ids["PositionRequest"],
                   ids["PressureSensor"], ids["ValveCommand"], valve_from_0x81, ids["PlantTruth"],
                   ids["ObserverEstimates"], ids["ClutchECUStatus"], request_to_ecu,
-                  claim_of_other, position_from_other, 0x18FEF100]
+                  claim_of_other, cts_to_ecu, tp_data_to_ecu, position_from_other, 0x18FEF100]
     ecu = frames_through(node_filters(c, "ecu"), candidates)
     assert ecu == [ids["ClutchPosition"], position_prio6, ids["PositionRequest"],
-                   ids["PressureSensor"], request_to_ecu, claim_of_other]
+                   ids["PressureSensor"], request_to_ecu, claim_of_other, cts_to_ecu]
     listen = frames_through(node_filters(c, "ecu", listen_only=True), candidates)
     assert set(listen) - set(ecu) == {ids["ValveCommand"], valve_from_0x81}
     actuator = frames_through(node_filters(c, "actuator"), candidates)
-    assert actuator == [ids["ValveCommand"], valve_from_0x81, request_to_ecu, claim_of_other]
+    assert actuator == [ids["ValveCommand"], valve_from_0x81, request_to_ecu, claim_of_other,
+                        cts_to_ecu]

@@ -11,8 +11,11 @@ protocol (linux-can/socketcand, doc/protocol.md) served here:
     server: < frame ID SECS.USECS DATAHEX >  to every *other* raw-mode client of the channel
     client: < echo >                     server: < echo >
 
-Robustness: a line that is not a command, too long, or an invalid frame is answered with
-``< error REASON >`` (at most one log line per client), and the client stays; a client
+Robustness: a line that is not a command or too long is answered with ``< error REASON >``
+(at most one log line per client), a send that is no frame (malformed, or a DLC its bytes
+do not match, as python-can sends a remote frame) is logged and counted but not answered,
+as socketcand does (python-can's client would read the answer as an error frame and fail
+on it from then on), and the client stays; a client
 whose unsent data exceeds ``max_buffer_bytes`` (a reader too slow to keep up; the kernel's
 send buffer per client is capped at ``socket_buffer_bytes`` too) is dropped so that memory
 stays bounded and nobody else waits; at most ``max_clients`` clients at once.
@@ -62,6 +65,9 @@ class ChannelStats:
     dropped_clients: int = 0
     injected: int = 0  # frames dropped, changed or delayed by fault injection
     overflow: int = 0  # frames refused by a paced channel whose queue was full
+    #: sends that are no frame (malformed, a DLC its bytes do not match: python-can's
+    #: remote frame, ``< send ID 4  >``), dropped unanswered as socketcand does
+    bad_sends: int = 0
     started: float = field(default_factory=time.monotonic)
 
     def load(self, bitrate: float) -> float:
@@ -255,14 +261,24 @@ class Client(asyncio.Protocol):
             can_id = int(ident, 16)
             data = bytes(int(b, 16) for b in words[3:])
         except (IndexError, ValueError):
-            self._error("malformed send")
+            self._bad_send("malformed send")
             return
         extended = len(ident) > 3
         if (not 0 <= dlc <= 8 or len(data) != dlc or any(b > 0xFF for b in data) or
                 can_id > (0x1FFFFFFF if extended else 0x7FF)):
-            self._error("invalid frame")
+            self._bad_send("invalid frame")
             return
         self.channel.submit(self, can_id, extended, data)
+
+    def _bad_send(self, reason: str) -> None:
+        """A send that is no frame: logged (once per client) and counted, not answered, as
+        socketcand does. python-can's socketcand client reads any ``< error ... >`` as an
+        error frame ``< error ID SECS.USECS >``, and one without an identifier broke its
+        receive for good (every later recv raised): a remote frame, which it sends as
+        ``< send ID DLC >`` without data bytes, did that to a stock client."""
+        assert self.channel is not None
+        self.channel.stats.bad_sends += 1
+        self._error(reason, reply=False)
 
     def _release(self) -> None:
         """The join grace is over: send the frames held meanwhile, in order."""
@@ -295,12 +311,13 @@ class Client(asyncio.Protocol):
         if self.transport is not None:
             self.transport.write(line)
 
-    def _error(self, reason: str) -> None:
+    def _error(self, reason: str, reply: bool = True) -> None:
         self.errors += 1
         if self.errors == 1:
             log.warning("client %s: %s (further errors of this client not logged)",
                         self.peer, reason)
-        self._write(f"< error {reason} >".encode("ascii", "replace"))
+        if reply:
+            self._write(f"< error {reason} >".encode("ascii", "replace"))
 
 
 @dataclass
@@ -354,6 +371,8 @@ class Hub:
             injected = f", {ch.stats.injected} frames faulted" if self.faults else ""
             if ch.stats.overflow:
                 injected += f", {ch.stats.overflow} frames refused (paced queue full)"
+            if ch.stats.bad_sends:
+                injected += f", {ch.stats.bad_sends} sends that were no frame (dropped)"
             lines.append(f"channel {name}: {ch.stats.frames} frames, {ch.stats.bytes} data bytes"
                          f"{load}, {len(ch.clients)} clients, "
                          f"{ch.stats.dropped_clients} dropped{injected}")

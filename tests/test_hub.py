@@ -129,20 +129,42 @@ def test_garbage_overlong_and_invalid_lines_get_errors_and_nobody_else_notices(
         enter_rawmode(bad)
         for line, reason in [(b"hello there", b"garbage"),
                              (b"< " + b"x" * 500 + b" >", b"too long"),
-                             (b"< send 123 9 1 2 3 4 5 6 7 8 9 >", b"invalid frame"),
-                             (b"< send 123 2 1 >", b"invalid frame"),
-                             (b"< send 800 1 1 >", b"invalid frame"),
-                             (b"< send zz 1 1 >", b"malformed"),
                              (b"< fly >", b"unexpected command")]:
             bad.sendall(line)
             reply = bad.recv(200)
             assert reply.startswith(b"< error ") and reason in reply, (line, reply)
+        # a send that is no frame is dropped unanswered, as socketcand does: the next
+        # answer is the echo's (python-can reads "< error ... >" as an error frame)
+        for line in (b"< send 123 9 1 2 3 4 5 6 7 8 9 >", b"< send 123 2 1 >",
+                     b"< send 800 1 1 >", b"< send zz 1 1 >", b"< send 0CFF1203 4  >"):
+            bad.sendall(line)
+        bad.sendall(b"< echo >")
+        assert bad.recv(200) == b"< echo >"
+        assert hub.hub.channels["ch"].stats.bad_sends == 5
         bad.sendall(b"< send 123 2 de ad >")  # after all that, a good frame still works
         got = frames_received(listener, 1)
         assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x123, b"\xde\xad")]
     finally:
         bad.close()
         listener.shutdown()
+
+
+def test_a_stock_client_that_sends_a_remote_frame_still_receives(hub: HubThread) -> None:
+    """python-can sends a remote frame as ``< send ID 4  >`` (no data bytes): not a frame
+    socketcand can carry. The hub drops it unanswered; an ``< error ... >`` answer made
+    that client's every later recv raise (it reads the line as an error frame)."""
+    sender, other = client(hub.port), client(hub.port)
+    time.sleep(0.1)  # past the join grace of both
+    try:
+        sender.send(can.Message(arbitration_id=0x0CFF1203, is_extended_id=True,
+                                is_remote_frame=True, dlc=4))
+        other.send(can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02"))
+        got = frames_received(sender, 1)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x123, b"\x01\x02")]
+        assert frames_received(other, 1, timeout=0.3) == []  # the remote frame went nowhere
+    finally:
+        sender.shutdown()
+        other.shutdown()
 
 
 def test_abrupt_disconnect_mid_line_leaves_the_others_running(hub: HubThread) -> None:

@@ -118,6 +118,22 @@ Choices the paper leaves open, and why:
   nudges every 3 ms at rest; 6, 8, 11 with every 2, 4, 5 ms. Every 3 ms for supply
   nudges too broke the all-effects robustness test: a 60 N pulse in flight as the seal
   lets go carries the piston through the band.)
+  A piston that creeps (``creep_horizon_s`` > 0, 100 ms in the parameter file) gets a
+  pulse every sample: one that moves towards the target at rest_speed_m_s or faster, but
+  so slowly that in that time it would still be short of the target by more than half
+  Ω1's radius (in Ω1; by Ω1's radius outside it), while ξ3 says the air is right: an
+  approach whose time constant distance/speed is longer than the horizon comes from the
+  model. From a spring estimate far too low (θ̂ = [1.14, 8.31], D̂ = 5972, the paper's
+  actuator, 0 -> 5.72 mm) w2, then W1, was content with a piston creeping at 6-15 mm/s,
+  faster than "at rest", so the nudges came one per 7 ms: 393 ms to arrive, 266 ms with
+  this (from [0.5, 6.0], 2500 to 4 mm: 382 -> 295 ms). The last 1.5 mm are left to the
+  nudges: with pulses every sample down to the hold-exit band a worn truck's approach
+  overshot to 0.14 mm past a 4.5 mm target, where its seal held it and W1 pulsed every
+  200-400 ms for as long as the hold lasted, and seed 1 of the default fleet failed 8 /
+  2076 strict steps (12 with a 50 ms horizon); as it is 7 / 2076 and 82 / 5924 relaxed,
+  as without it. Not at rest: a frozen sensor reads a piston at rest, and a pulse every
+  sample on it drove the piston to 13 mm before ESTIMATE_DIVERGED (9.5 mm with the
+  rate-limited nudges).
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
   rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
   exceeds hold_exit_m or a new target arrives. In HOLD outside the precise area and off the
@@ -192,8 +208,8 @@ class ControllerOutput(NamedTuple):
 PRECISE_LO, PRECISE_HI, HOLD_ENTER, HOLD_EXIT, RELAXED_HOLD_ENTER, RELAXED_HOLD_EXIT = range(6)
 OMEGA1_POSITION, OMEGA1_VELOCITY, REST_SPEED, DEADBAND, ANTICIPATION, NUDGE_SAMPLES = range(6, 12)
 DETUNE_FACTOR, DETUNE_REVERSALS, STIFFNESS_RATIO, ALPHA2, LAMBDA2, HOLD_TRACKS = range(12, 18)
-PULSE_S, STUCK_LOAD_RATE = 18, 19
-N_SETTINGS = 20
+PULSE_S, STUCK_LOAD_RATE, CREEP_HORIZON = 18, 19, 20
+N_SETTINGS = 21
 # ... and its memory (``cs``): the mode, whether there is a last target and its value, the
 # samples since the last pulse, the last valve direction (+1 supply, -1 exhaust), the
 # reversals since the last new target, and HOLD's A_B·p̂_B + A_0·P_0 at entry, the air its
@@ -431,8 +447,18 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         # p_A <= P_0, loads nothing: never)
         pulse_force = c[kn.AREA_A] * (pulse_in if coast < target else pulse_out) / kn.volume_a(c, x1)
         nudge_due = pulse_force > 0.0 and since * cc[PULSE_S] * cc[STUCK_LOAD_RATE] >= pulse_force
-    if ((in_omega1 or at_rest) and not supply and not exhaust and abs(coast - target) > hold_exit
-            and nudge_due):
+    # a piston that moves towards the target, but so slowly that in creep_horizon_s it
+    # would still be more than half Ω1's radius short of it (in Ω1; Ω1's radius outside),
+    # while ξ3 says the air is right: the model is off as for a piston at rest (a spring
+    # estimate far too low), and it gets a pulse every sample until it moves as it should.
+    # Not for a piston at rest (the rate-limited nudges above): a frozen sensor reads one.
+    horizon = cc[CREEP_HORIZON]
+    far_off = cc[OMEGA1_POSITION]
+    towards = ydot if x1 < target else -ydot
+    creeping = (horizon > 0.0 and towards >= cc[REST_SPEED]
+                and towards * horizon < abs(target - x1) - (0.5 if in_omega1 else 1.0) * far_off)
+    if ((in_omega1 or at_rest or creeping) and not supply and not exhaust
+            and abs(coast - target) > hold_exit and (nudge_due or creeping)):
         # not going to reach the band although ξ3 ~ 0: the model is off (or friction
         # holds the piston); position feedback with one small pulse towards the target (at
         # rest outside Ω1 too: a load estimate far too low leaves w2 content short of it)
@@ -468,6 +494,7 @@ class SwitchedController:
         cc[STIFFNESS_RATIO], cc[ALPHA2], cc[LAMBDA2] = c.stiffness_ratio, c.alpha2_j_kg, c.lambda2
         cc[HOLD_TRACKS], cc[PULSE_S] = float(c.hold_tracks_back_pressure), self.pulse_s
         cc[STUCK_LOAD_RATE] = c.stuck_load_rate_n_per_s
+        cc[CREEP_HORIZON] = c.creep_horizon_s
         self.settings = cc
         self.memory = np.zeros(N_MEMORY)
         self.reset()

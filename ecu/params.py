@@ -180,6 +180,10 @@ class ControllerParams:
     hold_tracks_back_pressure: bool = field(default=True, metadata={
         "doc": "in HOLD, pulses that keep A_A·p_A - A_B·p_B as it was on entering HOLD while "
                "chamber B relaxes through its vent"})
+    creep_horizon_s: float = field(default=0.0, metadata=_num(
+        0.0, 10.0, "s", False, "a piston moving towards the target that at its speed "
+        "would still be more than half Ω1's radius short of it after this time (outside Ω1: "
+        "Ω1's radius) gets a pulse every sample (0: off)"))
     stuck_load_rate_n_per_s: float = field(default=0.0, metadata=_num(
         0.0, 1e7, "N/s", False, "at rest outside the band (a seal holding the piston): the "
         "nudges come as often as this rate of air force allows, in flight or not (0: as when "

@@ -95,6 +95,26 @@ def test_far_below_w2_supplies_and_far_above_w2_exhausts(params: ParameterSet) -
     assert (out.mode, out.supply, out.exhaust) == (Mode.W2, False, False)
 
 
+def test_a_piston_creeping_towards_the_target_with_its_air_in_gets_a_pulse(
+        params: ParameterSet) -> None:
+    """With the target's air in (ξ3 ~ 0), a piston 4 mm short that moves towards the
+    target at 5 mm/s would still be 3.5 mm short after creep_horizon_s (0.1 s), outside
+    Ω1's 3 mm: the model is off, and a supply pulse comes at once; at 40 mm/s (inside Ω1
+    by then) and at rest (a frozen sensor reads one) none."""
+    assert params.controller.creep_horizon_s == pytest.approx(0.1)
+    x3 = SwitchedController(params).x3_ref_j(5e-3, THETA, P0)
+    out = SwitchedController(params)(state(1.0, 5.0, x3=x3, x2=0.005))
+    assert (out.supply, out.exhaust) == (True, False)
+    out = SwitchedController(params)(state(1.0, 5.0, x3=x3, x2=0.04))
+    assert (out.supply, out.exhaust) == (False, False)
+    out = SwitchedController(params)(state(1.0, 5.0, x3=x3))
+    assert (out.supply, out.exhaust) == (False, False)
+    off = dataclasses.replace(params, controller=dataclasses.replace(
+        params.controller, creep_horizon_s=0.0))
+    out = SwitchedController(off)(state(1.0, 5.0, x3=x3, x2=0.005))
+    assert (out.supply, out.exhaust) == (False, False)
+
+
 def test_air_in_flight_is_counted(params: ParameterSet) -> None:
     c = SwitchedController(params)
     target = 4.0e-3

@@ -168,9 +168,12 @@ def test_in_a_long_hold_the_valves_rest() -> None:
         tr = run_cosimulation(scenario, plant, ecu).trace
         for point in reference[1:]:
             last_second = (tr["t_s"] >= point.t_s + 1.0) & (tr["t_s"] < point.t_s + 2.0)
-            openings = sum(int(np.count_nonzero(np.diff(tr[valve][last_second] > 0.5)
-                                                .astype(int) == 1))
-                           for valve in ("supply", "exhaust"))
+            # an opening: closed one sample, open the next (np.diff of booleans is their
+            # XOR, which counted every closing as an opening too)
+            openings = 0
+            for valve in ("supply", "exhaust"):
+                open_ = tr[valve][last_second] > 0.5
+                openings += int(np.count_nonzero(~open_[:-1] & open_[1:]))
             if openings > 2:
                 busy.append(f"run {index - 1} ({truck}), hold at {point.position_mm} mm: "
                             f"{openings} valve openings in its last second")
@@ -202,6 +205,33 @@ def test_from_too_low_a_load_estimate_the_piston_still_reaches_its_targets(
     assert all(s.settle_s is not None for s in steps), steps
     assert steps[1].settle_s is not None and steps[1].settle_s < 0.6, steps[1]
     assert all(s.passed for s in steps[2:]), steps[2:]
+
+
+@pytest.mark.parametrize(("theta", "D", "target_mm"), (
+    ((1.14, 8.31), 5972.0, 5.72), ((1.0, 8.0), 4000.0, 5.0), ((1.0, 9.0), 6000.0, 4.0)))
+def test_from_too_low_a_spring_estimate_a_creeping_piston_is_pulsed_on_to_its_target(
+        theta: tuple[float, float], D: float, target_mm: float) -> None:
+    """With θ̂ well below the true spring, w2 and then W1 are content with a piston that
+    creeps towards the target at 6-15 mm/s: faster than "at rest", so the nudges came
+    one per 7 ms and the first step took 0.3-0.4 s from each of these starts, failing
+    the relaxed 0.3 s. A piston that in creep_horizon_s would still be short of the
+    target by more than half Ω1's radius gets a pulse every sample: the step arrives
+    within 0.3 s (0.23-0.28 s), and the next, in the area, meets the strict requirement
+    (the paper's actuator, three noise seeds)."""
+    from sim_bus.scenario import ObserverInitial, ReferencePoint
+
+    base = load_scenario(SCENARIOS / "fig3-nominal.yaml")
+    for seed in (1, 2, 3):
+        scenario = dataclasses.replace(
+            base, seed=seed, duration_s=0.9,
+            observer_initial=ObserverInitial(theta=theta, D=D),
+            reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, target_mm),
+                       ReferencePoint(0.5, 4.5)))
+        plant, ecu = scenario_parameters(scenario)
+        tr = run_cosimulation(scenario, plant, ecu).trace
+        first, second = judge_steps(scenario, tr["t_s"], tr["y_m"])[1:]
+        assert first.passed and first.limit_s == 0.3, (seed, first)
+        assert second.in_area and second.passed, (seed, second)
 
 
 def test_a_piston_driven_on_past_the_end_of_a_long_stroke_is_braked_in_time() -> None:

@@ -102,6 +102,11 @@ controller:
   # (A fixed 3 ms for both broke the all-effects test: a 60 N supply pulse in flight as
   # the seal lets go carries the piston through the band.)
   stuck_load_rate_n_per_s: 8000.0
+  # A piston that moves towards the target but after 100 ms at its speed would still
+  # be more than 1.5 mm short (3 mm outside Omega1) gets a pulse every sample (a spring
+  # estimate far too low left it creeping at 6-15 mm/s, 393 ms to a 5.72 mm target;
+  # 266 ms with this). 50 ms, or pulses down to the band, overshot on worn trucks.
+  creep_horizon_s: 0.1
   # A limit cycle around the target lowers its own gain: every supply <-> exhaust reversal
   # since the last new target (half a period of a cycle, ~12-15 ms), k x 0.5.
   # With 6 (an earlier value) a cycle lost a third of the 100 ms budget before the first

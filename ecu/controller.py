@@ -120,19 +120,21 @@ Choices the paper leaves open, and why:
   lets go carries the piston through the band.)
   A piston that creeps (``creep_horizon_s`` > 0, 100 ms in the parameter file) gets a
   pulse every sample: one that moves towards the target at rest_speed_m_s or faster, but
-  so slowly that in that time it would still be short of the target by more than half
-  Ω1's radius (in Ω1; by Ω1's radius outside it), while ξ3 says the air is right: an
-  approach whose time constant distance/speed is longer than the horizon comes from the
-  model. From a spring estimate far too low (θ̂ = [1.14, 8.31], D̂ = 5972, the paper's
-  actuator, 0 -> 5.72 mm) w2, then W1, was content with a piston creeping at 6-15 mm/s,
-  faster than "at rest", so the nudges came one per 7 ms: 393 ms to arrive, 266 ms with
-  this (from [0.5, 6.0], 2500 to 4 mm: 382 -> 295 ms). The last 1.5 mm are left to the
-  nudges: with pulses every sample down to the hold-exit band a worn truck's approach
-  overshot to 0.14 mm past a 4.5 mm target, where its seal held it and W1 pulsed every
-  200-400 ms for as long as the hold lasted, and seed 1 of the default fleet failed 8 /
-  2076 strict steps (12 with a 50 ms horizon); as it is 7 / 2076 and 82 / 5924 relaxed,
-  as without it. Not at rest: a frozen sensor reads a piston at rest, and a pulse every
-  sample on it drove the piston to 13 mm before ESTIMATE_DIVERGED (9.5 mm with the
+  so slowly that in that time it would still be short of the target by more than half Ω1's
+  radius (in Ω1; by Ω1's radius outside it), with no valve left after the coasting gate
+  (the model content, or its exhaust vetoed because the piston is still short of the
+  target, which is what a spring estimate far too low gives): an approach whose time
+  constant distance/speed is longer than the horizon comes from the model's error. From a
+  spring estimate far too low (θ̂ = [1.14, 8.31], D̂ = 5972, the paper's actuator, 0 ->
+  5.72 mm) w2, then W1, asked for exhaust (vetoed) or nothing while the piston crept at
+  6-15 mm/s, faster than "at rest", so the nudges came one per 7 ms: 393 ms to arrive,
+  266 ms with this (from [0.5, 6.0], 2500 to 4 mm: 382 -> 295 ms). The last 1.5 mm are
+  left to the nudges: with pulses every sample down to the hold-exit band a worn truck's
+  approach overshot to 0.14 mm past a 4.5 mm target, where its seal held it and W1 pulsed
+  every 200-400 ms for as long as the hold lasted, and seed 1 of the default fleet failed
+  8 / 2076 strict steps (12 with a 50 ms horizon); as it is 7 / 2076 and 82 / 5924
+  relaxed, as without it. Not at rest: a frozen sensor reads a piston at rest, and a pulse
+  every sample on it drove the piston to 13 mm before ESTIMATE_DIVERGED (9.5 mm with the
   rate-limited nudges).
 * Switch-off: valves closed (mode HOLD) once |x1 - x1*| < hold_enter_m with the piston at
   rest (|ẏ| of the measured position below rest_speed_m_s); control resumes when the error
@@ -449,8 +451,9 @@ def decide(c: np.ndarray, cc: np.ndarray, cs: np.ndarray, kinds: np.ndarray,
         nudge_due = pulse_force > 0.0 and since * cc[PULSE_S] * cc[STUCK_LOAD_RATE] >= pulse_force
     # a piston that moves towards the target, but so slowly that in creep_horizon_s it
     # would still be more than half Ω1's radius short of it (in Ω1; Ω1's radius outside),
-    # while ξ3 says the air is right: the model is off as for a piston at rest (a spring
-    # estimate far too low), and it gets a pulse every sample until it moves as it should.
+    # with no valve left after the gate (ξ3 ~ 0, or an exhaust vetoed as the piston is
+    # short): the model is off as for a piston at rest (a spring estimate far too low),
+    # and it gets a pulse every sample until it moves as it should.
     # Not for a piston at rest (the rate-limited nudges above): a frozen sensor reads one.
     horizon = cc[CREEP_HORIZON]
     far_off = cc[OMEGA1_POSITION]

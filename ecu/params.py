@@ -442,6 +442,12 @@ def _check_consistency(p: ParameterSet) -> None:
         raise ParameterError(src, "controller.hold_enter_m", "must not exceed hold_exit_m")
     if c.detune_reversals < 1:
         raise ParameterError(src, "controller.detune_reversals", "must be at least 1")
+    if 0.0 < c.creep_horizon_s < c.anticipation_s:
+        raise ParameterError(
+            src, "controller.creep_horizon_s",
+            f"{c.creep_horizon_s:g} s must be 0 (off) or at least anticipation_s "
+            f"({c.anticipation_s:g} s): a shorter horizon counts almost every approach as "
+            "creeping and pulses the valve on it every sample")
     if c.relaxed_hold_enter_m > c.relaxed_hold_exit_m:
         raise ParameterError(src, "controller.relaxed_hold_enter_m",
                              "must not exceed relaxed_hold_exit_m")

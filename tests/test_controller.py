@@ -113,6 +113,27 @@ def test_a_piston_creeping_towards_the_target_with_its_air_in_gets_a_pulse(
         params.controller, creep_horizon_s=0.0))
     out = SwitchedController(off)(state(1.0, 5.0, x3=x3, x2=0.005))
     assert (out.supply, out.exhaust) == (False, False)
+    # w2 asking for an exhaust (30 % too much air) that the coasting gate vetoes, the
+    # piston still 4 mm short: what a spring estimate far too low gives; a pulse too
+    out = SwitchedController(params)(state(1.0, 5.0, x3=1.3 * x3, x2=0.005))
+    assert (out.mode, out.supply, out.exhaust) == (Mode.W2, True, False)
+    out = SwitchedController(off)(state(1.0, 5.0, x3=1.3 * x3, x2=0.005))
+    assert (out.supply, out.exhaust) == (False, False)
+
+
+@pytest.mark.parametrize(("speed", "pulse"), ((-0.003, True), (-0.008, False)))
+def test_in_omega1_a_piston_creeping_down_to_its_target_gets_an_exhaust_pulse(
+        params: ParameterSet, speed: float, pulse: bool) -> None:
+    """In Ω1, from above: 2 mm over the target, W1 content (ξ3 = 0). At 3 mm/s the
+    piston would still be 1.7 mm over it after creep_horizon_s (0.1 s), more than half
+    Ω1's radius (1.5 mm): an exhaust pulse; at 8 mm/s 1.2 mm, left to the nudges."""
+    c = SwitchedController(params)
+    x1, target = 7.0e-3, 5.0e-3
+    k = c.gain_k(target, THETA, D, P0)
+    x3 = holding_air_j(x1) - c.xi3_j(x1, speed, holding_air_j(x1), target, THETA, D, P0, k)
+    out = c(state(7.0, 5.0, x3=x3, x2=speed))
+    assert out.mode == Mode.W1
+    assert (out.supply, out.exhaust) == (False, pulse)
 
 
 def test_air_in_flight_is_counted(params: ParameterSet) -> None:

@@ -140,6 +140,8 @@ def test_a_cross_field_error_an_override_caused_names_the_override() -> None:
                                              r"of range: must be above 0\.0"),
     ({"actuator.temperature_k": 1e-9}, r"actuator\.temperature_k: 1e-09 K is out of range: "
                                         r"must be at least 150\.0"),
+    ({"controller.creep_horizon_s": 1e-6}, r"controller\.creep_horizon_s: 1e-06 s must be 0 "
+                                            r"\(off\) or at least anticipation_s \(0\.01 s\)"),
 ])
 def test_values_that_make_no_physical_sense_are_refused(override: dict[str, float],
                                                          message: str) -> None:

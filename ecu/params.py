@@ -540,7 +540,9 @@ def _convert(tp: Any, value: Any, key: str, meta: Mapping[str, Any], source: str
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ParameterError(source, key, f"expected a string, got {_type_name(value)}")
+            hint = (" (YAML reads an unquoted yes, no, on, off, true or false as a boolean: "
+                    "put the word in quotes, e.g. 'Off')" if isinstance(value, bool) else "")
+            raise ParameterError(source, key, f"expected a string, got {_type_name(value)}{hint}")
         choices = meta.get("choices")
         if choices and value not in choices:
             raise ParameterError(source, key, f"{value!r} is not one of {list(choices)}")

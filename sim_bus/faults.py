@@ -80,6 +80,10 @@ class FaultInjector:
         self.seed = seed
         self.faults: list[_Active] = []
         self._by_message: dict[str, list[_Active]] = {}
+        # the release time of the last frame of each identifier that a message fault saw:
+        # a frame never overtakes an earlier one of its identifier (a delay holds the
+        # frames behind it too, as a CAN controller's transmit queue does)
+        self._last_release: dict[int, float] = {}
         for f in faults:
             self.add(f, duration_s)
 
@@ -126,6 +130,8 @@ class FaultInjector:
                 data = _corrupt(codec, data)
             else:
                 data = self._rewrite(codec, data, a)
+        release = max(release, self._last_release.get(frame_id, release))
+        self._last_release[frame_id] = release
         return release, data
 
     @staticmethod

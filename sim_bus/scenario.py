@@ -283,6 +283,14 @@ def _check(s: Scenario) -> None:
         if f.t_s >= s.duration_s:
             raise ParameterError(src, f"faults[{i}].t_s", f"{f.t_s} s is not before duration_s "
                                  f"({s.duration_s} s): the fault would never act")
+        if f.message == "PressureSensor" and s.feedback != "pressure_sensor":
+            raise ParameterError(src, f"faults[{i}].message", (
+                f"PressureSensor is sent only with feedback: pressure_sensor (this scenario's "
+                f"feedback is {s.feedback}): the fault would never act"))
+        if f in s.faults[:i]:
+            raise ParameterError(src, f"faults[{i}]", (
+                f"the same fault as faults[{s.faults.index(f)}]: the second would act on "
+                f"nothing the first has not already done"))
     for i, e in enumerate(s.expect):
         _check_expectation(src, f"expect[{i}]", e)
         start = e.window[0]
@@ -327,11 +335,18 @@ def _check_fault(src: str, key: str, f: FaultSpec) -> None:
             raise ParameterError(src, f"{key}.message", f"{f.message} has no alive counter")
         if f.kind == "set" and f.value is not None and f.signal in codec.signal_names:
             sig = codec.signals[codec.signal_names.index(f.signal)]
-            raw = round((f.value - sig.offset) / sig.scale)
+            unit = f" {sig.unit}" if sig.unit else ""
+            exact = (f.value - sig.offset) / sig.scale
+            raw = round(exact)
+            if abs(exact - raw) > 1e-6:
+                raise ParameterError(src, f"{key}.value", (
+                    f"{f.value:g}{unit} is not a value {f.message}.{f.signal} carries: it "
+                    f"comes in steps of {sig.scale:g}{unit} from {sig.offset:g} (it would be "
+                    f"sent as {raw * sig.scale + sig.offset:g})"))
             if not sig.raw_min <= raw <= sig.raw_max:
                 lo, hi = sorted((sig.raw_min * sig.scale + sig.offset,
                                  sig.raw_max * sig.scale + sig.offset))
-                raise ParameterError(src, f"{key}.value", f"{f.value} {sig.unit} does not fit "
+                raise ParameterError(src, f"{key}.value", f"{f.value}{unit} does not fit "
                                      f"in the {sig.length} bits of {f.message}.{f.signal} "
                                      f"([{lo:g}, {hi:g}] is what the bits can carry)")
     if f.kind == "set" and f.value is None:

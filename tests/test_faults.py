@@ -118,6 +118,41 @@ def test_delay_holds_a_frame_back(contract: BusContract) -> None:
     assert out is not None and out[0] == pytest.approx(0.052)
 
 
+def test_frames_after_a_delay_window_do_not_overtake_the_delayed_ones(
+        contract: BusContract) -> None:
+    """A delay of 2 ms ending at 0.1 s: the frames sent just after it leave no earlier
+    than the last delayed one, in their order, as from one CAN transmit queue (before,
+    the 0.1 s frame left at 0.1 s, ahead of the 0.099 s frame held to 0.101 s, and the
+    ECU saw its alive counter go back: an E2E fault at the end of every delay)."""
+    inj = injector(contract, t_s=0.0, duration_s=0.1, kind="delay", message="ValveCommand",
+                   delay_s=0.002)
+    codec = contract["ValveCommand"]
+    releases = []
+    for k in range(95, 106):
+        out = inj.outgoing("ecu", codec.frame_id,
+                           codec.encode({"SupplyValve": 1, "ExhaustValve": 0}, k % 16), k * 1e-3)
+        assert out is not None
+        releases.append(out[0])
+    assert releases == sorted(releases)
+    assert releases[4] == pytest.approx(0.101)  # sent at 0.099 s, delayed
+    assert releases[5] == pytest.approx(0.101)  # sent at 0.100 s: held behind it
+    assert releases[7] == pytest.approx(0.102)  # sent at 0.102 s: on time again
+
+
+def test_a_delay_window_ends_without_an_e2e_fault() -> None:
+    """The shipped delay-valves scenario's window, and one on the position frames: no
+    counter fault at their ends (the actuator's and the ECU's E2E counters)."""
+    base = load_scenario(FAULT_DIR / "delay-valves.yaml")
+    for message in ("ValveCommand", "ClutchPosition"):
+        scenario = dataclasses.replace(base, expect=(), faults=(
+            FaultSpec(t_s=0.6, duration_s=0.05, kind="delay", message=message, delay_s=0.002),))
+        plant, ecu = scenario_parameters(scenario)
+        result = run_cosimulation(scenario, plant, ecu)
+        flags = [f for _, _, f in result.driver.record.status]
+        assert not any(f & Fault.POSITION_E2E for f in flags), message
+        assert result.plant_node.stale_frames == 0, message  # a counter gone back
+
+
 def test_silence_and_stall_are_per_node(contract: BusContract) -> None:
     inj = FaultInjector([FaultSpec(t_s=0.1, kind="silence", node="driver"),
                          FaultSpec(t_s=0.2, duration_s=0.02, kind="stall", node="ecu")],

@@ -99,6 +99,26 @@ def test_each_request_holds_until_the_next_on_a_long_drive_cycle() -> None:
                                   r"106 % of it, more than the 80 %"),
     (GOOD + "expect: [{from_s: 0.6, to_s: 0.7, valves: closed}]\n",
      r"expect\[0\].from_s: 0.6 s is not before duration_s \(0.5 s\): nothing would be observed"),
+    # sent as 2 (Fault) without a word: the value on the bus was not the file's
+    (GOOD + "faults: [{t_s: 0.2, kind: set, message: ClutchPosition, signal: SensorStatus, "
+            "value: 2.5}]\n",
+     r"faults\[0\].value: 2.5 is not a value ClutchPosition.SensorStatus carries: it comes in "
+     r"steps of 1 from 0 \(it would be sent as 2\)"),
+    (GOOD + "faults: [{t_s: 0.2, kind: set, message: ClutchPosition, signal: PistonPosition, "
+            "value: 4.0004}]\n",
+     r"faults\[0\].value: 4.0004 mm is not a value ClutchPosition.PistonPosition carries: it "
+     r"comes in steps of 0.001 mm"),
+    # observer feedback: the actuator never sends it, and the run reported injected: 0
+    (GOOD + "faults: [{t_s: 0.2, kind: corrupt, message: PressureSensor}]\n",
+     r"faults\[0\].message: PressureSensor is sent only with feedback: pressure_sensor \(this "
+     r"scenario's feedback is observer\): the fault would never act"),
+    # Off is a mode's name, but unquoted it is YAML's false
+    (GOOD + "expect: [{t_s: 0.2, within_s: 0.02, mode: Off}]\n",
+     r"expect\[0\].mode: expected a string, got bool False \(YAML reads an unquoted yes, no, "
+     r"on, off, true or false as a boolean: put the word in quotes, e.g. 'Off'\)"),
+    (GOOD + "faults: [{t_s: 0.2, kind: drop, message: ClutchPosition, duration_s: 0.01}, "
+            "{t_s: 0.2, kind: drop, message: ClutchPosition, duration_s: 0.01}]\n",
+     r"faults\[1\]: the same fault as faults\[0\]"),
 ])
 def test_bad_scenarios_name_the_file_and_key(tmp_path: Path, edit: str, message: str) -> None:
     path = write(tmp_path, edit)

@@ -223,7 +223,8 @@ def _finite_or_none(value: float, digits: int) -> float | None:
 
 def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
     """The fault flags the ECU's status frames carried: ``seen`` {name: first time [s]},
-    and ``unexpected``: in a scenario that injects no fault, those of
+    ``armed``: whether a status frame showed the ECU armed (Mode Hold, W1 or W2), and
+    ``unexpected``: in a scenario that injects no fault, those of
     ``UNEXPECTED_WITHOUT_FAULTS``, except, until the ECU is armed in this run (a status with
     Mode Hold, W1 or W2), those its first status frame already carried (a latch an earlier run
     left in an ECU process, cleared by this run's arming edge) and REQUEST_TIMEOUT (flagged,
@@ -241,7 +242,7 @@ def ecu_faults(scenario: Scenario, record: BusRecord) -> dict[str, Any]:
             if (name in never and name not in unexpected and not scenario.faults
                     and (armed or name not in carried)):
                 unexpected.append(name)
-    return {"seen": seen, "unexpected": unexpected}
+    return {"seen": seen, "unexpected": unexpected, "armed": armed}
 
 
 def build_report(scenario: Scenario, trace: dict[str, np.ndarray], wall_s: float,
@@ -293,6 +294,12 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append(f"expect {e['expect']}: {'pass' if e['passed'] else 'FAIL'} "
                      f"(seen: {e['seen']})")
     faults = report["ecu_faults"]
+    if not faults.get("armed", True) and any(s["judged"] for s in report["steps"][1:]):
+        # every judged step then fails with "never": say why (a lost first request under
+        # arm: auto takes the Enable 0 -> 1 edge away)
+        lines.append("the ECU was never armed: no status frame showed Hold, W1 or W2 (it arms "
+                     "on a PositionRequest Enable 0 -> 1 edge; with arm: auto the driver's "
+                     "first request carries the 0, and a fault on it takes the edge away)")
     if faults["seen"]:
         lines.append("ECU faults seen: " + ", ".join(
             f"{name} from {t:.3f} s" for name, t in faults["seen"].items())

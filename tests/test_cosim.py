@@ -137,6 +137,28 @@ def test_a_fault_the_ecu_latches_fails_a_run_that_injects_none() -> None:
                         )["ecu_faults"]["unexpected"] == []
 
 
+def test_a_run_whose_ecu_never_armed_says_so() -> None:
+    """arm: auto with the first request (its Enable = 0) corrupted: the ECU sees no
+    Enable 0 -> 1 edge and stays Disarmed, and every step fails "never" with nothing
+    saying why (a test engineer's check). The report says the ECU never armed; a run that
+    armed does not."""
+    from sim_bus.report import format_table
+    from sim_bus.scenario import FaultSpec
+
+    scenario = load_scenario(SCENARIOS / "fig3-nominal.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    lost = replace(scenario, faults=(FaultSpec(t_s=0.0, duration_s=0.005, kind="corrupt",
+                                               message="PositionRequest"),))
+    result = run_cosimulation(lost, plant, ecu)
+    report = build_report(lost, result.trace, 1.0, result.driver.record)
+    assert report["ecu_faults"]["armed"] is False
+    assert "the ECU was never armed" in format_table(report)
+    result = run_cosimulation(scenario, plant, ecu)
+    report = build_report(scenario, result.trace, 1.0, result.driver.record)
+    assert report["ecu_faults"]["armed"] is True
+    assert "never armed" not in format_table(report)
+
+
 def test_a_plant_that_leaves_its_domain_ends_the_run_with_the_state_named(
         caplog: pytest.LogCaptureFixture) -> None:
     """A diverged plant model is the end of the run (``sim_bus run`` exits 3 with one line),

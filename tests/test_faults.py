@@ -153,6 +153,32 @@ def test_a_delay_window_ends_without_an_e2e_fault() -> None:
         assert result.plant_node.stale_frames == 0, message  # a counter gone back
 
 
+@pytest.mark.parametrize("jump_mm", (0.8, 1.08))
+def test_a_short_position_spike_at_a_hold_is_rejected_not_taken_for_motion(
+        jump_mm: float) -> None:
+    """A sensor spike of 0.8-1.08 mm for 5 ms while the ECU holds 4.5 mm: no piston here
+    moves that fast (0.24 m/s at most over 200 trucks of the default fleet, 0.24 mm per
+    sample), so the first samples of it are implausible, rejected with the valves closed,
+    and the ECU stays armed. With the rate limit at 1 m/s the 1.08 mm spike was accepted
+    and read as the piston rising at 0.156 m/s with no air to push it: NOT_FOLLOWING,
+    latched, the ECU disarmed for the rest of the run (a test engineer's check)."""
+    base = load_scenario(FAULT_DIR / "freeze-position.yaml")
+    scenario = dataclasses.replace(
+        base, duration_s=1.0, expect=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)))
+    plant, ecu = scenario_parameters(scenario)
+    held = run_cosimulation(scenario, plant, ecu).trace
+    at = float(held["y_measured_m"][np.searchsorted(held["t_s"], 0.6)]) * 1e3
+    scenario = dataclasses.replace(scenario, faults=(FaultSpec(
+        t_s=0.6, duration_s=0.005, kind="set", message="ClutchPosition",
+        signal="PistonPosition", value=round(at + jump_mm, 3)),))
+    result = run_cosimulation(scenario, plant, ecu)
+    flags = [f for _, _, f in result.driver.record.status]
+    assert any(f & Fault.IMPLAUSIBLE_POSITION for f in flags)
+    assert not result.ecu_node.latched, Fault(result.ecu_node.latched)
+    assert result.ecu_node.counters.not_following == 0
+
+
 def test_silence_and_stall_are_per_node(contract: BusContract) -> None:
     inj = FaultInjector([FaultSpec(t_s=0.1, kind="silence", node="driver"),
                          FaultSpec(t_s=0.2, duration_s=0.02, kind="stall", node="ecu")],

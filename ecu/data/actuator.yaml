@@ -140,8 +140,9 @@ safety:
   request_timeout_s: 0.1               # no accepted PositionRequest for 100 ms: REQUEST_TIMEOUT
   request_timeout_action: close        # close (valves closed, disarmed) or keep (last target)
   position_margin_m: 0.0005            # a sample more than 0.5 mm beyond the stroke: implausible
-  max_position_rate_m_s: 1.0           # 1 mm per 1 ms sample: no piston here moves that fast
-                                       # (full supply reaches ~0.2 m/s)
+  max_position_rate_m_s: 0.5           # 0.5 mm per 1 ms sample: twice the fastest piston
+                                       # (0.24 m/s over 200 trucks of the default fleet;
+                                       # 1.0 let a 1.08 mm spike latch NOT_FOLLOWING)
   position_jump_margin_m: 0.0002       # noise allowance on top (150 sigma of the sensor)
   max_position_jump_m: 0.003           # after a long gap, no jump above 3 mm is accepted ...
   position_resync_s: 0.1               # ... until the samples keep steady elsewhere for 100 ms:

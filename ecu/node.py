@@ -189,6 +189,7 @@ class EcuNode:
         self.p_a_reading: tuple[float, float] | None = None  # (Pa, receive time)
         self._pending_slots = 0         # sample periods since the last accepted sample
         self.supply = self.exhaust = False  # the valve state last put on the bus
+        self.last_valve_t: float | None = None  # when the last ValveCommand went out
         self._log_state: dict[str, tuple[float, int, int]] = {}
         self._last_status_events = NO_FAULT
         self.dm1 = Dm1Reporter(contract)
@@ -430,7 +431,13 @@ class EcuNode:
                     self._log(t_s, "watchdog", logging.WARNING,
                               "no accepted position sample for %.1f ms: valves closed",
                               (t_s - since) * 1e3)
-            out.append(self._closed(t_s, Mode.FAULT))
+            # the valves-closed frame of the period, unless a rejected sample's answer
+            # (closed) went out in it: samples that keep coming but are rejected would
+            # else double the ValveCommand rate on the bus
+            answered = (self.last_valve_t is not None and not (self.supply or self.exhaust)
+                        and t_s - self.last_valve_t < self.period_s - 1e-6)
+            if not answered:
+                out.append(self._closed(t_s, Mode.FAULT))
         since = self.last_request_t if self.last_request_t is not None else self.t_origin
         if t_s - since > lim.request_timeout_s and not self.request_timed_out:
             self.request_timed_out = True
@@ -569,6 +576,7 @@ class EcuNode:
     def _valve_frame(self, supply: bool, exhaust: bool, now_s: float) -> Frame:
         """A ValveCommand going out at ``now_s`` (already in the observer's delay line)."""
         self.supply, self.exhaust = supply, exhaust
+        self.last_valve_t = now_s
         self.not_following.commanded(now_s, supply, exhaust)
         return self._encode_valves(supply, exhaust)
 

@@ -179,6 +179,27 @@ def test_a_short_position_spike_at_a_hold_is_rejected_not_taken_for_motion(
     assert result.ecu_node.counters.not_following == 0
 
 
+def test_rejected_samples_do_not_double_the_valve_command_rate() -> None:
+    """50 ms of CRC-valid but implausible positions (the shipped set-position scenario):
+    each rejected sample is answered with valves closed, and once the watchdog has tripped
+    the tick sent its own valves-closed frame too, 2 ValveCommands a millisecond (+13 % of
+    a 500 kbit/s bus, which the bus-load table does not count). One a sample period, and
+    still at least one every period while blind, lost samples and all."""
+    scenario = load_scenario(FAULT_DIR / "set-position.yaml")
+    plant, ecu = scenario_parameters(scenario)
+    valves = run_cosimulation(scenario, plant, ecu).driver.record.valves
+    times = np.array([t for t, _, _ in valves])
+    during = times[(times >= 0.305) & (times < 0.35)]
+    assert len(during) <= 46, len(during)  # 45 sample periods
+    assert np.diff(during).max() < 1.5e-3
+    lost = dataclasses.replace(scenario, expect=(), faults=(FaultSpec(
+        t_s=0.3, duration_s=0.05, kind="drop", message="ClutchPosition"),))
+    valves = run_cosimulation(lost, plant, ecu).driver.record.valves
+    times = np.array([t for t, _, _ in valves])
+    during = times[(times >= 0.305) & (times < 0.35)]
+    assert 44 <= len(during) <= 46 and np.diff(during).max() < 1.5e-3, len(during)
+
+
 def test_silence_and_stall_are_per_node(contract: BusContract) -> None:
     inj = FaultInjector([FaultSpec(t_s=0.1, kind="silence", node="driver"),
                          FaultSpec(t_s=0.2, duration_s=0.02, kind="stall", node="ecu")],

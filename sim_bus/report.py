@@ -168,6 +168,10 @@ def judge_expectations(scenario: Scenario, record: BusRecord,
             passed, seen = True, ["no ValveCommand in the window"]
         else:
             passed = bool(ok) and (all(ok) if every else any(ok))
+            if not ok:  # nothing observed: nothing shows it (say so, not just seen: [])
+                seen = ["no " + ("ValveCommand" if e.valves is not None else
+                                 "true position (PlantTruth)" if e.position_mm is not None
+                                 else "ClutchECUStatus") + " in the window"]
         if every and not passed and len(seen) == len(ok):  # show what broke it
             seen = [x for x, good in zip(seen, ok, strict=True) if not good]
         first_match = None if every or not passed else seen[ok.index(True)]

@@ -543,6 +543,25 @@ def test_judge_expectations_event_and_window_forms() -> None:
     ))
     results = judge_expectations(s, record, trace)
     assert [r["passed"] for r in results] == [True, False, True, False, True, False]
+    assert results[5]["seen"] == ["no ValveCommand in the window"]
+
+
+def test_an_expectation_that_observes_nothing_says_so() -> None:
+    """Status frames dropped over a window: a mode or no_fault expectation fails (nothing
+    shows it), and says there was no ClutchECUStatus in the window instead of seen: []
+    (a test engineer's check); "valves closed throughout" passes, nothing having opened
+    one."""
+    record = BusRecord(valves=[], status=[(0.105, 4, 1)])
+    t = np.arange(0, 0.2, 1e-3)
+    s = scenario_with(expect=(
+        Expectation(from_s=0.15, to_s=0.19, mode="Fault"),
+        Expectation(from_s=0.15, to_s=0.19, no_fault="POSITION_TIMEOUT"),
+        Expectation(from_s=0.15, to_s=0.19, valves="closed"),
+    ))
+    results = judge_expectations(s, record, trace_of(t, np.full_like(t, 4.0)))
+    assert [r["passed"] for r in results] == [False, False, True]
+    assert results[0]["seen"] == results[1]["seen"] == ["no ClutchECUStatus in the window"]
+    assert results[2]["seen"] == ["no ValveCommand in the window"]
 
 
 @pytest.mark.parametrize("edit,key", [

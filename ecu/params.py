@@ -219,8 +219,9 @@ class SafetyParams:
         "doc": "a pressure-sensor reading is used for this many position sample periods"})
     pressure_min_pa: float = field(default=5.0e4, metadata=_num(
         0.0, 1e7, "Pa", False, "plausible absolute chamber pressure, lower bound"))
-    pressure_max_pa: float = field(default=1.5e6, metadata=_num(
-        0.0, 1e7, "Pa", True, "plausible absolute chamber pressure, upper bound"))
+    pressure_max_pa: float = field(default=1.2e6, metadata=_num(
+        0.0, 1e7, "Pa", True, "plausible absolute chamber pressure, upper bound (chamber A "
+        "cannot hold more than the supply; not below actuator.supply_pressure_pa)"))
     max_estimated_speed_m_s: float = field(default=5.0, metadata=_num(
         0.0, 1e3, "m/s", True, "an estimate beyond this speed has diverged"))
     max_estimated_pressure_pa: float = field(default=3.0e6, metadata=_num(
@@ -456,6 +457,11 @@ def _check_consistency(p: ParameterSet) -> None:
     sf = p.safety
     if sf.pressure_expiry_samples < 1:
         raise ParameterError(src, "safety.pressure_expiry_samples", "must be at least 1")
+    if sf.pressure_max_pa < p.actuator.supply_pressure_pa:
+        raise ParameterError(src, "safety.pressure_max_pa",
+                             f"{sf.pressure_max_pa:g} Pa is below actuator.supply_pressure_pa "
+                             f"({p.actuator.supply_pressure_pa:g} Pa): a chamber at the supply "
+                             "pressure would read as a sensor fault")
     if sf.pressure_min_pa >= sf.pressure_max_pa:
         raise ParameterError(src, "safety.pressure_min_pa",
                              f"{sf.pressure_min_pa:g} Pa must be below pressure_max_pa "

@@ -16,7 +16,7 @@ from ecu.contract import BusContract, Frame
 from ecu.controller import Mode
 from ecu.core import EcuCore, Feedback
 from ecu.node import EcuNode
-from ecu.params import ParameterSet
+from ecu.params import ParameterError, ParameterSet, load_parameters
 from ecu.safety import Fault
 from sim_bus.cosim import run_cosimulation
 from sim_bus.scenario import FaultSpec, ReferencePoint, scenario_parameters
@@ -293,13 +293,22 @@ def test_a_pressure_reading_expires_after_two_sample_periods(params: ParameterSe
     assert bench.node.fault_flags() & Fault.PRESSURE_SENSOR
 
 
-@pytest.mark.parametrize("p_kpa,status", [(0.0, 0), (20.0, 0), (300.0, 2)])
+# 1300 kPa: above the 950 kPa supply, and CRC-valid (PressureA carries up to 1310.7 kPa);
+# taken as plausible while the upper bound was 1.5 MPa
+@pytest.mark.parametrize("p_kpa,status", [(0.0, 0), (20.0, 0), (300.0, 2), (1300.0, 0)])
 def test_an_implausible_or_faulty_pressure_reading_is_not_used(
         params: ParameterSet, contract: BusContract, p_kpa: float, status: int) -> None:
     bench = Bench(params, contract, feedback=Feedback.PRESSURE_SENSOR)
     bench.pressure(p_kpa, 0.0, status=status)
     assert bench.node._pressure_now(0.0005) is None
     assert bench.node.fault_flags() & Fault.PRESSURE_SENSOR
+
+
+def test_a_pressure_bound_below_the_supply_is_refused() -> None:
+    """A chamber at the supply pressure would read as a sensor fault."""
+    with pytest.raises(ParameterError, match=r"safety.pressure_max_pa: 900000 Pa is below "
+                                             r"actuator.supply_pressure_pa \(950000 Pa\)"):
+        load_parameters(overrides={"safety.pressure_max_pa": 9.0e5})
 
 
 def test_the_observer_integrates_over_the_real_time_between_samples(bench: Bench) -> None:

@@ -149,7 +149,8 @@ safety:
                                        # then they are the reference (latched, disarmed)
   pressure_expiry_samples: 2           # a pressure reading is used for two sample periods
   pressure_min_pa: 5.0e4               # plausible absolute chamber pressure
-  pressure_max_pa: 1.5e6
+  pressure_max_pa: 1.2e6              # chamber A cannot hold more than the supply (9.5e5);
+                                       # 1.5e6 was above what PressureA carries (1310.7 kPa)
   max_estimated_speed_m_s: 5.0         # beyond these an estimate has diverged
   max_estimated_pressure_pa: 3.0e6
   estimate_margin_m: 0.005

@@ -29,7 +29,7 @@ from ecu import kernels
 from ecu.controller import ControllerOutput, Mode, SwitchedController, decide
 from ecu.jit import njit
 from ecu.observer import AdaptiveObserver
-from ecu.params import ParameterSet, SafetyParams
+from ecu.params import ParameterSet, SafetyParams, check_ecu_parameters
 from ecu.valves import ValveQueue, queue_command
 
 
@@ -122,6 +122,7 @@ class EcuCore:
 
     def __init__(self, params: ParameterSet, theta0: tuple[float, ...] | None = None,
                  d0: float | None = None, feedback: Feedback = Feedback.OBSERVER) -> None:
+        check_ecu_parameters(params)
         self.params = params
         self.feedback = Feedback(feedback)
         self.theta0 = tuple(params.observer.theta0 if theta0 is None else theta0)

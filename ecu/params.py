@@ -204,7 +204,7 @@ class SafetyParams:
         "doc": "on a request timeout: close the valves and disarm, or keep the last target"})
     position_margin_m: float = field(default=0.0005, metadata=_num(
         0.0, 0.01, "m", False, "a position sample beyond the stroke by more than this is implausible"))
-    max_position_rate_m_s: float = field(default=1.0, metadata=_num(
+    max_position_rate_m_s: float = field(default=0.5, metadata=_num(
         0.0, 100.0, "m/s", True, "the fastest the piston can move: a bigger jump between samples "
         "is implausible"))
     position_jump_margin_m: float = field(default=0.0002, metadata=_num(
@@ -457,11 +457,6 @@ def _check_consistency(p: ParameterSet) -> None:
     sf = p.safety
     if sf.pressure_expiry_samples < 1:
         raise ParameterError(src, "safety.pressure_expiry_samples", "must be at least 1")
-    if sf.pressure_max_pa < p.actuator.supply_pressure_pa:
-        raise ParameterError(src, "safety.pressure_max_pa",
-                             f"{sf.pressure_max_pa:g} Pa is below actuator.supply_pressure_pa "
-                             f"({p.actuator.supply_pressure_pa:g} Pa): a chamber at the supply "
-                             "pressure would read as a sensor fault")
     if sf.pressure_min_pa >= sf.pressure_max_pa:
         raise ParameterError(src, "safety.pressure_min_pa",
                              f"{sf.pressure_min_pa:g} Pa must be below pressure_max_pa "
@@ -732,6 +727,18 @@ def _parsed(text: str, name: str) -> Any:
     """``yaml_load(text, name)``, kept for the next read of the same text (``read_yaml``
     hands out copies: the caller may change what it gets)."""
     return yaml_load(text, name)
+
+
+def check_ecu_parameters(p: ParameterSet) -> None:
+    """The checks that concern only the ECU's own parameter set (a plant's, which has no
+    safety settings of its own, may have any supply): ``safety.pressure_max_pa`` not below
+    the supply pressure the ECU's model expects, else a chamber at the supply would read as
+    a pressure-sensor fault."""
+    if p.safety.pressure_max_pa < p.actuator.supply_pressure_pa:
+        raise ParameterError(p.source, "safety.pressure_max_pa",
+                             f"{p.safety.pressure_max_pa:g} Pa is below actuator.supply_pressure_pa "
+                             f"({p.actuator.supply_pressure_pa:g} Pa): a chamber at the supply "
+                             "pressure would read as a sensor fault")
 
 
 def check_sample_period(params: ParameterSet, cycle_s: float, what: str,

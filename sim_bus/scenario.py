@@ -287,7 +287,9 @@ def _check(s: Scenario) -> None:
             raise ParameterError(src, f"faults[{i}].message", (
                 f"PressureSensor is sent only with feedback: pressure_sensor (this scenario's "
                 f"feedback is {s.feedback}): the fault would never act"))
-        if f in s.faults[:i]:
+        # a second delay adds to the first, a second random drop draws on its own; any
+        # other fault given twice acts on nothing the first has not already done
+        if f in s.faults[:i] and f.kind != "delay" and f.probability is None:
             raise ParameterError(src, f"faults[{i}]", (
                 f"the same fault as faults[{s.faults.index(f)}]: the second would act on "
                 f"nothing the first has not already done"))

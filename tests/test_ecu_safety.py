@@ -304,11 +304,28 @@ def test_an_implausible_or_faulty_pressure_reading_is_not_used(
     assert bench.node.fault_flags() & Fault.PRESSURE_SENSOR
 
 
-def test_a_pressure_bound_below_the_supply_is_refused() -> None:
-    """A chamber at the supply pressure would read as a sensor fault."""
+def test_a_pressure_bound_below_the_supply_is_refused_for_the_ecu_only() -> None:
+    """The ECU's: a chamber at the supply pressure would read as a sensor fault. A plant's
+    parameter set (a truck with a higher supply than the ECU's file) has no safety settings
+    of its own, and loads."""
+    low = load_parameters(overrides={"safety.pressure_max_pa": 9.0e5})
     with pytest.raises(ParameterError, match=r"safety.pressure_max_pa: 900000 Pa is below "
                                              r"actuator.supply_pressure_pa \(950000 Pa\)"):
-        load_parameters(overrides={"safety.pressure_max_pa": 9.0e5})
+        EcuCore(low)
+    load_parameters(overrides={"actuator.supply_pressure_pa": 1.25e6})  # a plant's: fine
+
+
+def test_the_built_in_safety_defaults_are_the_parameter_files() -> None:
+    """A parameter file without a safety key gets the built-in default: the shipped file's
+    value, never an older one (max_position_rate_m_s had stayed at 1.0 in the code when the
+    file went to 0.5, which let a 1.08 mm spike latch NOT_FOLLOWING)."""
+    from ecu.params import SafetyParams
+
+    built_in, shipped = SafetyParams(), load_parameters().safety
+    differ = {f.name: (getattr(built_in, f.name), getattr(shipped, f.name))
+              for f in dataclasses.fields(SafetyParams)
+              if getattr(built_in, f.name) != getattr(shipped, f.name)}
+    assert not differ, differ
 
 
 def test_the_observer_integrates_over_the_real_time_between_samples(bench: Bench) -> None:

@@ -127,6 +127,28 @@ def test_bad_scenarios_name_the_file_and_key(tmp_path: Path, edit: str, message:
     assert str(path) in str(info.value)
 
 
+def test_faults_that_stack_may_be_given_twice(tmp_path: Path) -> None:
+    """Two delays add up and two random drops draw each on its own: not refused as the
+    same fault given twice (an independent review)."""
+    for fault in ("{t_s: 0.2, kind: delay, message: ValveCommand, delay_s: 0.002, "
+                  "duration_s: 0.05}",
+                  "{t_s: 0.2, kind: drop, message: ClutchPosition, probability: 0.05, "
+                  "duration_s: 0.05}"):
+        assert len(load_scenario(write(tmp_path, GOOD + f"faults: [{fault}, {fault}]\n")).faults) == 2
+
+
+def test_a_plant_with_a_higher_supply_than_the_ecus_file_runs(tmp_path: Path) -> None:
+    """The ECU's pressure bound is checked against the ECU's supply only: a truck whose
+    supply is above it (1.25 MPa against the bound's 1.2) loaded before, and does."""
+    scenario = load_scenario(write(tmp_path, GOOD + "plant: {actuator: {supply_pressure_pa: "
+                                                    "1.25e6}}\n"))
+    plant, ecu = scenario_parameters(scenario)
+    assert plant.actuator.supply_pressure_pa == 1.25e6 and ecu.safety.pressure_max_pa == 1.2e6
+    from sim_bus.cosim import CoSimulation
+
+    CoSimulation(scenario, plant, ecu).run_until(0.01)
+
+
 def test_bad_plant_override_names_the_scenario(tmp_path: Path) -> None:
     path = write(tmp_path, GOOD + "plant: {actuator: {coulomb_friction: 150}}\n")
     scenario = load_scenario(path)

@@ -520,10 +520,11 @@ def test_a_real_time_demo_log_replays_to_the_ecus_valve_commands(tmp_path: Path)
     samples paired; 2026-12-22, under two CPU-bound processes: 98.6 %, 27 samples from 2
     late answers at 12 ms, the first disagreement at 328 ms). Without a counted stall at
     least 99.5 %: on a fresh VM on 2026-12-22, 3 of 19 runs with no late answer, no
-    watchdog trip and no missed deadline disagreed on 2-4 of ~1920 samples, each an
-    exhaust pulse of HOLD's tracking at 12 mm one sample earlier in the replay (cause not
-    found; the suspect is the order of a frame and a tick that lie within the hub's
-    transit time of each other, which the log does not carry)."""
+    watchdog trip and no missed deadline disagreed on 2-4 of ~1920 samples, the two
+    examined an exhaust pulse of HOLD's tracking at 12 mm one sample earlier in the
+    replay; the same on the morning's code (b3f7627: 1 of 12). Cause not found; the
+    suspect is the order of a frame and a tick that lie within the hub's transit time
+    of each other, which the log does not carry."""
     scenario = Path(__file__).resolve().parent.parent / "scenarios" / "fig3-perturbed.yaml"
     log = tmp_path / "demo.log"
     run = subprocess.run([sys.executable, "-m", "sim_bus", "demo", str(scenario), "--out",

@@ -25,7 +25,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from ecu.buscheck import bitrate_to_set, check_bus
+from ecu.buscheck import bitrate_to_set, check_bus, ecu_uses
 from ecu.busconfig import (
     add_bus_arguments,
     add_j1939_arguments,
@@ -148,9 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         contract = load_contract()
         identity = j1939_config(args, contract, "ecu")
         config = resolved_config(args)
-        uses = {"production"} | ({"optional"} if args.feedback == "pressure_sensor" else set())
         check = check_bus(config.get("interface"), config.get("channel"), args.bitrate,
-                          contract, uses)
+                          contract, ecu_uses(args.feedback))
         for warning in check.warnings:
             log.warning("bus: %s", warning)
         if check.problems:

@@ -75,6 +75,12 @@ def read_link(channel: str, run: Callable[..., subprocess.CompletedProcess[str]]
         return str(exc)
 
 
+def ecu_uses(feedback: str) -> set[str]:
+    """The uses of the periodic frames an ECU of this feedback puts on the bus with the
+    others: production, and the optional PressureSensor with the pressure-sensor variant."""
+    return {"production"} | ({"optional"} if feedback == "pressure_sensor" else set())
+
+
 def bus_load(contract: BusContract, bitrate: float, uses: Iterable[str]) -> float:
     return sum(r.load for r in contract.bus_load(bitrate, uses))
 

@@ -79,7 +79,7 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
-from ecu.buscheck import MAX_LOAD
+from ecu.buscheck import MAX_LOAD, bus_load, ecu_uses
 from ecu.params import (
     PLANT_SECTIONS,
     ParameterError,
@@ -271,8 +271,7 @@ def _check(s: Scenario) -> None:
     if not 10_000 <= s.bitrate <= 1_000_000:
         raise ParameterError(src, "bitrate", f"{s.bitrate} bit/s is outside 10000..1000000")
     # the ECU's start check on a real bus (ecu.buscheck): its frames, not the emulator's
-    uses = {"production"} | ({"optional"} if s.feedback == "pressure_sensor" else set())
-    load = sum(row.load for row in load_contract().bus_load(s.bitrate, uses))
+    load = bus_load(load_contract(), s.bitrate, ecu_uses(s.feedback))
     if load > MAX_LOAD:
         raise ParameterError(src, "bitrate", (
             f"{s.bitrate} bit/s: the ECU's periodic frames need {100 * load:.0f} % of it, "

@@ -20,6 +20,7 @@ INTERNAL                520196   12   bad intelligent device or component
 PRESSURE_SENSOR         520197   2    data erratic, intermittent or incorrect
 TRANSMIT                520198   31   condition exists
 AIR_LEAK                520199   31   condition exists
+NO_RESPONSE             520192   10   abnormal rate of change
 ======================  =======  ===  ==================================================
 
 SPN 520192 is the piston position input (ClutchPosition), 520193 the position request
@@ -84,6 +85,7 @@ DTC_OF_FAULT: dict[Fault, Dtc] = {
     Fault.PRESSURE_SENSOR: Dtc(SPN_PRESSURE_SENSOR, 2),
     Fault.TRANSMIT: Dtc(SPN_TRANSMIT, 31),
     Fault.AIR_LEAK: Dtc(SPN_CHAMBER_A_AIR, 31),
+    Fault.NO_RESPONSE: Dtc(SPN_POSITION, 10),
 }
 # the same as plain integers: the DM1 reporter looks at the flags every tick, and IntFlag
 # arithmetic costs a microsecond an operation

@@ -63,6 +63,7 @@ from ecu.safety import (
     Fault,
     NotFollowingMonitor,
     PositionPlausibility,
+    ResponseMonitor,
     Verdict,
     fault_names,
 )
@@ -94,6 +95,8 @@ class NodeCounters:
     divergences: int = 0
     not_following: int = 0
     air_leaks: int = 0            # times AIR_LEAK was raised (once a hold: it has hysteresis)
+    no_response: int = 0          # times NO_RESPONSE was latched
+    refused_armings: int = 0      # arming edges refused: the reading had not moved since
     armings: int = 0
     latched_faults: int = 0
     transmit_failures: int = 0
@@ -115,7 +118,8 @@ class NodeCounters:
                 f"{self.armings} armings; {self.watchdog_trips} watchdog trips, "
                 f"{self.request_timeouts} request timeouts, {self.latched_faults} latched faults "
                 f"({self.divergences} diverged, {self.internal_errors} internal, "
-                f"{self.not_following} not following); {self.air_leaks} air leaks")
+                f"{self.not_following} not following, {self.no_response} no response; "
+                f"{self.refused_armings} armings refused); {self.air_leaks} air leaks")
 
 
 class EcuNode:
@@ -161,6 +165,7 @@ class EcuNode:
         self.air_leak = AirLeakMonitor(self.safety, self.period_s,
                                        params.actuator.ambient_pressure_pa)
         self.air_leak_now = False
+        self.response = ResponseMonitor(self.safety, self.stroke_m)
         self.actuator_timeout_s = a.command_timeout_s
         self.counters = NodeCounters()
         # time
@@ -301,6 +306,13 @@ class EcuNode:
         if not enable:
             self.armed = False
             self.arm_ready = True
+        elif not self.armed and self.arm_ready and self.response.stuck_at_m is not None:
+            self.arm_ready = False  # a new edge is needed, and the reading must move first
+            self.counters.refused_armings += 1
+            self._log(t_s, "refused", logging.ERROR,
+                      "not armed: NO_RESPONSE was raised at a reading of %.3f mm and every "
+                      "reading since has stayed within %.3f mm of it (restart the ECU to clear)",
+                      self.response.stuck_at_m * 1e3, self.safety.no_response_band_m * 1e3)
         elif not self.armed and self.arm_ready:
             self.armed = True
             self.arm_ready = False
@@ -367,8 +379,12 @@ class EcuNode:
         if self.reset_pending:
             self.core.reset()
             self.reset_pending = False
+            self.response.restart()
+        self.response.moved(y_m)
         p_a = self._pressure_now(t_s)
         control = self.armed and self.request_enable and self.address_ok
+        if not control:
+            self.response.restart()
         self.core.set_request(self.target_m, control)
         self._before_valves(now)
         out = self.core.step(y_m, tick, p_a, self._pending_slots, self.command_tick(now))
@@ -391,6 +407,18 @@ class EcuNode:
                           "the piston moves at %.3f m/s where no commanded air can push it: "
                           "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
+            return [self._closed(now, Mode.FAULT)]
+        if control and self.response.check(
+                y_m, observer.state.y_m,
+                observer.physics.air_force_n(y_m, observer.state.m_a_kg, p_b_pa)):
+            self.counters.no_response += 1
+            self._log(t_s, "no_response", logging.ERROR,
+                      "the reading stayed within %.3f mm of %.3f mm while the air force on the "
+                      "piston changed by %.0f N and the observer's estimate left it by %.2f mm "
+                      "more: no response (sensor stuck, piston jammed or a valve that does not "
+                      "open), valves closed, disarmed", self.safety.no_response_band_m * 1e3,
+                      y_m * 1e3, self.response.force_change_n, self.response.growth_m * 1e3)
+            self._latch(Fault.NO_RESPONSE)
             return [self._closed(now, Mode.FAULT)]
         leaking = self.air_leak.update(t_s, self.target_m, control, y_m, p_b_pa, out.supply,
                                        out.exhaust)

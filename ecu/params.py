@@ -259,6 +259,18 @@ class SafetyParams:
     air_leak_back_pressure_pa: float = field(default=5e3, metadata=_num(
         0.0, 1e6, "Pa", True, "... and the observer's p̂_B this close to ambient (while chamber "
         "B relaxes after a stroke the hold needs air)"))
+    no_response_band_m: float = field(default=5e-5, metadata=_num(
+        0.0, 0.01, "m", True, "NO_RESPONSE: while the reading stays within this of where it "
+        "settled ..."))
+    no_response_force_n: float = field(default=1200.0, metadata=_num(
+        0.0, 1e6, "N", True, "... the estimated air force on the piston changes by this or "
+        "more the way ŷ goes ..."))
+    no_response_growth_m: float = field(default=0.001, metadata=_num(
+        0.0, 0.1, "m", True, "... and the observer's |ŷ - y| grows by this or more: the air "
+        "the ECU moved did not move the reading"))
+    no_response_end_margin_m: float = field(default=0.001, metadata=_num(
+        0.0, 0.1, "m", False, "... judged only this far short of the stroke's end (the end "
+        "stop takes up any excess of air)"))
 
 
 @dataclass(frozen=True)

@@ -143,17 +143,23 @@ class ActuatorPhysics:
         """V_B(y) = V_B0 - A_B·y [m³] (``ecu.kernels.volume_b``)."""
         return float(k.volume_b(self.constants, y))
 
+    def air_force_n(self, y: float, m_a_kg: float, p_b_pa: float) -> float:
+        """The net force of the air on the piston at y [m] with the air mass m_A [kg] in
+        chamber A and p_B [Pa] in chamber B [N]; positive pushes it towards the stroke's end:
+
+            A_A·m_A·R·T0/V_A(y) - A_B·p_B - A_0·P_0.
+        """
+        c = self.constants
+        p_a = m_a_kg * self.rt / self.volume_a(y)
+        return float(c[k.AREA_A] * p_a - k.back_force(c, p_b_pa))
+
     def rest_force_n(self, y: float, m_a_kg: float, p_b_pa: float,
                      theta: tuple[float, ...] | list[float] | np.ndarray) -> float:
         """The net force [N] on the piston at rest at y [m] with the air mass m_A [kg] in
         chamber A, p_B [Pa] in chamber B, the load φ(y)ᵀθ and no friction; positive pushes
-        it towards the stroke's end:
-
-            A_A·m_A·R·T0/V_A(y) - A_B·p_B - A_0·P_0 - φ(y)ᵀθ.
+        it towards the stroke's end: ``air_force_n`` - φ(y)ᵀθ.
         """
-        c = self.constants
-        p_a = m_a_kg * self.rt / self.volume_a(y)
-        return float(c[k.AREA_A] * p_a - k.back_force(c, p_b_pa)) - self.load.force(y, theta)
+        return self.air_force_n(y, m_a_kg, p_b_pa) - self.load.force(y, theta)
 
     def holding_pressure_a(self, y: float, theta: tuple[float, ...] | None = None) -> float:
         """p_A that holds y at rest with p_B = P_0 and no friction [Pa]:

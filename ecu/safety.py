@@ -32,6 +32,10 @@ ADDRESS_LOST            12     the J1939 address was lost to a lower NAME: nothi
 AIR_LEAK                13     at a steady hold the ECU keeps adding air with the      no [4]
                                exhaust closed: air leaves chamber A (a stuck-open
                                exhaust valve, a leaking line or seal)
+NO_RESPONSE             14     the reading stays put while the air the ECU moved       yes [5]
+                               should have moved the piston (``ResponseMonitor``):
+                               sensor stuck at a plausible value, piston jammed, a
+                               valve that does not open
 ======================  =====  ======================================================  =======
 
 [1] with ``request_timeout_action: close`` (the default); with ``keep`` the last target is
@@ -39,6 +43,9 @@ kept and the flag only reports.
 [2] latched when the ECU re-synchronises to a new steady track (``position_resync_s``).
 [3] for good: the node never transmits again; restart it with a free address.
 [4] a warning (DTC, amber lamp): the ECU still holds the position, so control goes on.
+[5] and an arming edge does not re-arm the ECU while every accepted reading since has stayed
+within ``no_response_band_m`` of the one it was raised on (``ResponseMonitor``): the reading
+must move first, or the ECU restart.
 """
 
 from __future__ import annotations
@@ -68,13 +75,15 @@ class Fault(IntFlag):
     TRANSMIT = 1 << 11
     ADDRESS_LOST = 1 << 12
     AIR_LEAK = 1 << 13
+    NO_RESPONSE = 1 << 14
 
 
 #: The faults the ECU latches (``EcuNode._latch``: disarmed until the next arming edge).
 #: IMPLAUSIBLE_POSITION and REQUEST_TIMEOUT are also raised without latching (a rejected
 #: sample; a timeout with ``request_timeout_action: keep``).
 LATCHING_FAULTS = (Fault.IMPLAUSIBLE_POSITION | Fault.ESTIMATE_DIVERGED | Fault.NOT_FOLLOWING
-                   | Fault.REQUEST_TIMEOUT | Fault.ADDRESS_LOST | Fault.INTERNAL)
+                   | Fault.REQUEST_TIMEOUT | Fault.ADDRESS_LOST | Fault.INTERNAL
+                   | Fault.NO_RESPONSE)
 
 
 def fault_names(flags: int | np.integer) -> list[str]:
@@ -411,3 +420,77 @@ class AirLeakMonitor:
         rising = position_m - self.positions[0] >= lim.air_leak_band_m  # the air moved it
         self.raised = not rising and (share >= limit or (self.raised and share >= limit / 2))
         return self.raised
+
+
+@dataclass
+class ResponseMonitor:
+    """The reading must move where the air the ECU moved must move the piston.
+
+    While the reading y stays within ``no_response_band_m`` of where it settled (the
+    anchor), the piston is at rest, so its load is what it was at the anchor and the air's
+    net force on it (``ActuatorPhysics.air_force_n`` of the observer's m̂_A and p̂_B) can
+    have changed only by what the seal's static friction holds: less than twice its
+    break-away force. The observer's ŷ, driven by that air through its model, which has no
+    static friction, leaves the reading meanwhile. Both at once mean the air the ECU moved
+    did not move the reading: the estimated air force changed by ``no_response_force_n``
+    or more in the direction ŷ went, and |ŷ - y| grew by ``no_response_growth_m`` or more
+    since the anchor (``Fault.NO_RESPONSE``): the sensor reads a plausible value that is not
+    the piston's (stuck), the piston is jammed, or a valve does not open. Either alone is
+    not enough: at holds in the 3-6 mm area a seal that holds through an exhaust lets the
+    air force change by ~1 kN while the model's stiff spring keeps ŷ near y; past ~20 mm
+    the model's spring is soft and ŷ walks off a piston the seal holds, on half that force.
+
+    Within ``no_response_end_margin_m`` of the stroke's end the check restarts: the end
+    stop takes up any excess of air (a piston pressed against it at 25 mm while the ECU
+    vents towards 24.5 mm stays there until 2 kN of air have left). At y = 0 the stop holds
+    only the clutch's preload, and air let in must lift the piston: judged.
+
+    The check runs while the ECU controls; disarmed, after an observer reset or at the first
+    sample it starts afresh. When it trips, ``stuck_at_m`` keeps the reading: until a later
+    accepted reading leaves the band around it, the node does not re-arm (re-arming on a
+    reading that has not moved would vent or fill the chamber again, blind).
+    """
+
+    limits: SafetyParams
+    stroke_m: float
+    anchor_m: float | None = None   # the reading where it settled [m]
+    base_error_m: float = 0.0       # |ŷ - y| there [m]
+    base_force_n: float = 0.0       # the estimated air force there [N]
+    growth_m: float = 0.0           # |ŷ - y| less base_error_m at the last check [m]
+    force_change_n: float = 0.0     # the air force's change the way ŷ went [N]
+    stuck_at_m: float | None = None  # the reading the monitor tripped on, until it moves
+
+    def restart(self) -> None:
+        """Start afresh at the next check (disarmed, observer reset)."""
+        self.anchor_m = None
+        self.growth_m = self.force_change_n = 0.0
+
+    def check(self, y_m: float, y_hat_m: float, air_force_n: float) -> bool:
+        """One accepted sample while the ECU controls: the reading y and the observer's ŷ
+        [m], its estimate of the air's net force on the piston [N, positive towards the
+        stroke's end]. True when the air moved and the model's expectation both passed their
+        limits while the reading stayed in its band (see the class doc)."""
+        lim = self.limits
+        if y_m >= self.stroke_m - lim.no_response_end_margin_m:
+            self.restart()
+            return False
+        error = y_hat_m - y_m
+        if self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m:
+            self.anchor_m, self.base_error_m, self.base_force_n = y_m, abs(error), air_force_n
+            self.growth_m = self.force_change_n = 0.0
+            return False
+        self.growth_m = abs(error) - self.base_error_m
+        change = air_force_n - self.base_force_n
+        self.force_change_n = change if error > 0.0 else -change
+        if self.growth_m < lim.no_response_growth_m or self.force_change_n < lim.no_response_force_n:
+            return False
+        self.stuck_at_m = y_m
+        return True
+
+    def moved(self, y_m: float) -> bool:
+        """An accepted reading (armed or not): True once the reading has left the band
+        around the one the monitor tripped on (which clears it); True when it never
+        tripped."""
+        if self.stuck_at_m is not None and abs(y_m - self.stuck_at_m) > self.limits.no_response_band_m:
+            self.stuck_at_m = None
+        return self.stuck_at_m is None

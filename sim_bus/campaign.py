@@ -159,7 +159,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
                       for s, end in zip(steps, ends, strict=True)][1:],
             "wall_s": round(result.wall_s, 3),
             "ecu_faults": {"latched": c.latched_faults, "not_following": c.not_following,
-                           "air_leaks": c.air_leaks,
+                           "no_response": c.no_response, "air_leaks": c.air_leaks,
                            "diverged": c.divergences, "watchdog_trips": c.watchdog_trips,
                            "rejected_samples": sum(c.rejected_samples.values())}}
 

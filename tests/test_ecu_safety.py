@@ -17,7 +17,7 @@ from ecu.controller import Mode
 from ecu.core import EcuCore, Feedback
 from ecu.node import EcuNode
 from ecu.params import ParameterError, ParameterSet, load_parameters
-from ecu.safety import Fault
+from ecu.safety import Fault, ResponseMonitor
 from sim_bus.cosim import run_cosimulation
 from sim_bus.scenario import FaultSpec, ReferencePoint, scenario_parameters
 
@@ -757,3 +757,93 @@ def test_supply_that_does_not_lift_a_piston_below_the_target_is_an_air_leak(
         y = 0.003 + rise_mm * 1e-3 * k / 200  # rising rise_mm in each 200 ms
         raised |= monitor.update(k * T, 0.006, True, y, P0, k % 5 < 2, False)
     assert raised is flagged
+
+
+# --------------------------------------------------------------- NO_RESPONSE
+STROKE = 0.025  # the parameter file's stroke [m]
+
+
+def response_run(params: ParameterSet, readings: list[float], estimates: list[float],
+                 forces: list[float]) -> tuple[list[int], ResponseMonitor]:
+    """The samples (indices) at which a fresh ``ResponseMonitor`` trips, and the monitor."""
+    monitor = ResponseMonitor(params.safety, STROKE)
+    trips = [k for k, (y, y_hat, force) in enumerate(zip(readings, estimates, forces, strict=True))
+             if monitor.check(y, y_hat, force)]
+    return trips, monitor
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_no_response_needs_the_estimate_to_leave_and_the_air_force_to_change_its_way(
+        params: ParameterSet, direction: float) -> None:
+    """The reading stands at 8 mm while ŷ walks off it by 0.021 mm and the estimated air
+    force changes by 30 N a sample, both the same way (up: the ECU fills; down: it vents):
+    tripped at the first sample where ŷ has gone 1 mm and the force 1.2 kN (48 samples
+    in, the growth the later of the two); not when the force goes the other way, nor
+    when ŷ stays within 1 mm or the force within 1.2 kN however long."""
+    n = 120
+    y = [0.008] * n
+    y_hat = [0.008 + direction * 0.0002 + direction * 2.1e-5 * k for k in range(n)]
+    force = [3000.0 + direction * 30.0 * k for k in range(n)]
+    trips, monitor = response_run(params, y, y_hat, force)
+    assert trips[0] == 48 and monitor.stuck_at_m == 0.008
+    assert monitor.growth_m >= 0.001 and monitor.force_change_n >= 1200.0
+    against = [3000.0 - direction * 30.0 * k for k in range(n)]
+    assert response_run(params, y, y_hat, against)[0] == []
+    short = [0.008 + direction * (0.0002 + min(2.1e-5 * k, 0.00095)) for k in range(n)]
+    assert response_run(params, y, short, force)[0] == []
+    weak = [3000.0 + direction * min(30.0 * k, 1150.0) for k in range(n)]
+    assert response_run(params, y, y_hat, weak)[0] == []
+
+
+def test_no_response_starts_afresh_when_the_reading_moves_or_the_end_stop_is_near(
+        params: ParameterSet) -> None:
+    """A reading that moves by more than 0.05 mm is a piston that answered: the growth and
+    the force change count from its new place, and the same walk-off never adds up to a
+    trip. Within 1 mm of the stroke's end (25 mm) the end stop takes up any air: not
+    judged. With the reading standing 2 mm short of it the same walk-off trips."""
+    n = 200
+    y_hat_rise = [2.1e-5 * k for k in range(n)]
+    force = [3000.0 + 30.0 * k for k in range(n)]
+    creeping = [0.008 + 6e-5 * (k // 30) for k in range(n)]  # a 0.06 mm step every 30 samples
+    walk = [y + e for y, e in zip(creeping, y_hat_rise, strict=True)]
+    assert response_run(params, creeping, walk, force)[0] == []
+    at_stop = [0.0245] * n
+    assert response_run(params, at_stop, [0.0245 + e for e in y_hat_rise], force)[0] == []
+    short = [0.023] * n
+    assert response_run(params, short, [0.023 + e for e in y_hat_rise], force)[0][:1] == [48]
+
+
+def test_a_reading_that_leaves_the_band_clears_the_stuck_mark(params: ParameterSet) -> None:
+    """After a trip at 8 mm the mark stands while readings stay within 0.05 mm of it and
+    clears at the first one beyond; ``restart`` (disarmed, observer reset) does not clear
+    it: only a reading that moved does."""
+    n = 60
+    trips, monitor = response_run(params, [0.008] * n,
+                                  [0.008 + 2.1e-5 * k for k in range(n)],
+                                  [3000.0 + 30.0 * k for k in range(n)])
+    assert trips[0] == 48
+    monitor.restart()
+    assert not monitor.moved(0.00804) and monitor.stuck_at_m == 0.008
+    assert monitor.moved(0.00806) and monitor.stuck_at_m is None
+
+
+def test_after_no_response_an_arming_edge_is_refused_until_the_reading_moves(
+        bench: Bench) -> None:
+    """Armed at 0 mm towards 10 mm, the reading never leaves 0 mm (a sensor stuck, or a
+    supply valve that does not open): NO_RESPONSE within 100 ms, valves closed, Mode
+    Disarmed. An Enable 0 -> 1 edge with the reading still at 0 mm opens nothing (filling
+    the chamber again on that reading is filling it blind) and is counted; after a reading
+    of 0.1 mm, out of the 0.05 mm band, the next edge arms and the supply opens."""
+    bench.arm(10.0, 0.0)
+    bench.run(0.0, 0.0, 0.15, request=(10.0, True))
+    tripped = [t for t, _, f in bench.status if f & Fault.NO_RESPONSE]
+    assert tripped and tripped[0] < 0.1
+    assert bench.last_valves() == (0, 0) and bench.status[-1][1] == Mode.DISARMED
+    bench.arm(10.0, 0.1501)
+    bench.run(0.0, 0.151, 0.2, request=(10.0, True))
+    assert not bench.opened_since(0.151) and bench.status[-1][1] == Mode.DISARMED
+    assert bench.node.counters.refused_armings == 1
+    bench.run(0.1, 0.2, 0.21, request=(10.0, True))
+    bench.arm(10.0, 0.2101)
+    bench.run(0.1, 0.211, 0.22, request=(10.0, True))
+    assert bench.opened_since(0.211) and bench.last_valves() == (1, 0)

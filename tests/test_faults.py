@@ -407,26 +407,76 @@ def test_a_supply_stuck_open_during_a_long_stroke_is_flagged_not_excused_as_its_
     assert flagged and 0.15 <= flagged[0] <= 0.4, flagged[:1]
 
 
-@pytest.mark.parametrize("seed", (1, 2, 3))
-def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_away(seed: int) -> None:
+def flags_first_seen(result: SimResult) -> dict[str, float]:
+    """Each flag the ECU's status frames carried, with the time of the first that did."""
+    from ecu.safety import fault_names
+
+    first: dict[str, float] = {}
+    for t_s, _, flags in result.driver.record.status:
+        for name in fault_names(flags):
+            first.setdefault(name, t_s)
+    return first
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_past_the_target(
+        index: int) -> None:
     """The position frames keep saying 0 mm while the ECU supplies towards 4.5 mm: the
-    observer's ŷ, driven by the air it knows of, leaves the frozen reading, and once it is
-    ``max_position_error_m`` (5 mm) away the ECU calls the estimate diverged and closes
-    the valves (after ~130 ms; the piston, on the air already in, stops at ~9.5 mm). With
-    the limit at 10 mm the piston ran to 17 mm and nothing was flagged until the freeze
-    ended 400 ms later (a test-engineer probe)."""
-    base = load_scenario(FAULT_DIR / "freeze-position.yaml")
+    air let in changes the estimated air force and the observer's ŷ leaves the frozen
+    reading, and the reading does not move: NO_RESPONSE, valves closed, 40-50 ms after the
+    freeze; the piston, on the air already in, stops at 1.8-3.3 mm (the paper's actuator
+    and trucks 1-3 of fleet seed 5). Before NO_RESPONSE only ``max_position_error_m``
+    caught it, ŷ 5 mm away after ~130 ms, with the piston at ~9.5 mm; with that limit
+    at 10 mm the piston ran to 17 mm unflagged (a test-engineer probe)."""
+    base = (load_scenario(FAULT_DIR / "freeze-position.yaml") if index == 0
+            else fleet_truck(5, index))
     scenario = dataclasses.replace(
-        base, seed=seed, duration_s=1.0, expect=(),
+        base, duration_s=0.6, expect=(),
         reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
         faults=(FaultSpec(t_s=0.1, kind="freeze", message="ClutchPosition",
                           signal="PistonPosition", duration_s=0.4),))
     plant, ecu = scenario_parameters(scenario)
     result = run_cosimulation(scenario, plant, ecu)
-    flagged = [t for t, _, f in result.driver.record.status if f & Fault.ESTIMATE_DIVERGED]
-    assert flagged and flagged[0] < 0.3, flagged[:1]
+    first = flags_first_seen(result)
+    assert 0.1 < first.get("NO_RESPONSE", 1.0) < 0.2, first
     t, y = result.trace["t_s"], result.trace["y_m"]
-    assert y[(t >= 0.1) & (t < 0.5)].max() < 12e-3
+    assert y[(t >= 0.1) & (t < 0.5)].max() < 4.5e-3
+
+
+@pytest.mark.parametrize(("stuck_mm", "index"), [(5.5, 0), (5.5, 1), (8.0, 2), (12.0, 3)])
+def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
+        stuck_mm: float, index: int) -> None:
+    """Held at 4.5 mm, the sensor jumps to a plausible ``stuck_mm`` and stays there (CRC
+    and status valid). A 1 mm jump is taken as a move after two rejected samples (the rate
+    limit allows 0.5 mm a sample of the gap); after a 3.5 or 7.5 mm jump the ECU
+    re-synchronises to the steady readings after 100 ms (IMPLAUSIBLE_POSITION, latched)
+    and the transmission controller re-arms it (``arm: rearm``). Reading the piston above
+    its target, the ECU vents; the piston falls, the reading does not: NO_RESPONSE 150-280
+    ms after the jump and the piston stopped at 1.4-2.6 mm (trucks of fleet seed 3); every
+    later arming edge is refused while the reading stays put, so the valves stay closed.
+    Before NO_RESPONSE the ECU vented the chamber to the end stop (stuck at 8 mm, the
+    paper's actuator: the piston at 0.05 mm 60 ms after the re-arm, ESTIMATE_DIVERGED 550
+    ms after the jump)."""
+    from ecu.controller import Mode
+
+    scenario = dataclasses.replace(
+        fleet_truck(3, index), duration_s=1.0, expect=(), arm="rearm",
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
+        faults=(FaultSpec(t_s=0.3, kind="set", message="ClutchPosition",
+                          signal="PistonPosition", value=stuck_mm),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    first = flags_first_seen(result)
+    assert "ESTIMATE_DIVERGED" not in first, first
+    tripped = first.get("NO_RESPONSE", 1.0)
+    assert 0.3 < tripped < 0.6, first
+    assert result.ecu_node.counters.refused_armings >= 1
+    modes = {Mode(m).name for t_s, m, _ in result.driver.record.status if t_s > tripped}
+    assert modes <= {"FAULT", "DISARMED", "OFF"}, modes  # OFF: the re-arming Enable = 0
+    t, y = result.trace["t_s"], result.trace["y_m"]
+    assert y[t >= 0.3].min() > 1.0e-3
+    after = [(s, e) for t_s, s, e in result.driver.record.valves if t_s > tripped]
+    assert after and not any(s or e for s, e in after)
 
 
 def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:

@@ -207,14 +207,15 @@ def test_an_ecu_process_arms_only_on_an_edge_closes_when_blind_and_survives_rand
     pos, req = contract["ClutchPosition"], contract["PositionRequest"]
     pos_counter, req_counter = AliveCounter(), AliveCounter()
 
-    def play(seconds: float, enable: int | None, positions: bool = True) -> float:
-        """1 ms position frames at 0 mm and a 10 ms request for 10 mm; returns the start."""
+    def play(seconds: float, enable: int | None, positions: bool = True,
+             y_mm: float = 0.0) -> float:
+        """1 ms position frames at ``y_mm`` and a 10 ms request for 10 mm; returns the start."""
         t0 = time.monotonic()
         k = 0
         while time.monotonic() - t0 < seconds:
             if positions:
                 tester.send(can.Message(arbitration_id=pos.frame_id, is_extended_id=True, data=pos.encode(
-                    {"SensorStatus": 0, "PistonPosition": 0.0}, pos_counter.next())))
+                    {"SensorStatus": 0, "PistonPosition": y_mm}, pos_counter.next())))
             if enable is not None and k % 10 == 0:
                 tester.send(can.Message(arbitration_id=req.frame_id, is_extended_id=True, data=req.encode(
                     {"Enable": enable, "TargetPosition": 10.0}, req_counter.next())))
@@ -243,11 +244,12 @@ def test_an_ecu_process_arms_only_on_an_edge_closes_when_blind_and_survives_rand
         blind = collector.since(t_stop + 0.05, "ValveCommand")
         assert blind and not opened(blind)
         assert collector.since(t_stop + 0.05, "ClutchECUStatus")[-1]["Mode"] == 4
-        # the positions resume: control resumes. (This scripted actuator never moves while
-        # the supply is open, so the ECU may rightly find its estimate diverged from the
-        # measurements and latch that; a new edge re-arms it either way.)
-        play(0.02, enable=0)
-        t = play(0.1, enable=1)
+        # the positions resume: control resumes. (This scripted actuator never moved while
+        # the supply was open, so the ECU rightly latched NO_RESPONSE, or ESTIMATE_DIVERGED
+        # if its estimate got 5 mm away first, and refuses to re-arm while the reading stays
+        # at 0 mm: the reading resumes 0.5 mm higher, and a new edge re-arms it.)
+        play(0.02, enable=0, y_mm=0.5)
+        t = play(0.1, enable=1, y_mm=0.5)
         assert opened(collector.since(t, "ValveCommand"))
         # 10 s of random frames at ~2 kHz from another client, the actuator still talking
         fuzz = can.Bus(**kwargs)  # type: ignore[arg-type]

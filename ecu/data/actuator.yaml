@@ -170,3 +170,8 @@ safety:
   air_leak_band_m: 0.001               # of 200 ms, the exhaust never: air leaves chamber A
   air_leak_back_pressure_pa: 5000.0    # (an exhaust stuck open while the ECU holds: 35-67 %)
   air_leak_supply_fraction: 0.25
+  no_response_band_m: 5.0e-5          # NO_RESPONSE: the reading stays within 0.05 mm of where
+  no_response_force_n: 1200.0          # it settled while the estimated air force on the piston
+  no_response_growth_m: 0.001          # changes 1.2 kN and |y_hat - y| grows 1 mm the same way:
+  no_response_end_margin_m: 0.001      # the air did not move it (judged up to 1 mm short of
+                                       # the stroke's end, whose stop takes up any air)

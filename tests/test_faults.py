@@ -479,6 +479,31 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
     assert after and not any(s or e for s, e in after)
 
 
+@pytest.mark.parametrize(("valve", "index"), [("supply", 0), ("supply", 1), ("exhaust", 2),
+                                            ("exhaust", 3)])
+def test_a_valve_stuck_closed_is_no_response_when_it_is_asked_to_move_the_piston(
+        valve: str, index: int) -> None:
+    """A supply stuck closed from the start, asked for 0 -> 4.5 mm at 0.1 s; an exhaust
+    stuck closed at a 4.5 mm hold, asked for 3.0 mm at 0.5 s. The ECU opens the valve and
+    the piston does not move, so the observer's air goes where the real air does not:
+    NO_RESPONSE within 150 ms of the request (supply 41 ms, exhaust 81-121 ms over trucks
+    0-3 of fleet seed 3), and nothing else latched. Before NO_RESPONSE a supply stuck
+    closed was ESTIMATE_DIVERGED 160-180 ms after the request (its estimate 5 mm off),
+    and an exhaust stuck closed was not flagged at all (the same trucks)."""
+    requested = 0.1 if valve == "supply" else 0.5
+    scenario = dataclasses.replace(
+        fleet_truck(3, index), duration_s=0.8, expect=(),
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5),
+                   ReferencePoint(0.5, 3.0)),
+        faults=(FaultSpec(t_s=0.0 if valve == "supply" else 0.3, kind="stuck_valve",
+                          valve=valve, state="closed"),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    first = flags_first_seen(result)
+    assert requested < first.get("NO_RESPONSE", 1.0) < requested + 0.15, first
+    assert result.ecu_node.latched == Fault.NO_RESPONSE, first
+
+
 def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:
     from ecu.runner import superseded
 

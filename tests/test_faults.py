@@ -454,9 +454,9 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
     its target, the ECU vents; the piston falls, the reading does not: NO_RESPONSE 150-280
     ms after the jump and the piston stopped at 1.4-2.6 mm (trucks of fleet seed 3); every
     later arming edge is refused while the reading stays put, so the valves stay closed.
-    Before NO_RESPONSE the ECU vented the chamber to the end stop (stuck at 8 mm, the
-    paper's actuator: the piston at 0.05 mm 60 ms after the re-arm, ESTIMATE_DIVERGED 550
-    ms after the jump)."""
+    Before NO_RESPONSE (223cf42) the ECU vented these trucks' pistons to 0.05-0.26 mm, a
+    5.5 mm reading was never flagged after its IMPLAUSIBLE_POSITION, and 8 or 12 mm ones
+    only ESTIMATE_DIVERGED 360-520 ms after the jump, each re-arming venting again."""
     from ecu.controller import Mode
 
     scenario = dataclasses.replace(

@@ -35,8 +35,8 @@ carried by at least one periodic DM1. The occurrence count (7 bits, at most 126)
 the DTC's inactive -> active changes since the ECU started.
 
 Lamps: amber warning while any DTC is active; red stop while a latched fault keeps the ECU
-disarmed (until the next Enable 0 -> 1 edge); protect and malfunction-indicator lamps off;
-no flashing.
+disarmed (until the next Enable 0 -> 1 edge; after NO_RESPONSE, one after the reading
+moved); protect and malfunction-indicator lamps off; no flashing.
 
 When: every ``period_s`` (1 s) and at once when the set of active DTCs changes. No active
 DTC: lamps off and the empty DTC (SPN 0, FMI 0, count 0) in one frame; one DTC: one frame;

@@ -311,7 +311,8 @@ class EcuNode:
             self.counters.refused_armings += 1
             self._log(t_s, "refused", logging.ERROR,
                       "not armed: NO_RESPONSE was raised at a reading of %.3f mm and every "
-                      "reading since has stayed within %.3f mm of it (restart the ECU to clear)",
+                      "reading since has stayed within %.3f mm of it (a reading out of that band, "
+                      "or an ECU restart, clears it)",
                       self.response.stuck_at_m * 1e3, self.safety.no_response_band_m * 1e3)
         elif not self.armed and self.arm_ready:
             self.armed = True
@@ -333,6 +334,15 @@ class EcuNode:
         else:
             self.p_a_reading = (p_pa, t_s)
         return []
+
+    def _stop_load_n(self, y_m: float) -> float:
+        """The load the lower end stop may carry, φ(0)ᵀθ̂ [N], near it (within
+        ``no_response_end_margin_m``); 0 elsewhere, where ``ResponseMonitor`` does not use
+        it (the load call costs ~1 µs)."""
+        if y_m > self.safety.no_response_end_margin_m:
+            return 0.0
+        observer = self.core.observer
+        return observer.physics.load.force(0.0, observer.state.theta)
 
     def _pressure_now(self, t_s: float) -> float | None:
         """The pressure reading, while it is younger than ``pressure_expiry_samples`` periods."""
@@ -410,7 +420,8 @@ class EcuNode:
             return [self._closed(now, Mode.FAULT)]
         if control and self.response.check(
                 y_m, observer.state.y_m,
-                observer.physics.air_force_n(y_m, observer.state.m_a_kg, p_b_pa)):
+                observer.physics.air_force_n(y_m, observer.state.m_a_kg, p_b_pa),
+                self._stop_load_n(y_m)):
             self.counters.no_response += 1
             self._log(t_s, "no_response", logging.ERROR,
                       "the reading stayed within %.3f mm of %.3f mm while the air force on the "

@@ -78,7 +78,8 @@ class Fault(IntFlag):
     NO_RESPONSE = 1 << 14
 
 
-#: The faults the ECU latches (``EcuNode._latch``: disarmed until the next arming edge).
+#: The faults the ECU latches (``EcuNode._latch``: disarmed until the next arming edge;
+#: after NO_RESPONSE, the next one after the reading has moved).
 #: IMPLAUSIBLE_POSITION and REQUEST_TIMEOUT are also raised without latching (a rejected
 #: sample; a timeout with ``request_timeout_action: keep``).
 LATCHING_FAULTS = (Fault.IMPLAUSIBLE_POSITION | Fault.ESTIMATE_DIVERGED | Fault.NOT_FOLLOWING
@@ -442,8 +443,13 @@ class ResponseMonitor:
 
     Within ``no_response_end_margin_m`` of the stroke's end the check restarts: the end
     stop takes up any excess of air (a piston pressed against it at 25 mm while the ECU
-    vents towards 24.5 mm stays there until 2 kN of air have left). At y = 0 the stop holds
-    only the clutch's preload, and air let in must lift the piston: judged.
+    vents towards 24.5 mm stays there until 2 kN of air have left). At y = 0 the stop
+    carries the clutch's preload φ(0)ᵀθ̂, and chamber A may hold anything from ambient
+    (vented, a truck at key-on) up to the pressure that balances it, which the observer
+    assumes when it starts there: settled within ``no_response_end_margin_m`` of 0 the
+    force limit is raised by that preload, so the air let in has lifted a healthy piston
+    before the limit is reached, whatever the chamber held (with no preload, as the
+    parameter file's load, nothing changes: air let in must lift the piston).
 
     The check runs while the ECU controls; disarmed, after an observer reset or at the first
     sample it starts afresh. When it trips, ``stuck_at_m`` keeps the reading: until a later
@@ -465,11 +471,13 @@ class ResponseMonitor:
         self.anchor_m = None
         self.growth_m = self.force_change_n = 0.0
 
-    def check(self, y_m: float, y_hat_m: float, air_force_n: float) -> bool:
+    def check(self, y_m: float, y_hat_m: float, air_force_n: float,
+              stop_load_n: float = 0.0) -> bool:
         """One accepted sample while the ECU controls: the reading y and the observer's ŷ
         [m], its estimate of the air's net force on the piston [N, positive towards the
-        stroke's end]. True when the air moved and the model's expectation both passed their
-        limits while the reading stayed in its band (see the class doc)."""
+        stroke's end], and the load the lower end stop carries at y = 0, φ(0)ᵀθ̂ [N]. True
+        when the air moved and the model's expectation both passed their limits while the
+        reading stayed in its band (see the class doc)."""
         lim = self.limits
         if y_m >= self.stroke_m - lim.no_response_end_margin_m:
             self.restart()
@@ -482,7 +490,10 @@ class ResponseMonitor:
         self.growth_m = abs(error) - self.base_error_m
         change = air_force_n - self.base_force_n
         self.force_change_n = change if error > 0.0 else -change
-        if self.growth_m < lim.no_response_growth_m or self.force_change_n < lim.no_response_force_n:
+        force_limit_n = lim.no_response_force_n
+        if self.anchor_m <= lim.no_response_end_margin_m:
+            force_limit_n += max(stop_load_n, 0.0)  # the stop may carry it, chamber vented
+        if self.growth_m < lim.no_response_growth_m or self.force_change_n < force_limit_n:
             return False
         self.stuck_at_m = y_m
         return True

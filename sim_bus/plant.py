@@ -215,6 +215,9 @@ class ClutchPlant:
         p_B = P_0 and p_A balances the load and the friction force F·z:
         A_A·p_A = F_load(y) + F·z + A_A·P_0. z = +1 is a piston that was pushed up to y_m and
         stopped there (the usual way a held position is reached), z = -1 one that came down.
+        At y_m = 0 the end stop carries the load and chamber A is vented, p_A = P_0 (a
+        truck at key-on): a clutch with a preload F_load(0) > 0 lifts off only once the air
+        let in has built A_A·(p_A - P_0) above it.
         """
         a = self.params.actuator
         if not 0.0 <= y_m <= a.stroke_m:
@@ -224,8 +227,9 @@ class ClutchPlant:
         x = self.x
         x[:] = 0.0
         x[pk.Y], x[pk.Z] = y_m, z
-        x[pk.P_A] = self.load_force(y_m) / a.area_a_m2 + a.ambient_pressure_pa \
-            + a.coulomb_friction_n * z / a.area_a_m2
+        x[pk.P_A] = a.ambient_pressure_pa if y_m == 0.0 else (
+            self.load_force(y_m) / a.area_a_m2 + a.ambient_pressure_pa
+            + a.coulomb_friction_n * z / a.area_a_m2)
         x[pk.P_B] = a.ambient_pressure_pa
         x[pk.M_A] = x[pk.P_A] * self.volume_a(y_m) / self.rt
         x[pk.M_B] = x[pk.P_B] * self.volume_b(y_m) / self.rt

@@ -24,7 +24,7 @@ trace; each gets ``passed`` and what was seen.
 ECU faults (``ecu_faults``): the fault flags the ClutchECUStatus frames carried, each with
 the time it was first seen. In a scenario that injects no fault, a flag of a kind the ECU
 latches (``ecu.safety.LATCHING_FAULTS``: a diverged estimate, not following, an internal
-error, a lost address, a request timeout, an implausible position), or AIR_LEAK (not
+error, a lost address, a request timeout, an implausible position, no response), or AIR_LEAK (not
 latched, but a healthy actuator never earns it), is ``unexpected``: the
 run fails, whatever the steps did (a fault that disarmed the ECU after the last step was
 judged would pass otherwise). Until the ECU is armed in this run, a flag its first status

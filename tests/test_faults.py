@@ -452,8 +452,10 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
     re-synchronises to the steady readings after 100 ms (IMPLAUSIBLE_POSITION, latched)
     and the transmission controller re-arms it (``arm: rearm``). Reading the piston above
     its target, the ECU vents; the piston falls, the reading does not: NO_RESPONSE 150-280
-    ms after the jump and the piston stopped at 1.4-2.6 mm (trucks of fleet seed 3); every
-    later arming edge is refused while the reading stays put, so the valves stay closed.
+    ms after the jump and the piston stopped at 1.4-2.6 mm for these four; over 8 trucks
+    of fleet seeds 3, 4 and 7 each stuck at 5.5, 6.5, 8, 10 and 12 mm (120 runs) 91-271 ms
+    and 0.35-3.04 mm, so the bound is 0.3 mm; every later arming edge is refused while the
+    reading stays put, so the valves stay closed.
     Before NO_RESPONSE (223cf42) the ECU vented these trucks' pistons to 0.05-0.26 mm, a
     5.5 mm reading was never flagged after its IMPLAUSIBLE_POSITION, and 8 or 12 mm ones
     only ESTIMATE_DIVERGED 360-520 ms after the jump, each re-arming venting again."""
@@ -474,7 +476,7 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
     modes = {Mode(m).name for t_s, m, _ in result.driver.record.status if t_s > tripped}
     assert modes <= {"FAULT", "DISARMED", "OFF"}, modes  # OFF: the re-arming Enable = 0
     t, y = result.trace["t_s"], result.trace["y_m"]
-    assert y[t >= 0.3].min() > 1.0e-3
+    assert y[t >= 0.3].min() > 0.3e-3
     after = [(s, e) for t_s, s, e in result.driver.record.valves if t_s > tripped]
     assert after and not any(s or e for s, e in after)
 
@@ -502,6 +504,51 @@ def test_a_valve_stuck_closed_is_no_response_when_it_is_asked_to_move_the_piston
     first = flags_first_seen(result)
     assert requested < first.get("NO_RESPONSE", 1.0) < requested + 0.15, first
     assert result.ecu_node.latched == Fault.NO_RESPONSE, first
+
+
+def preloaded_clutch(preload_n: float, faults: tuple[FaultSpec, ...]) -> SimResult:
+    """A clutch whose spring presses the piston onto the 0 mm stop with ``preload_n`` (the
+    ECU's load model knows it: a constant term), chamber A vented there, asked for 0 ->
+    4.5 mm at 0.1 s."""
+    basis = [{"kind": "saturating_exp", "gain_n": 1000.0, "rate_per_m": 500.0},
+             {"kind": "linear", "gain_n_per_m": -4000.0},
+             {"kind": "constant", "gain_n": 1000.0}]
+    table = [[y, 4000.0 * (1.0 - np.exp(-0.5 * y)) - 20.0 * y + preload_n]
+             for y in (0.0, 0.2, 0.5, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 15.0, 25.0)]
+    scenario = Scenario(
+        name="preloaded", duration_s=0.5, seed=1, faults=faults,
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
+        plant={"effects": {"load": {"table": table}}},
+        ecu={"load": {"basis": basis, "theta": [4.0, 5.0, preload_n / 1000.0]},
+             "observer": {"theta0": [3.0, 6.0, preload_n / 1000.0]}})
+    plant, ecu = scenario_parameters(scenario)
+    return run_cosimulation(scenario, plant, ecu)
+
+
+@pytest.mark.parametrize("preload_n", [1000.0, 3000.0, 5000.0])
+def test_a_healthy_preloaded_clutch_filling_off_its_stop_is_not_no_response(
+        preload_n: float) -> None:
+    """On the 0 mm stop with its chamber vented, a preloaded piston lifts only once the
+    air let in outweighs the preload (11-67 ms after the request for 0-5 kN), while the
+    observer, which starts there with the air that balances the load, lets ŷ rise at
+    once: with the preload on top of the force limit there, nothing is flagged and the
+    step arrives. Without it a 2.5 or 3 kN preload tripped NO_RESPONSE 41 ms in, and
+    every later arming was refused with the reading on the stop (found by a review)."""
+    result = preloaded_clutch(preload_n, ())
+    assert not result.ecu_node.latched, flags_first_seen(result)
+    assert abs(result.trace["y_m"][-1] - 4.5e-3) < 0.2e-3
+
+
+def test_a_sensor_frozen_on_the_stop_of_a_preloaded_clutch_is_still_no_response() -> None:
+    """The same 3 kN clutch with its position frames frozen at 0 mm from the request on:
+    NO_RESPONSE within 100 ms (61 ms; 41 ms with no preload), the piston stopped
+    below 1.5 mm (0.97 mm)."""
+    result = preloaded_clutch(3000.0, (FaultSpec(t_s=0.1, kind="freeze",
+                                                 message="ClutchPosition",
+                                                 signal="PistonPosition"),))
+    first = flags_first_seen(result)
+    assert 0.1 < first.get("NO_RESPONSE", 1.0) < 0.2, first
+    assert result.trace["y_m"].max() < 1.5e-3
 
 
 def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:

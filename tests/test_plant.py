@@ -281,3 +281,26 @@ def test_a_diverging_state_names_the_state_and_the_time(params: ParameterSet) ->
         for k in range(2000):
             plant.do_step(k * MS, MS)
     del params
+
+
+def test_a_preloaded_piston_on_its_stop_starts_vented_and_lifts_once_the_air_outweighs_it(
+        ) -> None:
+    """At y = 0 the end stop carries the clutch's preload (2 kN here) and chamber A starts
+    at ambient (a truck at key-on), not at the pressure that would balance the preload.
+    With the supply open the piston leaves the stop only once A_A·(p_A - P_0) has built up
+    past the preload (at the first sample it has, within the friction and one sample of
+    filling)."""
+    from sim_bus.scenario import ReferencePoint, Scenario, scenario_parameters
+
+    table = [[y, 2000.0 + 400.0 * y] for y in (0.0, 5.0, 25.0)]
+    plant_params, _ = scenario_parameters(Scenario(
+        name="preloaded", duration_s=0.1, reference=(ReferencePoint(0.0, 0.0),),
+        plant={"effects": {"load": {"table": table}}}))
+    a = plant_params.actuator
+    _, xs, _ = run_plant(plant_params, [(0.0, True, False)], 0.1)
+    assert xs[0, 3] == pytest.approx(a.ambient_pressure_pa)
+    lifted = int(np.argmax(xs[:, 0] > 1e-6))
+    assert lifted > 0, "the piston never left the stop"
+    net_air_n = a.area_a_m2 * (xs[:, 3] - a.ambient_pressure_pa)
+    assert net_air_n[lifted - 1] < 2000.0 + a.coulomb_friction_n
+    assert net_air_n[lifted] > 2000.0 - a.coulomb_friction_n

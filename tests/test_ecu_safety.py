@@ -847,3 +847,20 @@ def test_after_no_response_an_arming_edge_is_refused_until_the_reading_moves(
     bench.arm(10.0, 0.2101)
     bench.run(0.1, 0.211, 0.22, request=(10.0, True))
     assert bench.opened_since(0.211) and bench.last_valves() == (1, 0)
+
+
+def test_no_response_starts_afresh_after_a_disarmed_spell(bench: Bench) -> None:
+    """Armed at 0 mm towards 10 mm with the reading stuck at 0 mm, NO_RESPONSE comes 40 ms
+    in. Disarmed after 30 ms (Enable 0 for 50 ms, valves closed) and re-armed, the check
+    counts from the re-arming, not from the first arming: 39 ms after it (9 ms when the
+    disarmed spell did not restart it, a trip on air let in before the driver's
+    decision)."""
+    bench.arm(10.0, 0.0)
+    t = bench.run(0.0, 0.0, 0.03, request=(10.0, True))
+    assert not any(f & Fault.NO_RESPONSE for _, _, f in bench.status)
+    t = bench.run(0.0, t, t + 0.05, request=(10.0, False))
+    bench.arm(10.0, t)
+    rearmed = t
+    bench.run(0.0, t + 0.001, t + 0.2, request=(10.0, True))
+    tripped = [ts for ts, _, f in bench.status if f & Fault.NO_RESPONSE]
+    assert tripped and 0.025 < tripped[0] - rearmed < 0.1, (tripped[:1], rearmed)

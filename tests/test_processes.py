@@ -332,7 +332,7 @@ def test_on_the_hub_a_stock_client_sees_the_claims_and_a_dm1_every_second(tmp_pa
     cantools only. The nodes claim their addresses first; the ECU sends DM1 about once a
     second; one after the drop carries SPN 520192 FMI 9 (position timeout). Every DM1
     carries that DTC exactly when a ClutchECUStatus frame of the second before it flagged
-    POSITION_TIMEOUT (the DTC's 1 s hold; ±30 ms for the frames' times on the bus): on a
+    POSITION_TIMEOUT (the DTC's 1 s hold; ±100 ms for the frames' times on the bus): on a
     shared machine a stall can trip the watchdog again at any time, and then the DTC is
     rightly active, so each DM1 is judged against the status frames around it."""
     import cantools
@@ -371,7 +371,11 @@ def test_on_the_hub_a_stock_client_sees_the_claims_and_a_dm1_every_second(tmp_pa
     status_id = db.get_message_by_name("ClutchECUStatus").frame_id
     timeouts = [m.timestamp for m in frames if m.arbitration_id == status_id
                 and db.decode_message(status_id, m.data)["FaultFlags"] & 1]  # POSITION_TIMEOUT
-    tol = 0.03
+    # ±100 ms: on a loaded machine (CI on 43133c6 with another process's simulations on the
+    # second core) a DM1 stamped 1.092 s after the last status frame that flagged the
+    # timeout still carried the DTC: the ECU's clock for the flag and the bus stamps of
+    # the two frames differ by its lateness, which reaches tens of ms there (30 ms failed)
+    tol = 0.1
     for t, payload in dm1:
         flagged = [tf for tf in timeouts if t - 1.0 - tol <= tf <= t + tol]
         surely = [tf for tf in timeouts if t - 1.0 + tol <= tf <= t - tol]

@@ -432,7 +432,7 @@ class ResponseMonitor:
     net force on it can have changed only by what the seal's static friction holds: less
     than twice its break-away force. The air is the one the valves moved: the observer's
     m̂_A at the anchor plus its valve flows since, that is its m̂_A less its output
-    injection since the anchor, Σ dt·l_m/V_A(y)·(ẏ - v̂) (eq. (8d)'s correction, which
+    injection since the anchor, Σ dt·l_m/V_A(y)·(ẏ - v̂) (eq. (10)'s correction, which
     pulls m̂_A towards what the reading says: on a stuck reading it hides the air the
     valves let in), and p̂_B; the force is ``ActuatorPhysics.air_force_n`` of them. The
     observer's ŷ, driven through its model, which has no static friction, leaves the

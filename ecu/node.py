@@ -165,8 +165,7 @@ class EcuNode:
         self.air_leak = AirLeakMonitor(self.safety, self.period_s,
                                        params.actuator.ambient_pressure_pa)
         self.air_leak_now = False
-        self.response = ResponseMonitor(self.safety, self.core.observer.physics,
-                                        params.observer.l_m_kg_m2)
+        self.response = ResponseMonitor(self.safety, self.stroke_m)
         self.actuator_timeout_s = a.command_timeout_s
         self.counters = NodeCounters()
         # time
@@ -398,8 +397,7 @@ class EcuNode:
             self.response.restart()
         self.core.set_request(self.target_m, control)
         self._before_valves(now)
-        step_slots = self._pending_slots  # the sample periods this observer step covers
-        out = self.core.step(y_m, tick, p_a, step_slots, self.command_tick(now))
+        out = self.core.step(y_m, tick, p_a, self._pending_slots, self.command_tick(now))
         self._pending_slots = 0
         why = self.core.step_divergence()  # core.diverged(self.safety), from the step
         if why is not None:
@@ -420,10 +418,10 @@ class EcuNode:
                           "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
             return [self._closed(now, Mode.FAULT)]
-        state = observer.state
         if control and self.response.check(
-                y_m, state.y_m, state.v_m_s, observer.ydot_m_s, state.m_a_kg, p_b_pa,
-                step_slots * self.period_s, self._stop_load_n(y_m)):
+                y_m, observer.state.y_m,
+                observer.physics.air_force_n(y_m, observer.state.m_a_kg, p_b_pa),
+                self._stop_load_n(y_m)):
             self.counters.no_response += 1
             self._log(t_s, "no_response", logging.ERROR,
                       "the reading stayed within %.3f mm of %.3f mm while the air force on the "

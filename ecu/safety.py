@@ -429,21 +429,17 @@ class ResponseMonitor:
 
     While the reading y stays within ``no_response_band_m`` of where it settled (the
     anchor), the piston is at rest, so its load is what it was at the anchor and the air's
-    net force on it can have changed only by what the seal's static friction holds: less
-    than twice its break-away force. The air is the one the valves moved: the observer's
-    m̂_A at the anchor plus its valve flows since, that is its m̂_A less its output
-    injection since the anchor, Σ dt·l_m/V_A(y)·(ẏ - v̂) (eq. (10)'s correction, which
-    pulls m̂_A towards what the reading says: on a stuck reading it hides the air the
-    valves let in), and p̂_B; the force is ``ActuatorPhysics.air_force_n`` of them. The
-    observer's ŷ, driven through its model, which has no static friction, leaves the
-    reading meanwhile. Both at once mean the air the ECU moved did not move the reading:
-    the valves' air force changed by ``no_response_force_n`` or more in the direction ŷ
-    went, and |ŷ - y| grew by ``no_response_growth_m`` or more since the anchor
-    (``Fault.NO_RESPONSE``): the sensor reads a plausible value that is not the piston's
-    (stuck), the piston is jammed, or a valve does not open. Either alone is not enough: at
-    holds in the 3-6 mm area a seal that holds through an exhaust lets the air force change
-    by ~1 kN while the model's stiff spring keeps ŷ near y; past ~20 mm the model's spring
-    is soft and ŷ walks off a piston the seal holds, on ~700 N.
+    net force on it (``ActuatorPhysics.air_force_n`` of the observer's m̂_A and p̂_B) can
+    have changed only by what the seal's static friction holds: less than twice its
+    break-away force. The observer's ŷ, driven by that air through its model, which has no
+    static friction, leaves the reading meanwhile. Both at once mean the air the ECU moved
+    did not move the reading: the estimated air force changed by ``no_response_force_n``
+    or more in the direction ŷ went, and |ŷ - y| grew by ``no_response_growth_m`` or more
+    since the anchor (``Fault.NO_RESPONSE``): the sensor reads a plausible value that is not
+    the piston's (stuck), the piston is jammed, or a valve does not open. Either alone is
+    not enough: at holds in the 3-6 mm area a seal that holds through an exhaust lets the
+    air force change by ~1 kN while the model's stiff spring keeps ŷ near y; past ~20 mm
+    the model's spring is soft and ŷ walks off a piston the seal holds, on half that force.
 
     Within ``no_response_end_margin_m`` of the stroke's end the check restarts: the end
     stop takes up any excess of air (a piston pressed against it at 25 mm while the ECU
@@ -462,12 +458,10 @@ class ResponseMonitor:
     """
 
     limits: SafetyParams
-    physics: ActuatorPhysics        # the ECU's model (``air_force_n``, ``volume_a``)
-    injection_gain_kg_m2: float     # the observer's l_m (``observer.l_m_kg_m2``)
+    stroke_m: float
     anchor_m: float | None = None   # the reading where it settled [m]
     base_error_m: float = 0.0       # |ŷ - y| there [m]
-    base_force_n: float = 0.0       # the air force there [N]
-    injected_kg: float = 0.0        # the observer's m̂_A injection since the anchor [kg]
+    base_force_n: float = 0.0       # the estimated air force there [N]
     growth_m: float = 0.0           # |ŷ - y| less base_error_m at the last check [m]
     force_change_n: float = 0.0     # the air force's change the way ŷ went [N]
     stuck_at_m: float | None = None  # the reading the monitor tripped on, until it moves
@@ -475,30 +469,26 @@ class ResponseMonitor:
     def restart(self) -> None:
         """Start afresh at the next check (disarmed, observer reset)."""
         self.anchor_m = None
-        self.growth_m = self.force_change_n = self.injected_kg = 0.0
+        self.growth_m = self.force_change_n = 0.0
 
-    def check(self, y_m: float, y_hat_m: float, v_hat_m_s: float, ydot_m_s: float,
-              m_a_kg: float, p_b_pa: float, dt_s: float, stop_load_n: float = 0.0) -> bool:
-        """One accepted sample while the ECU controls, after the observer's step over it:
-        the reading y, the observer's ŷ [m], v̂ and the filtered ẏ it was driven with
-        [m/s], its m̂_A [kg] and p̂_B [Pa], the time the step covered [s], and the load the
-        lower end stop carries at y = 0, φ(0)ᵀθ̂ [N]. True when the valves' air and the
-        model's expectation both passed their limits while the reading stayed in its band
-        (see the class doc)."""
+    def check(self, y_m: float, y_hat_m: float, air_force_n: float,
+              stop_load_n: float = 0.0) -> bool:
+        """One accepted sample while the ECU controls: the reading y and the observer's ŷ
+        [m], its estimate of the air's net force on the piston [N, positive towards the
+        stroke's end], and the load the lower end stop carries at y = 0, φ(0)ᵀθ̂ [N]. True
+        when the air moved and the model's expectation both passed their limits while the
+        reading stayed in its band (see the class doc)."""
         lim = self.limits
-        if y_m >= self.physics.p.stroke_m - lim.no_response_end_margin_m:
+        if y_m >= self.stroke_m - lim.no_response_end_margin_m:
             self.restart()
             return False
         error = y_hat_m - y_m
         if self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m:
-            self.anchor_m, self.base_error_m = y_m, abs(error)
-            self.base_force_n = self.physics.air_force_n(y_m, m_a_kg, p_b_pa)
-            self.growth_m = self.force_change_n = self.injected_kg = 0.0
+            self.anchor_m, self.base_error_m, self.base_force_n = y_m, abs(error), air_force_n
+            self.growth_m = self.force_change_n = 0.0
             return False
-        self.injected_kg += (dt_s * self.injection_gain_kg_m2 / self.physics.volume_a(y_m)
-                             * (ydot_m_s - v_hat_m_s))
         self.growth_m = abs(error) - self.base_error_m
-        change = self.physics.air_force_n(y_m, m_a_kg - self.injected_kg, p_b_pa) - self.base_force_n
+        change = air_force_n - self.base_force_n
         self.force_change_n = change if error > 0.0 else -change
         force_limit_n = lim.no_response_force_n
         if self.anchor_m <= lim.no_response_end_margin_m:

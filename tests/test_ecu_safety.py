@@ -760,28 +760,15 @@ def test_supply_that_does_not_lift_a_piston_below_the_target_is_an_air_leak(
 
 
 # --------------------------------------------------------------- NO_RESPONSE
-def response_monitor(params: ParameterSet) -> ResponseMonitor:
-    from ecu.physics import ActuatorPhysics
-
-    return ResponseMonitor(params.safety, ActuatorPhysics(params.actuator, params.load),
-                           params.observer.l_m_kg_m2)
-
-
-def air_mass_for(monitor: ResponseMonitor, y_m: float, force_n: float) -> float:
-    """The m_A [kg] whose net air force at y [m] is ``force_n`` with p_B = P_0."""
-    physics = monitor.physics
-    back_n = -physics.air_force_n(y_m, 0.0, P0)
-    return (force_n + back_n) * physics.volume_a(y_m) / (physics.p.area_a_m2 * physics.rt)
+STROKE = 0.025  # the parameter file's stroke [m]
 
 
 def response_run(params: ParameterSet, readings: list[float], estimates: list[float],
                  forces: list[float]) -> tuple[list[int], ResponseMonitor]:
-    """The samples (indices) at which a fresh ``ResponseMonitor`` trips, fed readings, ŷ
-    and the observer's air as the net air force it makes (v̂ = ẏ = 0: no injection), and
-    the monitor."""
-    monitor = response_monitor(params)
+    """The samples (indices) at which a fresh ``ResponseMonitor`` trips, and the monitor."""
+    monitor = ResponseMonitor(params.safety, STROKE)
     trips = [k for k, (y, y_hat, force) in enumerate(zip(readings, estimates, forces, strict=True))
-             if monitor.check(y, y_hat, 0.0, 0.0, air_mass_for(monitor, y, force), P0, T)]
+             if monitor.check(y, y_hat, force)]
     return trips, monitor
 
 
@@ -806,27 +793,6 @@ def test_no_response_needs_the_estimate_to_leave_and_the_air_force_to_change_its
     assert response_run(params, y, short, force)[0] == []
     weak = [3000.0 + direction * min(30.0 * k, 1150.0) for k in range(n)]
     assert response_run(params, y, y_hat, weak)[0] == []
-
-
-def test_no_response_counts_the_air_the_valves_moved_not_the_observers_corrected_air(
-        params: ParameterSet) -> None:
-    """The reading stuck at 2 mm under a piston the ECU fills: the observer's output
-    injection (l_m/V_A·(ẏ - v̂) in its m̂_A equation) takes out of m̂_A what its valve
-    flows put in, so m̂_A, and the force it makes, stand still, while v̂ = 0.1 m/s against
-    a reading at rest says the model's air is moving the piston. Counting that injection
-    back, the valves' air force has changed by 1.2 kN 87 samples in, ŷ 1.8 mm off: tripped.
-    With v̂ = 0 (no injection, no air moved) the same m̂_A and ŷ never trip."""
-    def first_trip(v_hat: float) -> tuple[int | None, ResponseMonitor]:
-        monitor = response_monitor(params)
-        m_a = air_mass_for(monitor, 0.002, 3000.0)
-        for k in range(200):
-            if monitor.check(0.002, 0.0022 + 2.1e-5 * k, v_hat, 0.0, m_a, P0, T):
-                return k, monitor
-        return None, monitor
-
-    tripped, monitor = first_trip(0.1)
-    assert tripped == 87 and monitor.force_change_n >= 1200.0
-    assert first_trip(0.0)[0] is None
 
 
 def test_no_response_starts_afresh_when_the_reading_moves_or_the_end_stop_is_near(

@@ -336,10 +336,10 @@ class EcuNode:
         return []
 
     def _stop_load_n(self, y_m: float) -> float:
-        """The load the lower end stop may carry, φ(0)ᵀθ̂ [N], near it (within
-        ``no_response_end_margin_m``); 0 elsewhere, where ``ResponseMonitor`` does not use
-        it (the load call costs ~1 µs)."""
-        if y_m > self.safety.no_response_end_margin_m:
+        """The load the lower end stop may carry, φ(0)ᵀθ̂ [N], near it
+        (``ResponseMonitor.at_lower_stop``); 0 elsewhere, where the monitor does not use it
+        (the load call costs ~1 µs)."""
+        if not self.response.at_lower_stop(y_m):
             return 0.0
         observer = self.core.observer
         return observer.physics.load.force(0.0, observer.state.theta)

@@ -491,12 +491,17 @@ class ResponseMonitor:
         change = air_force_n - self.base_force_n
         self.force_change_n = change if error > 0.0 else -change
         force_limit_n = lim.no_response_force_n
-        if self.anchor_m <= lim.no_response_end_margin_m:
+        if self.at_lower_stop(self.anchor_m):
             force_limit_n += max(stop_load_n, 0.0)  # the stop may carry it, chamber vented
         if self.growth_m < lim.no_response_growth_m or self.force_change_n < force_limit_n:
             return False
         self.stuck_at_m = y_m
         return True
+
+    def at_lower_stop(self, y_m: float) -> bool:
+        """y [m] is within ``no_response_end_margin_m`` of 0 mm, where the stop's preload is
+        added to the force limit."""
+        return y_m <= self.limits.no_response_end_margin_m
 
     def moved(self, y_m: float) -> bool:
         """An accepted reading (armed or not): True once the reading has left the band

@@ -15,7 +15,7 @@ from ecu.safety import Fault
 from sim_bus.cosim import SimResult, run_cosimulation
 from sim_bus.driver import BusRecord
 from sim_bus.faults import FaultInjector
-from sim_bus.report import build_report, judge_expectations, judge_steps
+from sim_bus.report import build_report, ecu_faults, judge_expectations, judge_steps
 from sim_bus.scenario import (
     FAULT_KINDS,
     Expectation,
@@ -408,14 +408,10 @@ def test_a_supply_stuck_open_during_a_long_stroke_is_flagged_not_excused_as_its_
 
 
 def flags_first_seen(result: SimResult) -> dict[str, float]:
-    """Each flag the ECU's status frames carried, with the time of the first that did."""
-    from ecu.safety import fault_names
-
-    first: dict[str, float] = {}
-    for t_s, _, flags in result.driver.record.status:
-        for name in fault_names(flags):
-            first.setdefault(name, t_s)
-    return first
+    """Each flag the ECU's status frames carried, with the time of the first that did (the
+    report's ``ecu_faults`` ``seen``)."""
+    seen: dict[str, float] = ecu_faults(result.scenario, result.driver.record)["seen"]
+    return seen
 
 
 @pytest.mark.parametrize("index", range(4))

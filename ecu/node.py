@@ -409,7 +409,8 @@ class EcuNode:
         observer = self.core.observer
         p_b_pa = self.core.sample_p_b_pa  # observer.p_b_pa, from the sample step
         self.not_following_now = self.not_following.check(
-            t_s, observer.ydot_m_s, y_m, observer.state.m_a_kg, p_b_pa, observer.state.theta)
+            t_s, observer.ydot_m_s, y_m, observer.state.m_a_kg, p_b_pa, observer.state.theta,
+            self.target_m if control else None)
         if self.not_following_now:
             if not self.latched & Fault.NOT_FOLLOWING:
                 self.counters.not_following += 1

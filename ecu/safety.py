@@ -231,6 +231,15 @@ class NotFollowingMonitor:
     trucks latched, both 0 -> 23 mm (2026-12-22). A stuck supply's run passes both;
     positions with their times are not disturbed by lost frames (a run that restarted at
     each lost frame missed 8 of 16 supplies stuck at 21 mm with 30 % of the frames lost).
+
+    A fall with the exhaust closed is flagged only once the piston is also
+    ``not_following_travel_m`` below the ECU's target (when it controls): above that the
+    fall is the one the ECU vented for. It closes the exhaust before a long release arrives
+    (from the 25 mm stop towards 12 mm) and the closed chamber's piston falls on under the
+    spring, at 23-65 mm/s, to the target; with pressure-sensor feedback the ECU closed it
+    earlier, and 2 of 160 long-stroke runs of healthy trucks latched NOT_FOLLOWING at
+    ~16.5 mm on the way (2026-12-22). At a hold the target is where the piston stood, so an
+    exhaust stuck open there is flagged as before.
     """
 
     limits: SafetyParams
@@ -277,11 +286,13 @@ class NotFollowingMonitor:
         return off_since_s is not None and t_s - off_since_s >= self.limits.not_following_settle_s
 
     def check(self, t_s: float, speed_m_s: float, position_m: float, air_a_kg: float,
-              p_b_pa: float, theta: np.ndarray) -> bool:
+              p_b_pa: float, theta: np.ndarray, target_m: float | None = None) -> bool:
         """True while the piston has not followed the commands: ``samples_needed``
         consecutive samples too fast, ``not_following_travel_m`` travelled since the valve's
-        air settled, and, rising, that far beyond the reach of chamber A's air (measured
-        position [m], filtered speed [m/s]; the observer's m̂_A [kg], p̂_B [Pa] and θ̂)."""
+        air settled, and, rising, that far beyond the reach of chamber A's air, falling,
+        that far below the target (measured position [m], filtered speed [m/s]; the
+        observer's m̂_A [kg], p̂_B [Pa] and θ̂; the target [m] while the ECU controls,
+        else None)."""
         supply_settled = self._settled(self.supply_off_since_s, t_s)
         exhaust_settled = self._settled(self.exhaust_off_since_s, t_s)
         if not supply_settled:
@@ -321,8 +332,8 @@ class NotFollowingMonitor:
             travel = self.highest_m - position_m
         if self.count < self.samples_needed or travel < margin:
             return False
-        if falling:
-            return True
+        if falling:  # and not the fall the ECU vented for
+            return target_m is None or position_m < target_m + margin
         coast_bound = self.limits.not_following_coast_speed_m_s
         t_then, y_then = recent[0]
         if (speed_m_s >= coast_bound and t_s - t_then >= self.coast_window_s - 1e-9

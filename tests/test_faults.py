@@ -357,6 +357,27 @@ def test_a_healthy_truck_creeping_on_past_a_long_stroke_while_the_ecu_vents_is_n
         assert not result.ecu_node.latched, (seed, index, Fault(result.ecu_node.latched))
 
 
+@pytest.mark.parametrize(("seed", "index"), [(53, 7), (54, 5)])
+def test_a_long_release_carried_down_by_the_closed_chamber_is_not_flagged(
+        seed: int, index: int) -> None:
+    """Pressure-sensor feedback, long strokes (0 -> 21 -> 4.5 -> 24.5 -> 12 -> 25 -> 0 ->
+    23 -> 8 mm): from the 25 mm stop towards 12 mm the ECU closes the exhaust early, and
+    the piston falls on under the spring at ~23 mm/s with the exhaust closed, the fall the
+    ECU vented for. Judged as an exhaust stuck open, that latched NOT_FOLLOWING at
+    ~16.5 mm on these two healthy trucks (2 of 160 such runs, fleet seeds 40-59); a fall
+    is now judged only within 1 mm above the target and below."""
+    reference = [(0.0, 0.0), (0.1, 21.0), (0.6, 4.5), (1.1, 24.5), (1.6, 12.0), (2.1, 25.0),
+                 (2.6, 0.0), (3.1, 23.0), (3.6, 8.0)]
+    scenario = dataclasses.replace(
+        fleet_truck(seed, index), duration_s=4.1, expect=(), faults=(),
+        feedback="pressure_sensor",
+        reference=tuple(ReferencePoint(t, y) for t, y in reference))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    assert result.ecu_node.counters.not_following == 0
+    assert not result.ecu_node.latched, flags_first_seen(result)
+
+
 def test_a_supply_stuck_open_during_a_fall_is_flagged_not_following() -> None:
     """A fall from 21 mm towards 4.5 mm, the supply sticking open 50 ms into it (8 trucks):
     the piston turns round below where the air of the settling would hold it and rises;

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field, fields
 
 from ecu.contract import AliveCounter, AliveCounterMonitor, BusContract, Frame, FrameError, RangeError
 from ecu.controller import Mode
-from ecu.core import EcuCore, Feedback
+from ecu.core import EcuCore
 from ecu.diagnostics import Dm1Reporter
 from ecu.j1939 import PGN_DM1
 from ecu.params import SafetyParams, check_sample_period
@@ -419,24 +419,17 @@ class EcuNode:
                           "not following, valves closed, disarmed", self.core.observer.ydot_m_s)
             self._latch(Fault.NOT_FOLLOWING, reset=False)
             return [self._closed(now, Mode.FAULT)]
-        measured_force_n = (observer.physics.pressure_force_n(p_a, p_b_pa)
-                            if p_a is not None and self.core.feedback is Feedback.PRESSURE_SENSOR
-                            else None)  # the ECU runs on the measured p_A
         if control and self.response.check(
                 y_m, observer.state.y_m,
                 observer.physics.air_force_n(y_m, observer.state.m_a_kg, p_b_pa),
-                self._stop_load_n(y_m), measured_force_n):
+                self._stop_load_n(y_m)):
             self.counters.no_response += 1
             self._log(t_s, "no_response", logging.ERROR,
-                      "the reading stayed within %.3f mm of %.3f mm while the estimated air "
-                      "force on the piston changed by %.0f N (measured: %s) and the observer's "
-                      "estimate left it by %.2f mm more: no response (sensor stuck, piston "
-                      "jammed or a valve that does not open), valves closed, disarmed",
-                      self.safety.no_response_band_m * 1e3, y_m * 1e3,
-                      self.response.force_change_n,
-                      "none" if measured_force_n is None
-                      else f"{self.response.measured_change_n:.0f} N",
-                      self.response.growth_m * 1e3)
+                      "the reading stayed within %.3f mm of %.3f mm while the air force on the "
+                      "piston changed by %.0f N and the observer's estimate left it by %.2f mm "
+                      "more: no response (sensor stuck, piston jammed or a valve that does not "
+                      "open), valves closed, disarmed", self.safety.no_response_band_m * 1e3,
+                      y_m * 1e3, self.response.force_change_n, self.response.growth_m * 1e3)
             self._latch(Fault.NO_RESPONSE)
             return [self._closed(now, Mode.FAULT)]
         leaking = self.air_leak.update(t_s, self.target_m, control, y_m, p_b_pa, out.supply,

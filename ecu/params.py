@@ -268,10 +268,6 @@ class SafetyParams:
     no_response_growth_m: float = field(default=0.001, metadata=_num(
         0.0, 0.1, "m", True, "... and the observer's |ŷ - y| grows by this or more: the air "
         "the ECU moved did not move the reading"))
-    no_response_pressure_fraction: float = field(default=0.1, metadata=_num(
-        0.0, 1.0, "-", False, "... with pressure-sensor feedback, judged on the measured p_A; "
-        "or the observer's air force changed that much while the measured one changed by "
-        "less than this fraction of it the same way (a valve that moved no air)"))
     no_response_end_margin_m: float = field(default=0.001, metadata=_num(
         0.0, 0.1, "m", False, "... judged only this far short of the stroke's end (the end "
         "stop takes up any excess of air)"))

@@ -149,13 +149,9 @@ class ActuatorPhysics:
 
             A_A·m_A·R·T0/V_A(y) - A_B·p_B - A_0·P_0.
         """
-        return self.pressure_force_n(m_a_kg * self.rt / self.volume_a(y), p_b_pa)
-
-    def pressure_force_n(self, p_a_pa: float, p_b_pa: float) -> float:
-        """The net force of the air on the piston with p_A and p_B [Pa] in the chambers [N];
-        positive pushes it towards the stroke's end: A_A·p_A - A_B·p_B - A_0·P_0."""
         c = self.constants
-        return float(c[k.AREA_A] * p_a_pa - k.back_force(c, p_b_pa))
+        p_a = m_a_kg * self.rt / self.volume_a(y)
+        return float(c[k.AREA_A] * p_a - k.back_force(c, p_b_pa))
 
     def rest_force_n(self, y: float, m_a_kg: float, p_b_pa: float,
                      theta: tuple[float, ...] | list[float] | np.ndarray) -> float:

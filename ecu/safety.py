@@ -462,19 +462,6 @@ class ResponseMonitor:
     before the limit is reached, whatever the chamber held (with no preload, as the
     parameter file's load, nothing changes: air let in must lift the piston).
 
-    With pressure-sensor feedback and a fresh reading the air is measured, and the
-    observer's m̂_A is not what the controller acts on: there the air force judged is the
-    measured p_A's (``ActuatorPhysics.pressure_force_n``), which a healthy seal bounds
-    as it bounds the real air (on a worn truck at a 20 mm hold the observer's p̂_A stood
-    65-130 kPa above the measured p_A, its force changed 1.2 kN while the measured one
-    changed ~350 N, and ŷ walked 1.1-1.2 mm off: judged on the observer's air that
-    tripped a healthy truck). A valve that does not open moves no air, so the measured
-    force stays put while the observer's follows the valve commands: that is also
-    NO_RESPONSE, when the observer's force changed ``no_response_force_n`` the way ŷ went
-    and the measured one less than ``no_response_pressure_fraction`` of that (a supply or
-    exhaust stuck closed: -70-0 N against 1.5-2.7 kN; the worn truck: 0.28-0.30). A change
-    of source (a reading that expires, or returns) starts afresh.
-
     The check runs while the ECU controls; disarmed, after an observer reset or at the first
     sample it starts afresh. When it trips, ``stuck_at_m`` keeps the reading: until a later
     accepted reading leaves the band around it, the node does not re-arm (re-arming on a
@@ -489,50 +476,35 @@ class ResponseMonitor:
     growth_m: float = 0.0           # |ŷ - y| less base_error_m at the last check [m]
     force_change_n: float = 0.0     # the air force's change the way ŷ went [N]
     stuck_at_m: float | None = None  # the reading the monitor tripped on, until it moves
-    base_measured_n: float | None = None  # the measured p_A's air force at the anchor [N]
-    measured_change_n: float = 0.0  # its change the way ŷ went [N]
 
     def restart(self) -> None:
         """Start afresh at the next check (disarmed, observer reset)."""
         self.anchor_m = None
-        self.growth_m = self.force_change_n = self.measured_change_n = 0.0
+        self.growth_m = self.force_change_n = 0.0
 
     def check(self, y_m: float, y_hat_m: float, air_force_n: float,
-              stop_load_n: float = 0.0, measured_force_n: float | None = None) -> bool:
+              stop_load_n: float = 0.0) -> bool:
         """One accepted sample while the ECU controls: the reading y and the observer's ŷ
         [m], its estimate of the air's net force on the piston [N, positive towards the
-        stroke's end], the load the lower end stop carries at y = 0, φ(0)ᵀθ̂ [N], and the
-        air force of the measured p_A [N] when the ECU runs on it (pressure-sensor
-        feedback, a fresh reading; else None). True when the air moved and the model's
-        expectation both passed their limits while the reading stayed in its band (see
-        the class doc)."""
+        stroke's end], and the load the lower end stop carries at y = 0, φ(0)ᵀθ̂ [N]. True
+        when the air moved and the model's expectation both passed their limits while the
+        reading stayed in its band (see the class doc)."""
         lim = self.limits
         if y_m >= self.stroke_m - lim.no_response_end_margin_m:
             self.restart()
             return False
         error = y_hat_m - y_m
-        if (self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m
-                or (measured_force_n is None) != (self.base_measured_n is None)):
+        if self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m:
             self.anchor_m, self.base_error_m, self.base_force_n = y_m, abs(error), air_force_n
-            self.base_measured_n = measured_force_n
-            self.growth_m = self.force_change_n = self.measured_change_n = 0.0
+            self.growth_m = self.force_change_n = 0.0
             return False
-        way = 1.0 if error > 0.0 else -1.0  # the way ŷ went
         self.growth_m = abs(error) - self.base_error_m
-        self.force_change_n = way * (air_force_n - self.base_force_n)
+        change = air_force_n - self.base_force_n
+        self.force_change_n = change if error > 0.0 else -change
         force_limit_n = lim.no_response_force_n
         if self.at_lower_stop(self.anchor_m):
             force_limit_n += max(stop_load_n, 0.0)  # the stop may carry it, chamber vented
-        if self.growth_m < lim.no_response_growth_m:
-            return False
-        if measured_force_n is None or self.base_measured_n is None:
-            moved_air = self.force_change_n >= force_limit_n
-        else:
-            self.measured_change_n = way * (measured_force_n - self.base_measured_n)
-            moved_air = self.measured_change_n >= force_limit_n or (
-                self.force_change_n >= force_limit_n and self.measured_change_n
-                < lim.no_response_pressure_fraction * self.force_change_n)
-        if not moved_air:
+        if self.growth_m < lim.no_response_growth_m or self.force_change_n < force_limit_n:
             return False
         self.stuck_at_m = y_m
         return True

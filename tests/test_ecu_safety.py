@@ -789,45 +789,12 @@ STROKE = 0.025  # the parameter file's stroke [m]
 
 
 def response_run(params: ParameterSet, readings: list[float], estimates: list[float],
-                 forces: list[float], measured: list[float | None] | None = None
-                 ) -> tuple[list[int], ResponseMonitor]:
-    """The samples (indices) at which a fresh ``ResponseMonitor`` trips, and the monitor
-    (``measured``: the air force of a measured p_A, pressure-sensor feedback)."""
+                 forces: list[float]) -> tuple[list[int], ResponseMonitor]:
+    """The samples (indices) at which a fresh ``ResponseMonitor`` trips, and the monitor."""
     monitor = ResponseMonitor(params.safety, STROKE)
-    measured = measured or [None] * len(readings)
-    trips = [k for k, (y, y_hat, force, f_meas)
-             in enumerate(zip(readings, estimates, forces, measured, strict=True))
-             if monitor.check(y, y_hat, force, 0.0, f_meas)]
+    trips = [k for k, (y, y_hat, force) in enumerate(zip(readings, estimates, forces, strict=True))
+             if monitor.check(y, y_hat, force)]
     return trips, monitor
-
-
-def test_with_a_pressure_sensor_no_response_judges_the_measured_air(
-        params: ParameterSet) -> None:
-    """Pressure-sensor feedback: the reading stands at 20 mm while ŷ walks off it by
-    0.021 mm a sample and the observer's air force changes by 30 N a sample (1.2 kN at
-    the 40th, ŷ 1 mm off at the 48th). A healthy worn truck's measured force changed by
-    ~30 % of the observer's there (a seal holds; the observer's p̂_A stood too high): not
-    tripped, however long, where the observer's air alone trips at the 48th. A measured
-    force that changes as the observer's (a sensor stuck on a piston the air moved) trips
-    at the 48th; one that stays put (a valve stuck closed moves no air) trips there too;
-    one that changes 10 % or more of the observer's does not. A reading that expires
-    midway (None) starts the count afresh."""
-    n = 120
-    y = [0.020] * n
-    y_hat = [0.0202 + 2.1e-5 * k for k in range(n)]
-    force = [3000.0 + 30.0 * k for k in range(n)]
-    assert response_run(params, y, y_hat, force)[0][:1] == [48]
-    healthy = [1000.0 + 9.0 * k for k in range(n)]  # 30 % of the observer's change
-    assert response_run(params, y, y_hat, force, healthy)[0] == []
-    with_air = [1000.0 + 30.0 * k for k in range(n)]
-    trips, monitor = response_run(params, y, y_hat, force, with_air)
-    assert trips[:1] == [48] and monitor.measured_change_n >= 1200.0
-    no_air = [1000.0 - 0.5 * k for k in range(n)]
-    assert response_run(params, y, y_hat, force, no_air)[0][:1] == [48]
-    some_air = [1000.0 + 3.1 * k for k in range(n)]  # just over 10 %
-    assert response_run(params, y, y_hat, force, some_air)[0] == []
-    expiring: list[float | None] = [*with_air[:30], None, *with_air[31:]]
-    assert response_run(params, y, y_hat, force, expiring)[0][:1] == [31 + 48]
 
 
 @pytest.mark.parametrize("direction", [1.0, -1.0])

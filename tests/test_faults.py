@@ -498,25 +498,20 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
     assert after and not any(s or e for s, e in after)
 
 
-@pytest.mark.parametrize("feedback", ["observer", "pressure_sensor"])
 @pytest.mark.parametrize(("valve", "index"), [("supply", 0), ("supply", 1), ("exhaust", 2),
                                             ("exhaust", 3)])
 def test_a_valve_stuck_closed_is_no_response_when_it_is_asked_to_move_the_piston(
-        valve: str, index: int, feedback: str) -> None:
+        valve: str, index: int) -> None:
     """A supply stuck closed from the start, asked for 0 -> 4.5 mm at 0.1 s; an exhaust
     stuck closed at a 4.5 mm hold, asked for 3.0 mm at 0.5 s. The ECU opens the valve and
     the piston does not move, so the observer's air goes where the real air does not:
     NO_RESPONSE within 150 ms of the request (supply 41 ms, exhaust 81-121 ms over trucks
     0-3 of fleet seed 3), and nothing else latched. Before NO_RESPONSE a supply stuck
     closed was ESTIMATE_DIVERGED 160-180 ms after the request (its estimate 5 mm off),
-    and an exhaust stuck closed was not flagged at all (the same trucks). With
-    pressure-sensor feedback the measured p_A does not move either (the monitor judges
-    it there): NO_RESPONSE on the valve that moved no air, 41 ms and 91-101 ms; judged
-    on the measured force alone, the supply was ESTIMATE_DIVERGED after 91 ms and the
-    exhaust not flagged."""
+    and an exhaust stuck closed was not flagged at all (the same trucks)."""
     requested = 0.1 if valve == "supply" else 0.5
     scenario = dataclasses.replace(
-        fleet_truck(3, index), duration_s=0.8, expect=(), feedback=feedback,
+        fleet_truck(3, index), duration_s=0.8, expect=(),
         reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5),
                    ReferencePoint(0.5, 3.0)),
         faults=(FaultSpec(t_s=0.0 if valve == "supply" else 0.3, kind="stuck_valve",
@@ -526,42 +521,6 @@ def test_a_valve_stuck_closed_is_no_response_when_it_is_asked_to_move_the_piston
     first = flags_first_seen(result)
     assert requested < first.get("NO_RESPONSE", 1.0) < requested + 0.15, first
     assert result.ecu_node.latched == Fault.NO_RESPONSE, first
-
-
-def worn_corner_truck(target_mm: float, feedback: str) -> Scenario:
-    """A worn truck at the corner of its class's bounds (fleet seed 233 truck 3, with
-    static friction 1.6 x Coulomb, both valves at 0.8 x the nominal size, the worn spring
-    curve at 0.85, damping 1200 N·s/m, 13 kg), asked for 0 -> ``target_mm`` at 0.1 s."""
-    worn_spring = [[0.0, 0.0], [2.0, 2100.0], [4.0, 3000.0], [6.0, 3400.0], [8.0, 3500.0],
-                   [12.0, 3300.0], [25.0, 2600.0]]  # the fleet's worn class, sim_bus/data
-    base = fleet_truck(233, 3)
-    plant = {**base.plant,
-             "effects.friction.static_friction_n":
-                 1.6 * base.plant["actuator.coulomb_friction_n"],
-             "actuator.supply_valve_cda_m2": 0.8 * 5.6e-6,
-             "actuator.exhaust_valve_cda_m2": 0.8 * 5.6e-6,
-             "effects.load.table": [[y, 0.85 * f] for y, f in worn_spring],
-             "actuator.damping_n_s_per_m": 1200.0, "actuator.mass_kg": 13.0}
-    return dataclasses.replace(
-        base, plant=plant, feedback=feedback, duration_s=0.8, expect=(), faults=(),
-        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, target_mm)))
-
-
-@pytest.mark.parametrize("feedback", ["observer", "pressure_sensor"])
-@pytest.mark.parametrize("target_mm", [19.8, 20.0, 20.2])
-def test_a_worn_truck_whose_seal_holds_it_short_of_a_long_stroke_is_not_no_response(
-        target_mm: float, feedback: str) -> None:
-    """The worn corner truck overshoots a 20 mm request a little and its seal holds it
-    there while the ECU vents: the reading stands, the observer's ŷ walks 1.1-1.2 mm off
-    and, with pressure-sensor feedback, the observer's air force changes 1.2 kN while the
-    measured p_A's changes ~350 N (p̂_A 65-130 kPa above p_A). Judged on the observer's
-    air, that latched NO_RESPONSE on all three with pressure-sensor feedback (a healthy
-    clutch disarmed); judged on the measured air, none; with observer feedback none."""
-    scenario = worn_corner_truck(target_mm, feedback)
-    plant, ecu = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant, ecu)
-    assert not result.ecu_node.latched, flags_first_seen(result)
-    assert abs(result.trace["y_m"][-1] - target_mm * 1e-3) < 0.5e-3
 
 
 def preloaded_clutch(preload_n: float, faults: tuple[FaultSpec, ...]) -> SimResult:

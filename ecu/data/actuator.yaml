@@ -175,6 +175,3 @@ safety:
   no_response_growth_m: 0.001          # changes 1.2 kN and |y_hat - y| grows 1 mm the same way:
   no_response_end_margin_m: 0.001      # the air did not move it (judged up to 1 mm short of
                                        # the stroke's end, whose stop takes up any air)
-  no_response_pressure_fraction: 0.1   # with pressure-sensor feedback the force is of the
-                                       # measured p_A; or the estimated one changed 1.2 kN and
-                                       # the measured under 10 % of that: the valve moved no air

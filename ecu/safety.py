@@ -232,14 +232,17 @@ class NotFollowingMonitor:
     positions with their times are not disturbed by lost frames (a run that restarted at
     each lost frame missed 8 of 16 supplies stuck at 21 mm with 30 % of the frames lost).
 
-    A fall with the exhaust closed is flagged only once the piston is also
-    ``not_following_travel_m`` below the ECU's target (when it controls): above that the
-    fall is the one the ECU vented for. It closes the exhaust before a long release arrives
-    (from the 25 mm stop towards 12 mm) and the closed chamber's piston falls on under the
-    spring, at 23-65 mm/s, to the target; with pressure-sensor feedback the ECU closed it
-    earlier, and 2 of 160 long-stroke runs of healthy trucks latched NOT_FOLLOWING at
-    ~16.5 mm on the way (2026-12-22). At a hold the target is where the piston stood, so an
-    exhaust stuck open there is flagged as before.
+    A fall with the exhaust closed slower than ``not_following_coast_speed_m_s`` (filtered,
+    and over the last ``coast_window_s``) is flagged only once the piston is also within
+    ``not_following_travel_m`` above the ECU's target or below it (when it controls):
+    higher up the fall is the one the ECU vented for. It closes the exhaust before a long
+    release arrives (from the 25 mm stop towards 12 mm) and the closed chamber's piston
+    falls on under the spring to the target; with pressure-sensor feedback the ECU closed
+    it earlier, and 2 of 160 long-stroke runs of healthy trucks latched NOT_FOLLOWING at
+    ~16.5 mm on the way, falling at 23 mm/s (2026-12-22). An exhaust stuck open during a
+    release drops the piston faster (~90 mm/s): flagged on the way as before (without the
+    speed bound, an independent review found it caught 150-170 ms later or not at all on
+    2 of 14 trucks). At a hold the target is where the piston stood: as before.
     """
 
     limits: SafetyParams
@@ -290,7 +293,8 @@ class NotFollowingMonitor:
         """True while the piston has not followed the commands: ``samples_needed``
         consecutive samples too fast, ``not_following_travel_m`` travelled since the valve's
         air settled, and, rising, that far beyond the reach of chamber A's air, falling,
-        that far below the target (measured position [m], filtered speed [m/s]; the
+        also within that far above the target or below it unless faster than the coast
+        bound (measured position [m], filtered speed [m/s]; the
         observer's m̂_A [kg], p̂_B [Pa] and θ̂; the target [m] while the ECU controls,
         else None)."""
         supply_settled = self._settled(self.supply_off_since_s, t_s)
@@ -332,13 +336,13 @@ class NotFollowingMonitor:
             travel = self.highest_m - position_m
         if self.count < self.samples_needed or travel < margin:
             return False
-        if falling:  # and not the fall the ECU vented for
-            return target_m is None or position_m < target_m + margin
         coast_bound = self.limits.not_following_coast_speed_m_s
         t_then, y_then = recent[0]
-        if (speed_m_s >= coast_bound and t_s - t_then >= self.coast_window_s - 1e-9
-                and position_m - y_then >= coast_bound * (t_s - t_then)):
-            return True  # rising faster than chamber A's own air carries the piston
+        if (abs(speed_m_s) >= coast_bound and t_s - t_then >= self.coast_window_s - 1e-9
+                and direction * (position_m - y_then) >= coast_bound * (t_s - t_then)):
+            return True  # faster than chamber A's own air carries the piston
+        if falling:  # slower: not the fall the ECU vented for
+            return target_m is None or position_m < target_m + margin
         assert self.theta_settled is not None
         p_b = min(p_b_pa, self.physics.p.ambient_pressure_pa)
         return self.physics.rest_force_n(position_m - margin, self.air_a_kg, p_b,

@@ -624,29 +624,32 @@ def test_after_a_gap_the_check_waits_two_samples_per_missing_one_at_most_ten(
     assert k == waits + monitor.samples_needed
 
 
-def test_a_fall_is_not_following_only_once_the_piston_is_near_or_below_the_target(
+def test_a_slow_fall_is_not_following_only_once_the_piston_is_near_or_below_the_target(
         params: ParameterSet) -> None:
-    """The exhaust has been closed past its settling and the piston falls at 50 mm/s
-    from 20 mm: towards a 12 mm target that is the fall the ECU vented for (the closed
-    chamber carries it there), not flagged down to 1 mm above the target, flagged from
-    there on; with no target (the ECU does not control) the fall is flagged after its
-    1 mm of travel, three samples too fast, as at a hold."""
+    """The exhaust has been closed past its settling and the piston falls from 20 mm. At
+    30 mm/s towards a 12 mm target that is the fall the ECU vented for (the closed chamber
+    carries it there): not flagged down to 1 mm above the target, flagged from there on.
+    At 90 mm/s, faster than chamber A's own air carries it (the 50 mm/s coast bound, over
+    20 ms too), or with no target (the ECU does not control), the fall is flagged after
+    its 1 mm of travel, three samples too fast, as at a hold (the fast one once the 20 ms
+    window shows its speed)."""
     from ecu.safety import NotFollowingMonitor
 
     theta = np.array(params.observer.theta0)
 
-    def first_flag(target_m: float | None) -> float:
+    def first_flag(speed_m_s: float, target_m: float | None) -> float:
         monitor = NotFollowingMonitor(params.safety, 0.003, EcuCore(params).observer.physics)
         monitor.commanded(0.0, supply=False, exhaust=False)
         t0 = 0.003 + params.safety.not_following_settle_s
-        for k in range(200):
-            y = 0.020 - 5e-5 * k
-            if monitor.check(t0 + k * T, -0.05, y, 1e-4, 1.013e5, theta, target_m):
-                return y
+        for k in range(400):
+            y = 0.020 - speed_m_s * T * k
+            if monitor.check(t0 + k * T, -speed_m_s, y, 1e-4, 1.013e5, theta, target_m):
+                return round(y, 9)
         return math.nan
 
-    assert first_flag(0.012) == pytest.approx(0.013 - 5e-5, abs=1e-9)
-    assert first_flag(None) == pytest.approx(0.019, abs=1e-9)
+    assert first_flag(0.03, 0.012) == 0.01298  # the first sample below 13 mm
+    assert first_flag(0.03, None) == 0.01898  # 1 mm below 20 mm
+    assert first_flag(0.09, 0.012) == 0.0182  # once the 20 ms window holds the speed too
 
 
 def test_a_lost_frame_soon_after_the_watchdog_does_not_cut_its_wait_short(

@@ -166,6 +166,7 @@ class EcuNode:
                                        params.actuator.ambient_pressure_pa)
         self.air_leak_now = False
         self.response = ResponseMonitor(self.safety, self.stroke_m)
+        self.injection_gain_kg_m2 = params.observer.l_m_kg_m2  # eq. (8d)'s l_m
         self.actuator_timeout_s = a.command_timeout_s
         self.counters = NodeCounters()
         # time
@@ -344,6 +345,16 @@ class EcuNode:
         observer = self.core.observer
         return observer.physics.load.force(0.0, observer.state.theta)
 
+    def _injected_force_n(self, y_m: float, step_s: float) -> float:
+        """What the observer's output injection added to m̂_A over its last step of
+        ``step_s`` [s], as force at the reading y [N] (``ResponseMonitor``):
+        Δm = Δt·l_m/V_A(ŷ)·(ẏ - v̂), with ẏ and v̂ after the step (eq. (8d))."""
+        observer = self.core.observer
+        physics, state = observer.physics, observer.state
+        dm_kg = (step_s * self.injection_gain_kg_m2 / physics.volume_a(state.y_m)
+                 * (observer.ydot_m_s - state.v_m_s))
+        return physics.mass_force_n(y_m, dm_kg)
+
     def _pressure_now(self, t_s: float) -> float | None:
         """The pressure reading, while it is younger than ``pressure_expiry_samples`` periods."""
         if self.p_a_reading is None:
@@ -397,6 +408,7 @@ class EcuNode:
             self.response.restart()
         self.core.set_request(self.target_m, control)
         self._before_valves(now)
+        step_s = self._pending_slots * self.period_s  # the time this observer step covers
         out = self.core.step(y_m, tick, p_a, self._pending_slots, self.command_tick(now))
         self._pending_slots = 0
         why = self.core.step_divergence()  # core.diverged(self.safety), from the step
@@ -422,7 +434,7 @@ class EcuNode:
         if control and self.response.check(
                 y_m, observer.state.y_m,
                 observer.physics.air_force_n(y_m, observer.state.m_a_kg, p_b_pa),
-                self._stop_load_n(y_m)):
+                self._stop_load_n(y_m), self._injected_force_n(y_m, step_s)):
             self.counters.no_response += 1
             self._log(t_s, "no_response", logging.ERROR,
                       "the reading stayed within %.3f mm of %.3f mm while the air force on the "

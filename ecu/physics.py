@@ -143,6 +143,11 @@ class ActuatorPhysics:
         """V_B(y) = V_B0 - A_B·y [m³] (``ecu.kernels.volume_b``)."""
         return float(k.volume_b(self.constants, y))
 
+    def mass_force_n(self, y: float, m_kg: float) -> float:
+        """The force [N] an air mass m [kg] in chamber A at y [m] adds on the piston,
+        isothermal: A_A·m·R·T0/V_A(y)."""
+        return float(self.constants[k.AREA_A]) * m_kg * self.rt / self.volume_a(y)
+
     def air_force_n(self, y: float, m_a_kg: float, p_b_pa: float) -> float:
         """The net force of the air on the piston at y [m] with the air mass m_A [kg] in
         chamber A and p_B [Pa] in chamber B [N]; positive pushes it towards the stroke's end:

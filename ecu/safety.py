@@ -466,6 +466,18 @@ class ResponseMonitor:
     before the limit is reached, whatever the chamber held (with no preload, as the
     parameter file's load, nothing changes: air let in must lift the piston).
 
+    A reading stuck *below* the piston hides the air the ECU lets in: it fills towards
+    the target, the piston rises, and the observer's output injection (eq. (8d),
+    l_m/V_A·(ẏ - v̂)) takes out of m̂_A the air the reading does not show, so its force
+    changed only ~600 N while ŷ walked 3 mm off (the piston ran to 12-19 mm before
+    ESTIMATE_DIVERGED). So while the ECU fills (ŷ above y) away from the lower stop, the
+    air judged is the one the valves moved by the ECU's model, m̂_A less that injection
+    since the anchor (``injected_n``, as force). Only filling: venting, on a truck whose
+    seal holds an overshot piston, the model's vented air was 2.5 x the real one's (a
+    worn truck latched when it was judged both ways); and not at the lower stop, where
+    the preload allowance holds (the model's flow from a weak valve on a low supply, ~1.4 x
+    the real, latched a preloaded clutch on its stop).
+
     The check runs while the ECU controls; disarmed, after an observer reset or at the first
     sample it starts afresh. When it trips, ``stuck_at_m`` keeps the reading: until a later
     accepted reading leaves the band around it, the node does not re-arm (re-arming on a
@@ -480,19 +492,21 @@ class ResponseMonitor:
     growth_m: float = 0.0           # |ŷ - y| less base_error_m at the last check [m]
     force_change_n: float = 0.0     # the air force's change the way ŷ went [N]
     stuck_at_m: float | None = None  # the reading the monitor tripped on, until it moves
+    injected_n: float = 0.0         # the observer's injection since the anchor, as force [N]
 
     def restart(self) -> None:
         """Start afresh at the next check (disarmed, observer reset)."""
         self.anchor_m = None
-        self.growth_m = self.force_change_n = 0.0
+        self.growth_m = self.force_change_n = self.injected_n = 0.0
 
     def check(self, y_m: float, y_hat_m: float, air_force_n: float,
-              stop_load_n: float = 0.0) -> bool:
+              stop_load_n: float = 0.0, injected_force_n: float = 0.0) -> bool:
         """One accepted sample while the ECU controls: the reading y and the observer's ŷ
         [m], its estimate of the air's net force on the piston [N, positive towards the
-        stroke's end], and the load the lower end stop carries at y = 0, φ(0)ᵀθ̂ [N]. True
-        when the air moved and the model's expectation both passed their limits while the
-        reading stayed in its band (see the class doc)."""
+        stroke's end], the load the lower end stop carries at y = 0, φ(0)ᵀθ̂ [N], and what
+        the observer's output injection added to m̂_A in this sample's step, as force at y
+        [N]. True when the air moved and the model's expectation both passed their limits
+        while the reading stayed in its band (see the class doc)."""
         lim = self.limits
         if y_m >= self.stroke_m - lim.no_response_end_margin_m:
             self.restart()
@@ -500,13 +514,18 @@ class ResponseMonitor:
         error = y_hat_m - y_m
         if self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m:
             self.anchor_m, self.base_error_m, self.base_force_n = y_m, abs(error), air_force_n
-            self.growth_m = self.force_change_n = 0.0
+            self.growth_m = self.force_change_n = self.injected_n = 0.0
             return False
         self.growth_m = abs(error) - self.base_error_m
-        change = air_force_n - self.base_force_n
-        self.force_change_n = change if error > 0.0 else -change
+        self.injected_n += injected_force_n
+        at_stop = self.at_lower_stop(self.anchor_m)
+        if error > 0.0 and not at_stop:  # filling: the valves' air, which the injection hides
+            self.force_change_n = air_force_n - self.injected_n - self.base_force_n
+        else:
+            change = air_force_n - self.base_force_n
+            self.force_change_n = change if error > 0.0 else -change
         force_limit_n = lim.no_response_force_n
-        if self.at_lower_stop(self.anchor_m):
+        if at_stop:
             force_limit_n += max(stop_load_n, 0.0)  # the stop may carry it, chamber vented
         if self.growth_m < lim.no_response_growth_m or self.force_change_n < force_limit_n:
             return False

@@ -823,6 +823,31 @@ def test_no_response_needs_the_estimate_to_leave_and_the_air_force_to_change_its
     assert response_run(params, y, y_hat, weak)[0] == []
 
 
+def test_while_filling_no_response_counts_the_air_the_injection_hid(
+        params: ParameterSet) -> None:
+    """The reading stands at 8 mm while ŷ walks up off it by 0.021 mm a sample (the ECU
+    fills) and the observer's air force rises only 12 N a sample to 600 N, because its
+    output injection takes out 18 N a sample of the air the valves let in (a reading
+    stuck below the piston): the valves' air trips at the 48th sample, where the
+    observer's air alone never does. Venting (ŷ walking down, the force falling 12 N a
+    sample to 600 N, the injection adding 18 N) the injection is not counted: no trip.
+    Nor on the lower stop (0.5 mm), where the preload allowance of the observer's air
+    holds."""
+    n = 120
+    injected = [-18.0] * n
+
+    def run(y0: float, way: float, inject: list[float]) -> list[int]:
+        monitor = ResponseMonitor(params.safety, STROKE)
+        return [k for k in range(n)
+                if monitor.check(y0, y0 + way * (0.0002 + 2.1e-5 * k),
+                                 3000.0 + way * min(12.0 * k, 600.0), 0.0, way * inject[k])]
+
+    assert run(0.008, 1.0, injected)[:1] == [48]
+    assert run(0.008, 1.0, [0.0] * n) == []
+    assert run(0.008, -1.0, injected) == []
+    assert run(0.0005, 1.0, injected) == []
+
+
 def test_no_response_starts_afresh_when_the_reading_moves_or_the_end_stop_is_near(
         params: ParameterSet) -> None:
     """A reading that moves by more than 0.05 mm is a piston that answered: the growth and

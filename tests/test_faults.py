@@ -460,6 +460,21 @@ def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_past_the
     assert y[(t >= 0.1) & (t < 0.5)].max() < 4.5e-3
 
 
+def stuck_reading_at_a_hold(index: int, stuck_mm: float, duration_s: float,
+                            feedback: str = "observer") -> tuple[SimResult, dict[str, float]]:
+    """Truck ``index`` of fleet seed 3 asked for 0 -> 4.5 mm at 0.1 s, its position reading
+    set to ``stuck_mm`` from 0.3 s on (CRC and status valid), re-armed by the driver after
+    a latched fault: the run, and each flag with the time it was first seen."""
+    scenario = dataclasses.replace(
+        fleet_truck(3, index), duration_s=duration_s, expect=(), arm="rearm",
+        feedback=feedback, reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
+        faults=(FaultSpec(t_s=0.3, kind="set", message="ClutchPosition",
+                          signal="PistonPosition", value=stuck_mm),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    return result, flags_first_seen(result)
+
+
 @pytest.mark.parametrize(("stuck_mm", "index"), [(5.5, 0), (5.5, 1), (8.0, 2), (12.0, 3)])
 def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
         stuck_mm: float, index: int) -> None:
@@ -478,14 +493,7 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
     only ESTIMATE_DIVERGED 360-520 ms after the jump, each re-arming venting again."""
     from ecu.controller import Mode
 
-    scenario = dataclasses.replace(
-        fleet_truck(3, index), duration_s=1.0, expect=(), arm="rearm",
-        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
-        faults=(FaultSpec(t_s=0.3, kind="set", message="ClutchPosition",
-                          signal="PistonPosition", value=stuck_mm),))
-    plant, ecu = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant, ecu)
-    first = flags_first_seen(result)
+    result, first = stuck_reading_at_a_hold(index, stuck_mm, 1.0)
     assert "ESTIMATE_DIVERGED" not in first, first
     tripped = first.get("NO_RESPONSE", 1.0)
     assert 0.3 < tripped < 0.6, first
@@ -496,6 +504,24 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
     assert y[t >= 0.3].min() > 0.3e-3
     after = [(s, e) for t_s, s, e in result.driver.record.valves if t_s > tripped]
     assert after and not any(s or e for s, e in after)
+
+
+@pytest.mark.parametrize("feedback", ["observer", "pressure_sensor"])
+@pytest.mark.parametrize("index", range(4))
+def test_a_sensor_stuck_below_the_piston_is_caught_before_the_clutch_runs_open(
+        index: int, feedback: str) -> None:
+    """Held at 4.5 mm, the sensor jumps to a plausible 2.5 mm and stays there. Reading
+    the piston low, the ECU fills; the piston rises, the reading does not, and the
+    observer's output injection takes out of m̂_A the air the reading does not show, so
+    the observer's air force alone changed only ~600 N: before the monitor counted the
+    valves' air while filling, ESTIMATE_DIVERGED ended it 141-251 ms after the jump with
+    the piston at 12.4-15.8 mm (one truck NO_RESPONSE after 231 ms, 9.5 mm; these trucks,
+    both feedbacks). Now NO_RESPONSE 51-141 ms after it, the piston stopped at 6.2-7.9 mm
+    (stuck 1 mm under: 81-151 ms and 6.4-7.8 mm, before 101-191 ms and 7.0-9.4 mm)."""
+    result, first = stuck_reading_at_a_hold(index, 2.5, 0.8, feedback)
+    assert "ESTIMATE_DIVERGED" not in first, first
+    assert 0.3 < first.get("NO_RESPONSE", 1.0) < 0.5, first
+    assert result.trace["y_m"].max() < 9.0e-3
 
 
 @pytest.mark.parametrize(("valve", "index"), [("supply", 0), ("supply", 1), ("exhaust", 2),

@@ -49,6 +49,9 @@ from ecu.params import ParameterSet
 from ecu.physics import ActuatorPhysics
 from ecu.valves import ValveDelayLine
 
+#: a position this close to 0 [m] is on the lower stop, where the observer starts vented
+ON_STOP_M = 1e-4
+
 
 class AlphaBetaFilter:
     """Position / velocity from position samples every T seconds (steady-state Kalman form).
@@ -227,9 +230,13 @@ class AdaptiveObserver:
         self.scalars[k.S_TICK] = value
 
     def initial_state(self, y_m: float, theta: list[float], d: float) -> ObserverState:
-        """At rest at the measured position, p̂_B = P_0, p̂_A holding the estimated load."""
+        """At rest at the measured position, p̂_B = P_0, p̂_A holding the estimated load;
+        on the lower stop (y within ``ON_STOP_M`` of 0) p̂_A = P_0, vented: the stop
+        carries the load there, so chamber A may hold anything from ambient to the
+        holding pressure, and a truck at key-on has it vented."""
         ph = self.physics
-        p_a = max(ph.holding_pressure_a(y_m, tuple(theta)), ph.p.ambient_pressure_pa)
+        p_a = (ph.p.ambient_pressure_pa if y_m <= ON_STOP_M
+               else max(ph.holding_pressure_a(y_m, tuple(theta)), ph.p.ambient_pressure_pa))
         return ObserverState(
             y_m=y_m, v_m_s=0.0, z=0.0, m_a_kg=p_a * ph.volume_a(y_m) / ph.rt,
             m_b_kg=ph.p.ambient_pressure_pa * ph.volume_b(y_m) / ph.rt,

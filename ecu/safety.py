@@ -460,11 +460,13 @@ class ResponseMonitor:
     stop takes up any excess of air (a piston pressed against it at 25 mm while the ECU
     vents towards 24.5 mm stays there until 2 kN of air have left). At y = 0 the stop
     carries the clutch's preload φ(0)ᵀθ̂, and chamber A may hold anything from ambient
-    (vented, a truck at key-on) up to the pressure that balances it, which the observer
-    assumes when it starts there: settled within ``no_response_end_margin_m`` of 0 the
-    force limit is raised by that preload, so the air let in has lifted a healthy piston
-    before the limit is reached, whatever the chamber held (with no preload, as the
-    parameter file's load, nothing changes: air let in must lift the piston).
+    (vented, a truck at key-on, as the observer starts there) up to the pressure that
+    balances it (after a hold or an observer reset): settled within
+    ``no_response_end_margin_m`` of 0 the force limit is raised by that preload, so the
+    air let in has lifted a healthy piston before the limit is reached, whatever the
+    chamber held (with no preload, as the parameter file's load, nothing changes: air let
+    in must lift the piston). Not enough where the model's flow far exceeds the real: a
+    3-5 kN preload with valves at 0.8 x on a 7 bar supply (the model's 9.5 bar) latches.
 
     A reading stuck *below* the piston hides the air the ECU lets in: it fills towards
     the target, the piston rises, and the observer's output injection (eq. (8d),

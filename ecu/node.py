@@ -348,11 +348,13 @@ class EcuNode:
     def _injected_force_n(self, y_m: float, step_s: float) -> float:
         """What the observer's output injection added to m̂_A over its last step of
         ``step_s`` [s], as force at the reading y [N] (``ResponseMonitor``):
-        Δm = Δt·l_m/V_A(ŷ)·(ẏ - v̂), with ẏ and v̂ after the step (eq. (8d))."""
+        Δm = Δt·l_m/V_A(y)·(ẏ - v̂), eq. (8d) as ``kernels.observer_steps`` integrates it,
+        with v̂ after the step (a review summed the kernel's own term every 0.1 ms: within
+        13 N over a trip, with or without frame loss)."""
         observer = self.core.observer
-        physics, state = observer.physics, observer.state
-        dm_kg = (step_s * self.injection_gain_kg_m2 / physics.volume_a(state.y_m)
-                 * (observer.ydot_m_s - state.v_m_s))
+        physics = observer.physics
+        dm_kg = (step_s * self.injection_gain_kg_m2 / physics.volume_a(y_m)
+                 * (observer.ydot_m_s - observer.state.v_m_s))
         return physics.mass_force_n(y_m, dm_kg)
 
     def _pressure_now(self, t_s: float) -> float | None:

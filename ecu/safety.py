@@ -471,14 +471,14 @@ class ResponseMonitor:
     A reading stuck *below* the piston hides the air the ECU lets in: it fills towards
     the target, the piston rises, and the observer's output injection (eq. (8d),
     l_m/V_A·(ẏ - v̂)) takes out of m̂_A the air the reading does not show, so its force
-    changed only ~600 N while ŷ walked 3 mm off (the piston ran to 12-19 mm before
-    ESTIMATE_DIVERGED). So while the ECU fills (ŷ above y) away from the lower stop, the
-    air judged is the one the valves moved by the ECU's model, m̂_A less that injection
-    since the anchor (``injected_n``, as force). Only filling: venting, on a truck whose
-    seal holds an overshot piston, the model's vented air was 2.5 x the real one's (a
-    worn truck latched when it was judged both ways); and not at the lower stop, where
-    the preload allowance holds (the model's flow from a weak valve on a low supply, ~1.4 x
-    the real, latched a preloaded clutch on its stop).
+    changed only ~600 N while ŷ walked 3 mm off (2 mm under a 4.5 mm hold, the piston
+    ran to 12.4-15.8 mm before ESTIMATE_DIVERGED). So while the ECU fills (ŷ above y)
+    away from the lower stop, the air judged is the one the valves moved by the ECU's
+    model, m̂_A less that injection since the anchor (``injected_n``, as force). Only
+    filling: venting, on a truck whose seal holds an overshot piston, the model's vented
+    air was 2.5 x the real one's (a worn truck latched when it was judged both ways); and
+    not at the lower stop, where the preload allowance holds (the model's flow from a weak
+    valve on a low supply, ~1.4 x the real, latched a preloaded clutch on its stop).
 
     The check runs while the ECU controls; disarmed, after an observer reset or at the first
     sample it starts afresh. When it trips, ``stuck_at_m`` keeps the reading: until a later

@@ -378,6 +378,27 @@ def test_a_long_release_carried_down_by_the_closed_chamber_is_not_flagged(
     assert not result.ecu_node.latched, flags_first_seen(result)
 
 
+@pytest.mark.parametrize(("seed", "index", "target_mm"), [(1, 4, 4.5), (6, 1, 8.0)])
+def test_an_exhaust_stuck_open_during_a_release_is_flagged_on_the_way_down(
+        seed: int, index: int, target_mm: float) -> None:
+    """Pressure-sensor feedback: 0 -> 21 mm, then a release to ``target_mm`` at 0.6 s with
+    the exhaust stuck open from then on. The piston falls at ~90 mm/s, faster than the
+    closed chamber's own fall (~23 mm/s), so the excuse for the fall the ECU vented for
+    does not hold: NOT_FOLLOWING 271-321 ms after the stick, before anything else
+    (measured, these trucks). With that excuse unbounded by the speed (bfa7ad7) truck 1/4
+    was never flagged in 3 s and 6/1 only ESTIMATE_DIVERGED, 160 ms later."""
+    scenario = dataclasses.replace(
+        fleet_truck(seed, index), duration_s=1.2, expect=(), feedback="pressure_sensor",
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 21.0),
+                   ReferencePoint(0.6, target_mm)),
+        faults=(FaultSpec(t_s=0.6, kind="stuck_valve", valve="exhaust", state="open"),))
+    plant, ecu = scenario_parameters(scenario)
+    first = flags_first_seen(run_cosimulation(scenario, plant, ecu))
+    assert 0.6 < first.get("NOT_FOLLOWING", 2.0) < 1.0, first
+    assert "ESTIMATE_DIVERGED" not in first or first["ESTIMATE_DIVERGED"] > first[
+        "NOT_FOLLOWING"], first
+
+
 def test_a_supply_stuck_open_during_a_fall_is_flagged_not_following() -> None:
     """A fall from 21 mm towards 4.5 mm, the supply sticking open 50 ms into it (8 trucks):
     the piston turns round below where the air of the settling would hold it and rises;
@@ -516,8 +537,8 @@ def test_a_sensor_stuck_below_the_piston_is_caught_before_the_clutch_runs_open(
     the observer's air force alone changed only ~600 N: before the monitor counted the
     valves' air while filling, ESTIMATE_DIVERGED ended it 141-251 ms after the jump with
     the piston at 12.4-15.8 mm (one truck NO_RESPONSE after 231 ms, 9.5 mm; these trucks,
-    both feedbacks). Now NO_RESPONSE 51-141 ms after it, the piston stopped at 6.2-7.9 mm
-    (stuck 1 mm under: 81-151 ms and 6.4-7.8 mm, before 101-191 ms and 7.0-9.4 mm)."""
+    both feedbacks). Now NO_RESPONSE 51-131 ms after it, the piston stopped at 6.1-7.6 mm
+    (stuck 1 mm under: 81-151 ms and 6.4-7.9 mm, before 101-191 ms and 7.0-9.4 mm)."""
     result, first = stuck_reading_at_a_hold(index, 2.5, 0.8, feedback)
     assert "ESTIMATE_DIVERGED" not in first, first
     assert 0.3 < first.get("NO_RESPONSE", 1.0) < 0.5, first

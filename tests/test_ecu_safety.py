@@ -902,6 +902,42 @@ def test_after_no_response_an_arming_edge_is_refused_until_the_reading_moves(
     assert bench.opened_since(0.211) and bench.last_valves() == (1, 0)
 
 
+def test_no_response_starts_afresh_after_an_observer_reset(bench: Bench) -> None:
+    """Armed towards 10 mm, the reading rises to 5 mm in 50 ms and stands there: the
+    monitor settles at 5 mm with ŷ lagging 0.71 mm behind. An internal error (the core's
+    step raises once) latches INTERNAL and resets the observer; the driver re-arms before
+    the next sample. At that sample the observer starts afresh at the reading, and so
+    must the monitor: NO_RESPONSE 38 ms after the re-arming (58 ms when it kept the
+    anchor of the old estimate, whose 0.71 mm lag the new walk-off had to make up first)."""
+    t = 0.0
+    bench.arm(10.0, t)
+    for k in range(50):  # 0.1 mm a sample
+        bench.tick(t)
+        if k % 10 == 0:
+            bench.request(10.0, True, t + 0.0001)
+        bench.position(0.1 * k, t + 0.0002)
+        t += T
+    t = bench.run(5.0, t, t + 0.01, request=(10.0, True))
+    assert bench.node.response.base_error_m > 0.5e-3
+    core = bench.node.core
+    step = core.step
+
+    def fails_once(*args: object, **kwargs: object) -> object:
+        core.step = step  # type: ignore[method-assign]
+        raise RuntimeError("injected")
+
+    core.step = fails_once  # type: ignore[method-assign]
+    bench.tick(t)
+    bench.position(5.0, t + 0.0002)
+    t += T
+    assert bench.node.latched & Fault.INTERNAL and bench.node.reset_pending
+    bench.arm(10.0, t)
+    rearmed = t = t + T
+    bench.run(5.0, t, t + 0.3, request=(10.0, True))
+    tripped = [ts for ts, _, f in bench.status if f & Fault.NO_RESPONSE and ts > rearmed]
+    assert tripped and 0.025 < tripped[0] - rearmed < 0.048, (tripped[:1], rearmed)
+
+
 def test_no_response_starts_afresh_after_a_disarmed_spell(bench: Bench) -> None:
     """Armed at 0 mm towards 10 mm with the reading stuck at 0 mm, NO_RESPONSE comes 40 ms
     in. Disarmed after 30 ms (Enable 0 for 50 ms, valves closed) and re-armed, the check

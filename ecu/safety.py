@@ -521,11 +521,10 @@ class ResponseMonitor:
         self.growth_m = abs(error) - self.base_error_m
         self.injected_n += injected_force_n
         at_stop = self.at_lower_stop(self.anchor_m)
-        if error > 0.0 and not at_stop:  # filling: the valves' air, which the injection hides
-            self.force_change_n = air_force_n - self.injected_n - self.base_force_n
-        else:
-            change = air_force_n - self.base_force_n
-            self.force_change_n = change if error > 0.0 else -change
+        # filling away from the stop: the valves' air, which the injection hides
+        hidden_n = self.injected_n if error > 0.0 and not at_stop else 0.0
+        change = air_force_n - hidden_n - self.base_force_n
+        self.force_change_n = change if error > 0.0 else -change
         force_limit_n = lim.no_response_force_n
         if at_stop:
             force_limit_n += max(stop_load_n, 0.0)  # the stop may carry it, chamber vented

@@ -365,7 +365,7 @@ def test_a_long_release_carried_down_by_the_closed_chamber_is_not_flagged(
     the piston falls on under the spring at ~23 mm/s with the exhaust closed, the fall the
     ECU vented for. Judged as an exhaust stuck open, that latched NOT_FOLLOWING at
     ~16.5 mm on these two healthy trucks (2 of 160 such runs, fleet seeds 40-59); a fall
-    is now judged only within 1 mm above the target and below."""
+    slower than 50 mm/s is now judged only within 1 mm above the target and below."""
     reference = [(0.0, 0.0), (0.1, 21.0), (0.6, 4.5), (1.1, 24.5), (1.6, 12.0), (2.1, 25.0),
                  (2.6, 0.0), (3.1, 23.0), (3.6, 8.0)]
     scenario = dataclasses.replace(

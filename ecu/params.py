@@ -271,10 +271,6 @@ class SafetyParams:
     no_response_end_margin_m: float = field(default=0.001, metadata=_num(
         0.0, 0.1, "m", False, "... judged only this far short of the stroke's end (the end "
         "stop takes up any excess of air)"))
-    no_response_vent_fraction: float = field(default=0.35, metadata=_num(
-        0.0, 10.0, "", False, "... while the ECU vents, the force limit is at least this "
-        "fraction of the estimated air force where the reading settled (the observer's vented "
-        "air is off by the factor its p̂_A is)"))
 
 
 @dataclass(frozen=True)

@@ -468,14 +468,6 @@ class ResponseMonitor:
     in must lift the piston). Not enough where the model's flow far exceeds the real: a
     3-5 kN preload with valves at 0.8 x on a 7 bar supply (the model's 9.5 bar) latches.
 
-    Venting, the force limit is at least ``no_response_vent_fraction`` of the estimated air
-    force where the reading settled: the observer's exhaust lets air out at its own p̂_A,
-    so its vented air is off by the factor p̂_A is. On worn trucks at their class's bounds
-    whose seal held an overshot piston past 20 mm, the observer held twice the air there
-    was (its load estimate twice the real one), and 1.2 kN of its vented air was ~600 N of
-    the real, less than the seal's 2 x 260-310 N: NO_RESPONSE latched healthy trucks. For
-    a truck like the model (3-3.8 kN at holds) the limit stays ~1.2 kN.
-
     A reading stuck *below* the piston hides the air the ECU lets in: it fills towards
     the target, the piston rises, and the observer's output injection (eq. (8d),
     l_m/V_A·(ẏ - v̂)) takes out of m̂_A the air the reading does not show, so its force
@@ -536,8 +528,6 @@ class ResponseMonitor:
         force_limit_n = lim.no_response_force_n
         if at_stop:
             force_limit_n += max(stop_load_n, 0.0)  # the stop may carry it, chamber vented
-        elif error < 0.0:  # venting: the model's vented air is off by the factor p̂_A is
-            force_limit_n = max(force_limit_n, lim.no_response_vent_fraction * self.base_force_n)
         if self.growth_m < lim.no_response_growth_m or self.force_change_n < force_limit_n:
             return False
         self.stuck_at_m = y_m

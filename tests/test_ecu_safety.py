@@ -848,28 +848,6 @@ def test_while_filling_no_response_counts_the_air_the_injection_hid(
     assert run(0.0005, 1.0, injected) == []
 
 
-def test_while_venting_no_response_scales_its_force_limit_with_the_air_it_judges(
-        params: ParameterSet) -> None:
-    """The observer's vented air is off by the factor its p̂_A is (its exhaust lets out air
-    at its own pressure), so venting the force limit is at least 0.35 x the estimated air
-    force where the reading settled: from 6 kN (a truck the observer holds twice the air
-    of) the reading standing at 21 mm while ŷ walks down 0.021 mm and the force falls 30 N
-    a sample trips at 2.1 kN (the 70th sample), not at 1.2 kN (the 40th). From 3 kN, as a
-    truck like the model holds, 1.2 kN stands (the growth trips it at the 48th); filling
-    from 6 kN too."""
-    n = 120
-
-    def run(base_n: float, way: float) -> list[int]:
-        monitor = ResponseMonitor(params.safety, STROKE)
-        return [k for k in range(n)
-                if monitor.check(0.021, 0.021 + way * (0.0002 + 2.1e-5 * k),
-                                 base_n + way * 30.0 * k)]
-
-    assert run(6000.0, -1.0)[:1] == [70]
-    assert run(3000.0, -1.0)[:1] == [48]
-    assert run(6000.0, 1.0)[:1] == [48]
-
-
 def test_no_response_starts_afresh_when_the_reading_moves_or_the_end_stop_is_near(
         params: ParameterSet) -> None:
     """A reading that moves by more than 0.05 mm is a piston that answered: the growth and

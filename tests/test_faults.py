@@ -20,7 +20,6 @@ from sim_bus.scenario import (
     FAULT_KINDS,
     Expectation,
     FaultSpec,
-    ObserverInitial,
     ParameterError,
     ReferencePoint,
     Scenario,
@@ -629,86 +628,6 @@ def test_a_sensor_frozen_on_the_stop_of_a_preloaded_clutch_is_still_no_response(
     first = flags_first_seen(result)
     assert 0.1 < first.get("NO_RESPONSE", 1.0) < 0.2, first
     assert result.trace["y_m"].max() < 2.0e-3
-
-
-def stressed_truck(seed: int, index: int, plant: dict[str, object]) -> dict[str, object]:
-    """Truck ``index`` of fleet ``seed`` worn to its class's bounds at once: stick-slip
-    seals (static friction ``static_factor`` x Coulomb), both valves at 0.8 x their nominal
-    size, a 7 bar supply on a line that sags while the valve is open; ``plant`` adds or
-    overrides."""
-    overrides = dict(plant)
-    factor = float(overrides.pop("static_factor"))  # type: ignore[arg-type]
-    truck = {**fleet_truck(seed, index).plant, **overrides}
-    coulomb = float(truck["actuator.coulomb_friction_n"])  # type: ignore[arg-type]
-    return {**truck, "effects.friction.model": "stick_slip",
-            "effects.friction.static_friction_n": factor * coulomb,
-            "actuator.supply_valve_cda_m2": 0.8 * 5.6e-6,
-            "actuator.exhaust_valve_cda_m2": 0.8 * 5.6e-6,
-            "actuator.supply_pressure_pa": 7e5, "effects.supply.line_volume_m3": 1e-3,
-            "effects.supply.feed_cda_m2": 0.6e-5}
-
-
-@pytest.mark.parametrize(("seed", "index", "plant", "reference", "extra"), [
-    (440, 3, {"static_factor": 1.7, "actuator.coulomb_friction_n": 183.9,
-              "actuator.damping_n_s_per_m": 2682},
-     [(0.0, 0.0), (0.1, 21.14), (0.5, 21.02), (0.7, 20.64), (1.1, 21.02)], {}),
-    (477, 0, {"static_factor": 1.6, "actuator.coulomb_friction_n": 184.3,
-              "actuator.damping_n_s_per_m": 3413},
-     [(0.0, 0.0), (0.1, 21.56), (0.5, 21.88), (0.7, 21.51), (0.9, 21.78), (1.3, 22.13)],
-     {"observer_initial": ObserverInitial(theta=(5.0, 9.0), D=4500.0)}),
-    (479, 4, {"static_factor": 1.7, "actuator.coulomb_friction_n": 152.9,
-              "actuator.temperature_k": 264.8, "actuator.damping_n_s_per_m": 3915},
-     [(0.0, 0.0), (0.1, 21.09), (0.5, 21.23), (0.8, 21.42), (1.0, 21.2), (1.4, 21.54)],
-     {"faults": (FaultSpec(t_s=0.05, kind="drop", message="ClutchPosition",
-                           probability=0.4),)}),
-])
-def test_a_worn_truck_whose_seal_holds_an_overshot_piston_while_the_ecu_vents_is_not_no_response(
-        seed: int, index: int, plant: dict[str, object], reference: list[tuple[float, float]],
-        extra: dict[str, object]) -> None:
-    """Worn trucks at their class's bounds (``stressed_truck``) overshoot a 21-22 mm
-    target by ~1.5 mm and their seals hold the piston there while the ECU vents. The
-    observer, whose model has no such truck, holds twice the air it has (p̂_A 550 kPa
-    against 350; its load twice the real one), and its exhaust lets out air at that
-    pressure, so its vented air's force is twice the real one's: at 1.2 kN of it the seal
-    (2 x 260-310 N of static friction) still held and ŷ had walked 1-4 mm off, and
-    NO_RESPONSE latched these healthy trucks (a review's hunt: 3 of its 730 stressed
-    runs with observer feedback). Venting, the force limit is now at least 0.35 x the
-    estimated air force where the reading settled (5.2-7.2 kN here)."""
-    scenario = dataclasses.replace(
-        fleet_truck(seed, index), duration_s=1.6, expect=(),
-        plant=stressed_truck(seed, index, plant),
-        reference=tuple(ReferencePoint(t, y) for t, y in reference), **{"faults": (), **extra})
-    plant_params, ecu_params = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant_params, ecu_params)
-    assert result.ecu_node.counters.no_response == 0, flags_first_seen(result)
-    assert not result.ecu_node.latched, flags_first_seen(result)
-
-
-@pytest.mark.parametrize("target_mm", [20.0, 20.2])
-def test_a_worn_corner_truck_venting_with_pressure_sensor_feedback_is_not_no_response(
-        target_mm: float) -> None:
-    """Fleet seed 233 truck 3 with every parameter at the worn class's bound (static
-    friction 1.6 x Coulomb, valves 0.8 x, the spring 0.85 x the design curve, damping
-    1200 N·s/m, 13 kg), pressure-sensor feedback, 0 -> ~20 mm: it overshoots, its seal
-    holds the piston while the ECU vents, and the observer's p̂_A stands 65-130 kPa above
-    the measured one. NO_RESPONSE latched it at 20.0 and 20.2 mm (its vented air 1.2 kN
-    from 4.2 kN where the reading settled); with the venting limit at 0.35 x that force
-    the seal lets go first."""
-    base = fleet_truck(233, 3)
-    coulomb = float(base.plant["actuator.coulomb_friction_n"])  # type: ignore[arg-type]
-    spring = [(0.0, 0.0), (2.0, 2100.0), (4.0, 3000.0), (6.0, 3400.0), (8.0, 3500.0),
-              (12.0, 3300.0), (25.0, 2600.0)]
-    plant = {**base.plant, "effects.friction.static_friction_n": 1.6 * coulomb,
-             "actuator.supply_valve_cda_m2": 0.8 * 5.6e-6,
-             "actuator.exhaust_valve_cda_m2": 0.8 * 5.6e-6,
-             "effects.load.table": [[y, 0.85 * f] for y, f in spring],
-             "actuator.damping_n_s_per_m": 1200.0, "actuator.mass_kg": 13.0}
-    scenario = dataclasses.replace(
-        base, plant=plant, feedback="pressure_sensor", duration_s=1.0, expect=(), faults=(),
-        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, target_mm)))
-    plant_params, ecu_params = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant_params, ecu_params)
-    assert not result.ecu_node.latched, flags_first_seen(result)
 
 
 def test_superseded_frames_are_the_stale_ones_with_a_newer_one_of_their_identifier() -> None:

@@ -175,5 +175,3 @@ safety:
   no_response_growth_m: 0.001          # changes 1.2 kN and |y_hat - y| grows 1 mm the same way:
   no_response_end_margin_m: 0.001      # the air did not move it (judged up to 1 mm short of
                                        # the stroke's end, whose stop takes up any air)
-  no_response_vent_fraction: 0.35       # venting: the force limit is at least 0.35 x the
-                                       # estimated air force where the reading settled

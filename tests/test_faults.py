@@ -528,6 +528,34 @@ def test_a_sensor_stuck_above_the_piston_is_caught_and_not_rearmed_blind(
 
 
 @pytest.mark.parametrize("feedback", ["observer", "pressure_sensor"])
+@pytest.mark.parametrize(("seed", "index"), [(1, 3), (4, 1), (2, 2)])
+def test_a_sensor_stuck_above_a_long_hold_of_a_strong_truck_is_no_response_not_a_blind_vent(
+        seed: int, index: int, feedback: str) -> None:
+    """Trucks of the default fleet whose observer holds 4-5.6 kN of air at 12-20 mm holds
+    (the highest of seeds 1-4), the reading set 1 mm above the hold at 0.4 s and the
+    driver re-arming after a latched fault. Reading the piston high, the ECU vents; the
+    reading does not move: NO_RESPONSE must come before ESTIMATE_DIVERGED, after which
+    re-arming is allowed and the ECU vents again on the stuck reading. Measured on these
+    trucks (and 3/5, 4/6; 30 runs): NO_RESPONSE 91-511 ms after the jump, the piston
+    stopped at 4.25-14.9 mm. A force limit raised with the observer's air force where the
+    reading settled (6f3ee9e, reverted) made 9 of these 18 runs ESTIMATE_DIVERGED and
+    vented the clutch to 0.6-2.7 mm (an independent review)."""
+    for hold_mm in (12.0, 16.0, 20.0):
+        scenario = dataclasses.replace(
+            fleet_truck(seed, index), duration_s=1.0, expect=(), arm="rearm",
+            feedback=feedback, reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, hold_mm)),
+            faults=(FaultSpec(t_s=0.4, kind="set", message="ClutchPosition",
+                              signal="PistonPosition", value=hold_mm + 1.0),))
+        plant, ecu = scenario_parameters(scenario)
+        result = run_cosimulation(scenario, plant, ecu)
+        first = flags_first_seen(result)
+        assert "ESTIMATE_DIVERGED" not in first, (hold_mm, first)
+        assert 0.4 < first.get("NO_RESPONSE", 2.0) < 1.0, (hold_mm, first)
+        t, y = result.trace["t_s"], result.trace["y_m"]
+        assert y[t >= 0.4].min() > 3.5e-3, (hold_mm, y[t >= 0.4].min())
+
+
+@pytest.mark.parametrize("feedback", ["observer", "pressure_sensor"])
 @pytest.mark.parametrize("index", range(4))
 def test_a_sensor_stuck_below_the_piston_is_caught_before_the_clutch_runs_open(
         index: int, feedback: str) -> None:

@@ -269,11 +269,8 @@ class SafetyParams:
         0.0, 0.1, "m", True, "... and the observer's |ŷ - y| grows by this or more: the air "
         "the ECU moved did not move the reading"))
     no_response_end_margin_m: float = field(default=0.001, metadata=_num(
-        0.0, 0.1, "m", False, "... settled within this of 0 mm, the force limit is raised by "
-        "the preload φ(0)ᵀθ̂ the lower stop may carry"))
-    no_response_end_stop_m: float = field(default=0.0002, metadata=_num(
-        0.0, 0.1, "m", False, "... not judged while the reading is within this of the stroke's "
-        "end: a piston pressed against the end stop, which takes up any excess of air"))
+        0.0, 0.1, "m", False, "... judged only this far short of the stroke's end (the end "
+        "stop takes up any excess of air)"))
 
 
 @dataclass(frozen=True)

@@ -456,15 +456,9 @@ class ResponseMonitor:
     air force change by ~1 kN while the model's stiff spring keeps ŷ near y; past ~20 mm
     the model's spring is soft and ŷ walks off a piston the seal holds, on half that force.
 
-    Within ``no_response_end_stop_m`` of the stroke's end (a piston pressed against the
-    end stop reads the stroke but for noise and quantisation) the check restarts: the stop
-    takes up any excess of air (a piston pressed against it at 25 mm while the ECU vents
-    towards 24.5 mm stays there until 2 kN of air have left, and on worn trucks unlike the
-    model the observer reckons that excess far too small). Not judged in the last 1 mm, as
-    until 2026-12-22, a reading stuck 1 mm above a 23 mm hold was caught only by
-    ESTIMATE_DIVERGED, after which re-arming is allowed, and the ECU vented the clutch to
-    0.6-10.7 mm on the stuck reading (now NO_RESPONSE in 9 of 10 such runs, the piston
-    stopped at 9.5-17.8 mm). At y = 0 the stop
+    Within ``no_response_end_margin_m`` of the stroke's end the check restarts: the end
+    stop takes up any excess of air (a piston pressed against it at 25 mm while the ECU
+    vents towards 24.5 mm stays there until 2 kN of air have left). At y = 0 the stop
     carries the clutch's preload φ(0)ᵀθ̂, and chamber A may hold anything from ambient
     (vented, a truck at key-on, as the observer starts there) up to the pressure that
     balances it (after a hold or an observer reset): settled within
@@ -516,7 +510,7 @@ class ResponseMonitor:
         [N]. True when the air moved and the model's expectation both passed their limits
         while the reading stayed in its band (see the class doc)."""
         lim = self.limits
-        if y_m >= self.stroke_m - lim.no_response_end_stop_m:
+        if y_m >= self.stroke_m - lim.no_response_end_margin_m:
             self.restart()
             return False
         error = y_hat_m - y_m

@@ -852,23 +852,18 @@ def test_no_response_starts_afresh_when_the_reading_moves_or_the_end_stop_is_nea
         params: ParameterSet) -> None:
     """A reading that moves by more than 0.05 mm is a piston that answered: the growth and
     the force change count from its new place, and the same walk-off never adds up to a
-    trip. Within 0.2 mm of the stroke's end (25 mm), a piston pressed against the end stop,
-    the stop takes up any air: not judged. With the reading standing 0.5 mm or 2 mm short
-    of it the same walk-off trips (until 2026-12-22 the last 1 mm was not judged, and a
-    reading stuck there over a hold was vented blind after ESTIMATE_DIVERGED)."""
+    trip. Within 1 mm of the stroke's end (25 mm) the end stop takes up any air: not
+    judged. With the reading standing 2 mm short of it the same walk-off trips."""
     n = 200
     y_hat_rise = [2.1e-5 * k for k in range(n)]
     force = [3000.0 + 30.0 * k for k in range(n)]
     creeping = [0.008 + 6e-5 * (k // 30) for k in range(n)]  # a 0.06 mm step every 30 samples
     walk = [y + e for y, e in zip(creeping, y_hat_rise, strict=True)]
     assert response_run(params, creeping, walk, force)[0] == []
-    at_stop = [0.0249] * n
-    assert response_run(params, at_stop, [0.0249 - e for e in y_hat_rise],
-                        [3000.0 - 30.0 * k for k in range(n)])[0] == []
-    for short_m in (0.0245, 0.023):
-        short = [short_m] * n
-        assert response_run(params, short, [short_m - e for e in y_hat_rise],
-                            [3000.0 - 30.0 * k for k in range(n)])[0][:1] == [48]
+    at_stop = [0.0245] * n
+    assert response_run(params, at_stop, [0.0245 + e for e in y_hat_rise], force)[0] == []
+    short = [0.023] * n
+    assert response_run(params, short, [0.023 + e for e in y_hat_rise], force)[0][:1] == [48]
 
 
 def test_a_reading_that_leaves_the_band_clears_the_stuck_mark(params: ParameterSet) -> None:

@@ -173,7 +173,5 @@ safety:
   no_response_band_m: 5.0e-5          # NO_RESPONSE: the reading stays within 0.05 mm of where
   no_response_force_n: 1200.0          # it settled while the estimated air force on the piston
   no_response_growth_m: 0.001          # changes 1.2 kN and |y_hat - y| grows 1 mm the same way:
-  no_response_end_margin_m: 0.001      # the air did not move it (within 1 mm of 0 mm plus the
-                                       # preload the stop may carry; not judged within
-  no_response_end_stop_m: 0.0002       # 0.2 mm of the stroke's end: a piston pressed against
-                                       # the end stop, which takes up any air)
+  no_response_end_margin_m: 0.001      # the air did not move it (judged up to 1 mm short of
+                                       # the stroke's end, whose stop takes up any air)

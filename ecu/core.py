@@ -243,6 +243,11 @@ class EcuCore:
         from the verdict the step's compiled call reached (one call less per sample)."""
         return self._why(self.sample_verdict)
 
+    def step_left_the_reading(self) -> bool:
+        """The last ``step``'s estimates are not credible because ŷ is too far from the
+        measured position (``kernels.FAR_FROM_MEASURED``)."""
+        return self.sample_verdict == kernels.FAR_FROM_MEASURED
+
     def _why(self, verdict: int) -> str | None:
         """``estimates_check``'s verdict in words (None: credible)."""
         obs = self.observer

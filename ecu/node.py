@@ -311,9 +311,10 @@ class EcuNode:
             self.arm_ready = False  # a new edge is needed, and the reading must move first
             self.counters.refused_armings += 1
             self._log(t_s, "refused", logging.ERROR,
-                      "not armed: NO_RESPONSE was raised at a reading of %.3f mm and every "
-                      "reading since has stayed within %.3f mm of it (a reading out of that band, "
-                      "or an ECU restart, clears it)",
+                      "not armed: NO_RESPONSE (or ESTIMATE_DIVERGED, the estimate off a reading "
+                      "that stood) was raised at a reading of %.3f mm and every reading since "
+                      "has stayed within %.3f mm of it (a reading out of that band, or an ECU "
+                      "restart, clears it)",
                       self.response.stuck_at_m * 1e3, self.safety.no_response_band_m * 1e3)
         elif not self.armed and self.arm_ready:
             self.armed = True
@@ -416,8 +417,13 @@ class EcuNode:
         why = self.core.step_divergence()  # core.diverged(self.safety), from the step
         if why is not None:
             self.counters.divergences += 1
+            # ŷ walked off a reading that stood while the ECU controlled: as after
+            # NO_RESPONSE, no re-arming until the reading moves
+            standing = self.core.step_left_the_reading() and self.response.left_standing(y_m)
             self._log(t_s, "diverged", logging.ERROR,
-                      "estimate diverged (%s): valves closed, observer reset, disarmed", why)
+                      "estimate diverged (%s): valves closed, observer reset, disarmed%s", why,
+                      "; the reading had not moved: no re-arming until it does" if standing
+                      else "")
             self._latch(Fault.ESTIMATE_DIVERGED)
             return [self._closed(now, Mode.FAULT)]
         observer = self.core.observer

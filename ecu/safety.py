@@ -456,9 +456,12 @@ class ResponseMonitor:
     air force change by ~1 kN while the model's stiff spring keeps ŷ near y; past ~20 mm
     the model's spring is soft and ŷ walks off a piston the seal holds, on half that force.
 
-    Within ``no_response_end_margin_m`` of the stroke's end the check restarts: the end
-    stop takes up any excess of air (a piston pressed against it at 25 mm while the ECU
-    vents towards 24.5 mm stays there until 2 kN of air have left). At y = 0 the stop
+    Within ``no_response_end_margin_m`` of the stroke's end the check does not trip: the
+    end stop takes up any excess of air (a piston pressed against it at 25 mm while the
+    ECU vents towards 24.5 mm stays there until 2 kN of air have left; a stroke drawn as
+    short as 24.1 mm, or a reading drifted, reads a pressed piston that far short of
+    25 mm, so 0.2 mm latched healthy trucks). The anchor and ŷ's growth are still followed
+    there, for ``left_standing``. At y = 0 the stop
     carries the clutch's preload φ(0)ᵀθ̂, and chamber A may hold anything from ambient
     (vented, a truck at key-on, as the observer starts there) up to the pressure that
     balances it (after a hold or an observer reset): settled within
@@ -510,9 +513,6 @@ class ResponseMonitor:
         [N]. True when the air moved and the model's expectation both passed their limits
         while the reading stayed in its band (see the class doc)."""
         lim = self.limits
-        if y_m >= self.stroke_m - lim.no_response_end_margin_m:
-            self.restart()
-            return False
         error = y_hat_m - y_m
         if self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m:
             self.anchor_m, self.base_error_m, self.base_force_n = y_m, abs(error), air_force_n
@@ -520,6 +520,8 @@ class ResponseMonitor:
             return False
         self.growth_m = abs(error) - self.base_error_m
         self.injected_n += injected_force_n
+        if y_m >= self.stroke_m - lim.no_response_end_margin_m:
+            return False  # the end stop takes up any air: not judged (``left_standing`` is)
         at_stop = self.at_lower_stop(self.anchor_m)
         # filling away from the stop: the valves' air, which the injection hides
         hidden_n = self.injected_n if error > 0.0 and not at_stop else 0.0
@@ -537,6 +539,19 @@ class ResponseMonitor:
         """y [m] is within ``no_response_end_margin_m`` of 0 mm, where the stop's preload is
         added to the force limit."""
         return y_m <= self.limits.no_response_end_margin_m
+
+    def left_standing(self, y_m: float) -> bool:
+        """ESTIMATE_DIVERGED with ŷ far from the reading y [m]: True, and ``stuck_at_m``
+        set, when the reading has stood within ``no_response_band_m`` of where it settled
+        while ŷ left it by ``no_response_growth_m`` or more, as the ECU controlled (the
+        evidence NO_RESPONSE judges, before its force criterion was met): re-arming on it
+        would vent or fill blind as after NO_RESPONSE."""
+        lim = self.limits
+        if (self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m
+                or self.growth_m < lim.no_response_growth_m):
+            return False
+        self.stuck_at_m = y_m
+        return True
 
     def moved(self, y_m: float) -> bool:
         """An accepted reading (armed or not): True once the reading has left the band

@@ -866,6 +866,29 @@ def test_no_response_starts_afresh_when_the_reading_moves_or_the_end_stop_is_nea
     assert response_run(params, short, [0.023 + e for e in y_hat_rise], force)[0][:1] == [48]
 
 
+def test_an_estimate_that_diverged_off_a_standing_reading_marks_it_stuck(
+        params: ParameterSet) -> None:
+    """ESTIMATE_DIVERGED with ŷ far from the reading: the reading stood at 8 mm while ŷ
+    walked off it 0.021 mm a sample on too little force for NO_RESPONSE (600 N). After 48
+    samples ŷ has left it by 1 mm: the reading is marked stuck (no re-arming until it
+    moves), as after NO_RESPONSE; after 30 (0.63 mm) not, nor for a reading that moved
+    out of the band, nor with no anchor (disarmed: the monitor restarted)."""
+    def walked(k_samples: int) -> ResponseMonitor:
+        monitor = ResponseMonitor(params.safety, STROKE)
+        for k in range(k_samples + 1):
+            assert not monitor.check(0.008, 0.008 - 0.0002 - 2.1e-5 * k,
+                                     3000.0 - min(30.0 * k, 600.0))
+        return monitor
+
+    monitor = walked(48)
+    assert monitor.left_standing(0.00802) and monitor.stuck_at_m == 0.00802
+    assert not walked(30).left_standing(0.008)
+    assert not walked(48).left_standing(0.0081)
+    restarted = walked(48)
+    restarted.restart()
+    assert not restarted.left_standing(0.008) and restarted.stuck_at_m is None
+
+
 def test_a_reading_that_leaves_the_band_clears_the_stuck_mark(params: ParameterSet) -> None:
     """After a trip at 8 mm the mark stands while readings stay within 0.05 mm of it and
     clears at the first one beyond; ``restart`` (disarmed, observer reset) does not clear

@@ -556,6 +556,33 @@ def test_a_sensor_stuck_above_a_long_hold_of_a_strong_truck_is_no_response_not_a
 
 
 @pytest.mark.parametrize("feedback", ["observer", "pressure_sensor"])
+@pytest.mark.parametrize(("seed", "index"), [(1, 3), (4, 1), (2, 2)])
+def test_after_the_estimate_diverged_off_a_standing_reading_re_arming_is_refused(
+        seed: int, index: int, feedback: str) -> None:
+    """Held at 23 mm, the reading set to 24 mm from 0.4 s: within 1 mm of the stroke's
+    end, where NO_RESPONSE does not judge (a piston pressed against the stop, at a stroke
+    drawn as short as 24.1 mm, reads there). The ECU vents, the piston falls, the reading
+    stands, and ŷ walks off it until ESTIMATE_DIVERGED (5 mm), 400-490 ms after the jump.
+    Re-arming was allowed after it, and a re-arming driver let the ECU vent on: these
+    trucks ended at 0.59-6.7 mm. As after NO_RESPONSE, an arming edge is now refused while
+    the reading stays where ŷ left it, and no valve opens again (the piston stopped at
+    4.0-12.4 mm)."""
+    scenario = dataclasses.replace(
+        fleet_truck(seed, index), duration_s=1.0, expect=(), arm="rearm", feedback=feedback,
+        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 23.0)),
+        faults=(FaultSpec(t_s=0.4, kind="set", message="ClutchPosition",
+                          signal="PistonPosition", value=24.0),))
+    plant, ecu = scenario_parameters(scenario)
+    result = run_cosimulation(scenario, plant, ecu)
+    first = flags_first_seen(result)
+    diverged = first.get("ESTIMATE_DIVERGED", 2.0)
+    assert 0.4 < diverged < 1.0, first
+    assert result.ecu_node.counters.refused_armings >= 1
+    after = [(s, e) for t_s, s, e in result.driver.record.valves if t_s > diverged + 0.002]
+    assert after and not any(s or e for s, e in after)
+
+
+@pytest.mark.parametrize("feedback", ["observer", "pressure_sensor"])
 @pytest.mark.parametrize("index", range(4))
 def test_a_sensor_stuck_below_the_piston_is_caught_before_the_clutch_runs_open(
         index: int, feedback: str) -> None:

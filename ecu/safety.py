@@ -461,7 +461,8 @@ class ResponseMonitor:
     ECU vents towards 24.5 mm stays there until 2 kN of air have left; a stroke drawn as
     short as 24.1 mm, or a reading drifted, reads a pressed piston that far short of
     25 mm, so 0.2 mm latched healthy trucks). The anchor and ŷ's growth are still followed
-    there, for ``left_standing``. At y = 0 the stop
+    there, for ``left_standing``; the first reading below the band starts afresh (the air
+    vented while the stop may have held the piston is no evidence). At y = 0 the stop
     carries the clutch's preload φ(0)ᵀθ̂, and chamber A may hold anything from ambient
     (vented, a truck at key-on, as the observer starts there) up to the pressure that
     balances it (after a hold or an observer reset): settled within
@@ -498,11 +499,13 @@ class ResponseMonitor:
     force_change_n: float = 0.0     # the air force's change the way ŷ went [N]
     stuck_at_m: float | None = None  # the reading the monitor tripped on, until it moves
     injected_n: float = 0.0         # the observer's injection since the anchor, as force [N]
+    in_end_band: bool = False       # the last reading was within the end margin of the stroke
 
     def restart(self) -> None:
         """Start afresh at the next check (disarmed, observer reset)."""
         self.anchor_m = None
         self.growth_m = self.force_change_n = self.injected_n = 0.0
+        self.in_end_band = False
 
     def check(self, y_m: float, y_hat_m: float, air_force_n: float,
               stop_load_n: float = 0.0, injected_force_n: float = 0.0) -> bool:
@@ -514,13 +517,19 @@ class ResponseMonitor:
         while the reading stayed in its band (see the class doc)."""
         lim = self.limits
         error = y_hat_m - y_m
-        if self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m:
+        near_end = y_m >= self.stroke_m - lim.no_response_end_margin_m
+        # a reading that leaves the end band starts afresh: air vented while the stop may
+        # have held the piston is no evidence
+        if (self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m
+                or (self.in_end_band and not near_end)):
             self.anchor_m, self.base_error_m, self.base_force_n = y_m, abs(error), air_force_n
             self.growth_m = self.force_change_n = self.injected_n = 0.0
+            self.in_end_band = near_end
             return False
+        self.in_end_band = near_end
         self.growth_m = abs(error) - self.base_error_m
         self.injected_n += injected_force_n
-        if y_m >= self.stroke_m - lim.no_response_end_margin_m:
+        if near_end:
             return False  # the end stop takes up any air: not judged (``left_standing`` is)
         at_stop = self.at_lower_stop(self.anchor_m)
         # filling away from the stop: the valves' air, which the injection hides

@@ -862,6 +862,15 @@ def test_no_response_starts_afresh_when_the_reading_moves_or_the_end_stop_is_nea
     assert response_run(params, creeping, walk, force)[0] == []
     at_stop = [0.0245] * n
     assert response_run(params, at_stop, [0.0245 + e for e in y_hat_rise], force)[0] == []
+    # held by the stop at 24.02 mm for 150 samples while 4.5 kN vents and ŷ walks 3 mm
+    # down, then the reading slips to 23.98 mm, still within 0.05 mm of where it stood: the
+    # air vented while the stop may have held the piston is no evidence there (a review
+    # found it tripped at once), the count starts afresh
+    slipped = [0.02402] * 150 + [0.02398] * 30
+    falling = [3000.0 - 30.0 * k for k in range(180)]
+    assert response_run(params, slipped, [y - 0.0002 - e for y, e in
+                                          zip(slipped, y_hat_rise[:180], strict=True)],
+                        falling)[0] == []
     short = [0.023] * n
     assert response_run(params, short, [0.023 + e for e in y_hat_rise], force)[0][:1] == [48]
 

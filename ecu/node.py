@@ -419,7 +419,8 @@ class EcuNode:
             self.counters.divergences += 1
             # ŷ walked off a reading that stood while the ECU controlled: as after
             # NO_RESPONSE, no re-arming until the reading moves
-            standing = self.core.step_left_the_reading() and self.response.left_standing(y_m)
+            standing = (self.core.step_left_the_reading()
+                        and self.response.mark_stuck_if_standing(y_m))
             self._log(t_s, "diverged", logging.ERROR,
                       "estimate diverged (%s): valves closed, observer reset, disarmed%s", why,
                       "; the reading had not moved: no re-arming until it does" if standing

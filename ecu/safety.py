@@ -461,8 +461,8 @@ class ResponseMonitor:
     ECU vents towards 24.5 mm stays there until 2 kN of air have left; a stroke drawn as
     short as 24.1 mm, or a reading drifted, reads a pressed piston that far short of
     25 mm, so 0.2 mm latched healthy trucks). The anchor and ŷ's growth are still followed
-    there, for ``left_standing``; the first reading below the band starts afresh (the air
-    vented while the stop may have held the piston is no evidence). At y = 0 the stop
+    there, for ``mark_stuck_if_standing``; the first reading below the band starts afresh
+    (the air vented while the stop may have held the piston is no evidence). At y = 0 the stop
     carries the clutch's preload φ(0)ᵀθ̂, and chamber A may hold anything from ambient
     (vented, a truck at key-on, as the observer starts there) up to the pressure that
     balances it (after a hold or an observer reset): settled within
@@ -520,17 +520,16 @@ class ResponseMonitor:
         near_end = y_m >= self.stroke_m - lim.no_response_end_margin_m
         # a reading that leaves the end band starts afresh: air vented while the stop may
         # have held the piston is no evidence
+        left_end_band, self.in_end_band = self.in_end_band and not near_end, near_end
         if (self.anchor_m is None or abs(y_m - self.anchor_m) > lim.no_response_band_m
-                or (self.in_end_band and not near_end)):
+                or left_end_band):
             self.anchor_m, self.base_error_m, self.base_force_n = y_m, abs(error), air_force_n
             self.growth_m = self.force_change_n = self.injected_n = 0.0
-            self.in_end_band = near_end
             return False
-        self.in_end_band = near_end
         self.growth_m = abs(error) - self.base_error_m
         self.injected_n += injected_force_n
         if near_end:
-            return False  # the end stop takes up any air: not judged (``left_standing`` is)
+            return False  # the end stop takes up any air: not judged (the growth is kept)
         at_stop = self.at_lower_stop(self.anchor_m)
         # filling away from the stop: the valves' air, which the injection hides
         hidden_n = self.injected_n if error > 0.0 and not at_stop else 0.0
@@ -549,7 +548,7 @@ class ResponseMonitor:
         added to the force limit."""
         return y_m <= self.limits.no_response_end_margin_m
 
-    def left_standing(self, y_m: float) -> bool:
+    def mark_stuck_if_standing(self, y_m: float) -> bool:
         """ESTIMATE_DIVERGED with ŷ far from the reading y [m]: True, and ``stuck_at_m``
         set, when the reading has stood within ``no_response_band_m`` of where it settled
         while ŷ left it by ``no_response_growth_m`` or more, as the ECU controlled (the

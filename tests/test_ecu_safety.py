@@ -890,12 +890,12 @@ def test_an_estimate_that_diverged_off_a_standing_reading_marks_it_stuck(
         return monitor
 
     monitor = walked(48)
-    assert monitor.left_standing(0.00802) and monitor.stuck_at_m == 0.00802
-    assert not walked(30).left_standing(0.008)
-    assert not walked(48).left_standing(0.0081)
+    assert monitor.mark_stuck_if_standing(0.00802) and monitor.stuck_at_m == 0.00802
+    assert not walked(30).mark_stuck_if_standing(0.008)
+    assert not walked(48).mark_stuck_if_standing(0.0081)
     restarted = walked(48)
     restarted.restart()
-    assert not restarted.left_standing(0.008) and restarted.stuck_at_m is None
+    assert not restarted.mark_stuck_if_standing(0.008) and restarted.stuck_at_m is None
 
 
 def test_a_reading_that_leaves_the_band_clears_the_stuck_mark(params: ParameterSet) -> None:

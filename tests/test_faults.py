@@ -482,14 +482,16 @@ def test_a_sensor_frozen_during_a_step_is_caught_before_the_piston_runs_past_the
 
 
 def stuck_reading_at_a_hold(index: int, stuck_mm: float, duration_s: float,
-                            feedback: str = "observer") -> tuple[SimResult, dict[str, float]]:
-    """Truck ``index`` of fleet seed 3 asked for 0 -> 4.5 mm at 0.1 s, its position reading
-    set to ``stuck_mm`` from 0.3 s on (CRC and status valid), re-armed by the driver after
-    a latched fault: the run, and each flag with the time it was first seen."""
+                            feedback: str = "observer", seed: int = 3, hold_mm: float = 4.5,
+                            stuck_s: float = 0.3) -> tuple[SimResult, dict[str, float]]:
+    """Truck ``index`` of fleet ``seed`` asked for 0 -> ``hold_mm`` at 0.1 s, its position
+    reading set to ``stuck_mm`` from ``stuck_s`` on (CRC and status valid), re-armed by
+    the driver after a latched fault: the run, and each flag with the time it was first
+    seen."""
     scenario = dataclasses.replace(
-        fleet_truck(3, index), duration_s=duration_s, expect=(), arm="rearm",
-        feedback=feedback, reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 4.5)),
-        faults=(FaultSpec(t_s=0.3, kind="set", message="ClutchPosition",
+        fleet_truck(seed, index), duration_s=duration_s, expect=(), arm="rearm",
+        feedback=feedback, reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, hold_mm)),
+        faults=(FaultSpec(t_s=stuck_s, kind="set", message="ClutchPosition",
                           signal="PistonPosition", value=stuck_mm),))
     plant, ecu = scenario_parameters(scenario)
     result = run_cosimulation(scenario, plant, ecu)
@@ -541,14 +543,8 @@ def test_a_sensor_stuck_above_a_long_hold_of_a_strong_truck_is_no_response_not_a
     reading settled (6f3ee9e, reverted) made 9 of these 18 runs ESTIMATE_DIVERGED and
     vented the clutch to 0.6-2.7 mm (an independent review)."""
     for hold_mm in (12.0, 16.0, 20.0):
-        scenario = dataclasses.replace(
-            fleet_truck(seed, index), duration_s=1.0, expect=(), arm="rearm",
-            feedback=feedback, reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, hold_mm)),
-            faults=(FaultSpec(t_s=0.4, kind="set", message="ClutchPosition",
-                              signal="PistonPosition", value=hold_mm + 1.0),))
-        plant, ecu = scenario_parameters(scenario)
-        result = run_cosimulation(scenario, plant, ecu)
-        first = flags_first_seen(result)
+        result, first = stuck_reading_at_a_hold(index, hold_mm + 1.0, 1.0, feedback, seed,
+                                                hold_mm, 0.4)
         assert "ESTIMATE_DIVERGED" not in first, (hold_mm, first)
         assert 0.4 < first.get("NO_RESPONSE", 2.0) < 1.0, (hold_mm, first)
         t, y = result.trace["t_s"], result.trace["y_m"]
@@ -567,14 +563,7 @@ def test_after_the_estimate_diverged_off_a_standing_reading_re_arming_is_refused
     trucks ended at 0.59-6.7 mm. As after NO_RESPONSE, an arming edge is now refused while
     the reading stays where ŷ left it, and no valve opens again (the piston stopped at
     4.0-12.4 mm)."""
-    scenario = dataclasses.replace(
-        fleet_truck(seed, index), duration_s=1.0, expect=(), arm="rearm", feedback=feedback,
-        reference=(ReferencePoint(0.0, 0.0), ReferencePoint(0.1, 23.0)),
-        faults=(FaultSpec(t_s=0.4, kind="set", message="ClutchPosition",
-                          signal="PistonPosition", value=24.0),))
-    plant, ecu = scenario_parameters(scenario)
-    result = run_cosimulation(scenario, plant, ecu)
-    first = flags_first_seen(result)
+    result, first = stuck_reading_at_a_hold(index, 24.0, 1.0, feedback, seed, 23.0, 0.4)
     diverged = first.get("ESTIMATE_DIVERGED", 2.0)
     assert 0.4 < diverged < 1.0, first
     assert result.ecu_node.counters.refused_armings >= 1
